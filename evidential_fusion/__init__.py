@@ -1,0 +1,47 @@
+"""evidential-fusion: trustworthy (Normal-Inverse-Gamma) uncertainty for stereo networks, and their fusion.
+
+    from evidential_fusion import NIG, MoNIG, NIGHead, CostVolumeNIGHead, EvidentialLoss
+    from evidential_fusion import register_backbone, create_backbone, list_backbones, EvidentialFusion
+"""
+
+from .compose import BranchOutput, EvidentialFusion, FusionOutput
+from .fusion import MoNIG, moe_nig
+from .heads import CostVolumeNIGHead, NIGActivation, NIGHead
+from .losses import EvidentialLoss, evidence_regularizer, nig_nll
+from .nig import NIG, NIGValidationError, StudentT
+from .registry import (
+    BackboneRegistryError,
+    create_backbone,
+    get_backbone_builder,
+    list_backbones,
+    register_backbone,
+    unregister_backbone,
+)
+from .validation import StereoInputError, validate_stereo_pair
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "NIG",
+    "BackboneRegistryError",
+    "BranchOutput",
+    "CostVolumeNIGHead",
+    "EvidentialFusion",
+    "EvidentialLoss",
+    "FusionOutput",
+    "MoNIG",
+    "NIGActivation",
+    "NIGHead",
+    "NIGValidationError",
+    "StereoInputError",
+    "StudentT",
+    "create_backbone",
+    "evidence_regularizer",
+    "get_backbone_builder",
+    "list_backbones",
+    "moe_nig",
+    "nig_nll",
+    "register_backbone",
+    "unregister_backbone",
+    "validate_stereo_pair",
+]

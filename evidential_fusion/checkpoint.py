@@ -1,0 +1,134 @@
+"""Safe checkpoint I/O: atomic writes, loads that never unpickle code, and key matching with one report.
+
+Loading always uses ``torch.load(..., weights_only=True)`` (tensors, numbers, strings, containers);
+a file that needs arbitrary Python objects is refused with an explanation.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+
+class CheckpointError(RuntimeError):
+    """An unreadable, unsafe or mismatched checkpoint."""
+
+
+def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` to a temporary file beside ``path``, fsync, then rename over ``path``.
+
+    A crash leaves either the old file or the new one, never a partial file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            torch.save(obj, stream)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_safely(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Any:
+    """``torch.load`` with ``weights_only=True`` and errors that name the file and the fix."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(path)!r} does not exist or is not a file")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} holds pickled Python objects that need code to load; it is refused "
+            "for safety (weights_only=True). Re-save only tensors, e.g. torch.save({'state_dict': "
+            f"model.state_dict()}}, path), with trusted code. Detail: {str(err).splitlines()[0]}"
+        ) from err
+    except (RuntimeError, EOFError, OSError, ValueError) as err:
+        raise CheckpointError(
+            f"cannot read checkpoint {str(path)!r} ({type(err).__name__}: {err}); the file is truncated, "
+            "corrupt or not a PyTorch checkpoint"
+        ) from err
+
+
+def extract_state_dict(payload: Any, keys: tuple[str, ...] = ("state_dict", "model", "model_state_dict")) -> dict:
+    """The state dict inside a loaded checkpoint: the payload itself, or its first entry named in ``keys``."""
+    if isinstance(payload, Mapping):
+        for key in keys:
+            if key in payload and isinstance(payload[key], Mapping):
+                return dict(payload[key])
+        if payload and all(isinstance(v, Tensor) for v in payload.values()):
+            return dict(payload)
+        raise CheckpointError(
+            f"no state dict found: expected tensors or an entry named one of {list(keys)}, "
+            f"found entries {sorted(map(str, payload))[:10]}"
+        )
+    raise CheckpointError(f"a checkpoint must hold a dict, found {type(payload).__name__}")
+
+
+def strip_prefix(state: Mapping[str, Tensor], prefix: str = "module.") -> dict[str, Tensor]:
+    """Remove ``prefix`` from every key that has it (DataParallel/DDP checkpoints)."""
+    return {k.removeprefix(prefix): v for k, v in state.items()}
+
+
+@dataclass
+class KeyReport:
+    """How a state dict's keys compare with a model's."""
+
+    missing: list[str] = field(default_factory=list)
+    unexpected: list[str] = field(default_factory=list)
+    mismatched: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
+    matched: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.unexpected or self.mismatched)
+
+    def describe(self, limit: int = 8) -> str:
+        def listing(items: list) -> str:
+            shown = ", ".join(map(str, items[:limit]))
+            return shown + (f", … (+{len(items) - limit} more)" if len(items) > limit else "")
+
+        parts = [f"{self.matched} keys match"]
+        if self.missing:
+            parts.append(f"{len(self.missing)} missing from the checkpoint: {listing(self.missing)}")
+        if self.unexpected:
+            parts.append(f"{len(self.unexpected)} unexpected: {listing(self.unexpected)}")
+        if self.mismatched:
+            rows = [f"{k} (checkpoint {tuple(a)} vs model {tuple(b)})" for k, a, b in self.mismatched]
+            parts.append(f"{len(self.mismatched)} with other shapes: {listing(rows)}")
+        return "; ".join(parts)
+
+
+def compare_keys(state: Mapping[str, Tensor], expected: Mapping[str, Tensor]) -> KeyReport:
+    """Compare a state dict with a model's ``state_dict()`` (names and shapes)."""
+    report = KeyReport()
+    for key, value in state.items():
+        if key not in expected:
+            report.unexpected.append(key)
+        elif tuple(value.shape) != tuple(expected[key].shape):
+            report.mismatched.append((key, tuple(value.shape), tuple(expected[key].shape)))
+        else:
+            report.matched += 1
+    report.missing = [k for k in expected if k not in state]
+    return report
+
+
+def load_matching_state_dict(model: nn.Module, state: Mapping[str, Tensor], what: str = "checkpoint") -> KeyReport:
+    """Load ``state`` into ``model`` strictly, raising one :class:`CheckpointError` listing every problem."""
+    report = compare_keys(state, model.state_dict())
+    if not report.ok:
+        raise CheckpointError(f"{what} does not fit {type(model).__name__}: {report.describe()}")
+    model.load_state_dict(state, strict=True)
+    return report

@@ -1,0 +1,153 @@
+"""The MoNIG ⊕ operator: evidence-weighted fusion of several NIG predictions (ELFNet eq. 9).
+
+For two sources, NIG(δ1,γ1,α1,β1) ⊕ NIG(δ2,γ2,α2,β2) = NIG(δ,γ,α,β) with
+
+    γ = γ1+γ2,   δ = (γ1δ1+γ2δ2)/γ,   α = α1+α2+½,   β = β1+β2+½γ1(δ1−δ)²+½γ2(δ2−δ)².
+
+⊕ is commutative and associative, so M sources fold in closed form:
+
+    γ = Σγi,   δ = Σγiδi/γ,   α = Σαi + (M−1)/2,   β = Σβi + ½Σγi(δi−δ)².
+
+Extensions (both off by default, where the formula above holds exactly):
+
+* ``masks``: a source whose mask is False at an element is left out there; M then counts the sources
+  present at that element. An element where no source is present gets the documented *empty* result
+  (δ = mean of the sources' δ, γ = the floor, α = 1 + floor... see :func:`moe_nig`).
+* ``weights``: source i contributes its evidence scaled by wᵢ ≥ 0 (γi→wᵢγi, αi−½ … see :func:`moe_nig`).
+
+Underflow safety: when all γ are 0 at an element (softplus underflow in the official code gave 0/0 = NaN
+there), δ falls back to the unweighted mean of the present sources' δ; values and gradients stay finite.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .nig import NIG
+
+
+def _as_weight(weight: float | Tensor, like: Tensor) -> Tensor:
+    return torch.as_tensor(weight, dtype=like.dtype, device=like.device)
+
+
+def moe_nig(
+    nigs: Sequence[NIG],
+    masks: Sequence[Tensor | None] | None = None,
+    weights: Sequence[float | Tensor] | None = None,
+) -> NIG:
+    """Fuse M ≥ 1 NIGs with ⊕ (order-independent), element-wise with broadcasting.
+
+    Args:
+        nigs: the sources; fields broadcast to one shape S.
+        masks: optional per-source boolean tensors broadcastable to S (None = present everywhere).
+            Where source i is masked out it contributes nothing, and the ½ term of α counts only the
+            sources present there: α = Σ_present αi + (M_present − 1)/2.
+        weights: optional per-source non-negative scalars or tensors broadcastable to S. A weight wᵢ
+            scales the source's evidence: it enters as NIG(δi, wᵢγi, wᵢ(αi−1)+1, wᵢβi), i.e. wᵢ = 1 is
+            the source itself and wᵢ → 0 removes its evidence (but not its presence in the α count).
+
+    Returns:
+        The fused NIG. At an element where no source is present: δ = unweighted mean of all δi,
+        γ = 0, α = 1, β = 0 — an explicitly "no evidence" result (not a valid NIG; callers that mask every
+        source should check ``gamma > 0``).
+    """
+    if len(nigs) == 0:
+        raise ValueError("moe_nig needs at least one NIG")
+    if masks is not None and len(masks) != len(nigs):
+        raise ValueError(f"got {len(masks)} masks for {len(nigs)} NIGs; pass one mask (or None) per source")
+    if weights is not None and len(weights) != len(nigs):
+        raise ValueError(f"got {len(weights)} weights for {len(nigs)} NIGs; pass one weight per source")
+
+    sources: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]] = []
+    for i, nig in enumerate(nigs):
+        delta, gamma, alpha, beta = nig.as_tuple()
+        if weights is not None:
+            w = _as_weight(weights[i], gamma)
+            gamma, alpha, beta = w * gamma, w * (alpha - 1) + 1, w * beta
+        mask = None if masks is None else masks[i]
+        sources.append((delta, gamma, alpha, beta, mask))
+
+    if masks is None and weights is None and len(nigs) == 2:
+        return _fuse_pair(*sources[0][:4], *sources[1][:4])
+
+    gamma_sum = delta_num = alpha_sum = beta_sum = count = None
+    for delta, gamma, alpha, beta, mask in sources:
+        present = None if mask is None else mask.to(gamma.dtype)
+        g = gamma if present is None else gamma * present
+        a = alpha if present is None else alpha * present
+        b = beta if present is None else beta * present
+        c = torch.ones((), dtype=gamma.dtype, device=gamma.device) if present is None else present
+        gamma_sum = g if gamma_sum is None else gamma_sum + g
+        delta_num = g * delta if delta_num is None else delta_num + g * delta
+        alpha_sum = a if alpha_sum is None else alpha_sum + a
+        beta_sum = b if beta_sum is None else beta_sum + b
+        count = c if count is None else count + c
+
+    fallback = _mean_delta(sources)
+    delta = _safe_ratio(delta_num, gamma_sum, fallback)
+    spread = None
+    for d_i, gamma, _, _, mask in sources:
+        term = gamma * (d_i - delta) ** 2
+        if mask is not None:
+            term = term * mask.to(gamma.dtype)
+        spread = term if spread is None else spread + term
+    alpha = alpha_sum + 0.5 * (count - 1)
+    beta = beta_sum + 0.5 * spread
+    if masks is not None:
+        nobody = count == 0
+        alpha = torch.where(nobody, torch.ones_like(alpha), alpha)
+    return NIG(delta, gamma_sum, alpha, beta)
+
+
+def _fuse_pair(d1: Tensor, g1: Tensor, a1: Tensor, b1: Tensor, d2: Tensor, g2: Tensor, a2: Tensor, b2: Tensor) -> NIG:
+    """The paper's binary ⊕ in its own order of operations (the official code's arithmetic)."""
+    gamma = g1 + g2
+    delta = _safe_ratio(g1 * d1 + d2 * g2, gamma, 0.5 * (d1 + d2))
+    alpha = a1 + a2 + 0.5
+    beta = b1 + b2 + 0.5 * (g1 * (d1 - delta) ** 2 + g2 * (d2 - delta) ** 2)
+    return NIG(delta, gamma, alpha, beta)
+
+
+def _mean_delta(sources: Sequence[tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]]) -> Tensor:
+    """Unweighted mean of the present sources' δ (all sources where none is present)."""
+    total = count = None
+    plain = None
+    for delta, _, _, _, mask in sources:
+        plain = delta if plain is None else plain + delta
+        m = torch.ones((), dtype=delta.dtype, device=delta.device) if mask is None else mask.to(delta.dtype)
+        total = delta * m if total is None else total + delta * m
+        count = m if count is None else count + m
+    plain = plain / len(sources)
+    return torch.where(count > 0, total / count.clamp_min(1), plain)
+
+
+def _safe_ratio(numerator: Tensor, denominator: Tensor, fallback: Tensor) -> Tensor:
+    """numerator/denominator where denominator > 0, else ``fallback``; finite gradients on both sides."""
+    ok = denominator > 0
+    safe_den = torch.where(ok, denominator, torch.ones_like(denominator))
+    return torch.where(ok, numerator / safe_den, fallback)
+
+
+class MoNIG(nn.Module):
+    """``nn.Module`` form of :func:`moe_nig`: ``MoNIG()([nig_a, nig_b, nig_c], masks=..., weights=...)``.
+
+    ``weights`` given to the constructor are used when a call passes none (e.g. fixed source trust).
+    """
+
+    def __init__(self, weights: Sequence[float] | None = None) -> None:
+        super().__init__()
+        self.weights = None if weights is None else [float(w) for w in weights]
+
+    def forward(
+        self,
+        nigs: Sequence[NIG],
+        masks: Sequence[Tensor | None] | None = None,
+        weights: Sequence[float | Tensor] | None = None,
+    ) -> NIG:
+        return moe_nig(nigs, masks=masks, weights=self.weights if weights is None else weights)
+
+    def extra_repr(self) -> str:
+        return "" if self.weights is None else f"weights={self.weights}"

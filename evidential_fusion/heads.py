@@ -1,0 +1,215 @@
+"""Heads that turn network features or cost volumes into NIG parameters.
+
+* :class:`NIGActivation`: logits → (γ, α, β) with softplus and a small floor added after it.
+* :class:`NIGHead`: a 2-D convolutional head on a feature map (B, C, H, W) → NIG of (B, H, W).
+* :class:`CostVolumeNIGHead`: ELFNet's "trustworthy regression" on a 4-channel cost volume
+  (B, 4, D, h, w) → NIG of (B, H, W), computed in row chunks so that the full-resolution
+  4×D×H×W volume never exists at once.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .nig import NIG
+
+DEFAULT_MIN_EVIDENCE = 1e-6
+
+
+def _compute_dtype(x: Tensor) -> torch.dtype:
+    """float32 for half/bfloat16 inputs (evidential maths is done in at least float32)."""
+    return torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype
+
+
+class NIGActivation(nn.Module):
+    """Map unconstrained logits to valid NIG evidence parameters.
+
+    γ = softplus(l_γ) + ε,  α = 1 + softplus(l_α) + ε,  β = softplus(l_β) + ε,
+
+    with ε = ``min_evidence`` added *after* the activation, so γ, β > 0 and α > 1 even where softplus
+    underflows (float32 softplus(x) is exactly 0 for x < −104). Half/bf16 logits are upcast to float32.
+
+    Shapes: each logit (*S) → each parameter (*S).
+    """
+
+    def __init__(self, min_evidence: float = DEFAULT_MIN_EVIDENCE) -> None:
+        super().__init__()
+        if not min_evidence >= 0:
+            raise ValueError(f"min_evidence must be >= 0, got {min_evidence}")
+        self.min_evidence = float(min_evidence)
+
+    def forward(self, gamma_logit: Tensor, alpha_logit: Tensor, beta_logit: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        eps = self.min_evidence
+        dtype = _compute_dtype(gamma_logit)
+        gamma = F.softplus(gamma_logit.to(dtype)) + eps
+        alpha = F.softplus(alpha_logit.to(dtype)) + 1 + eps
+        beta = F.softplus(beta_logit.to(dtype)) + eps
+        return gamma, alpha, beta
+
+    def extra_repr(self) -> str:
+        return f"min_evidence={self.min_evidence:g}"
+
+
+class NIGHead(nn.Module):
+    """2-D convolutional NIG head: features (B, C, H, W) → NIG with fields (B, H, W).
+
+    ``num_layers`` blocks of 3×3 conv + ReLU with ``hidden_channels`` (0 layers = a single
+    1×1 projection), then a 1×1 conv to 4 logits (δ, γ, α, β), or to 3 logits (γ, α, β) when
+    ``predict_delta=False``: then ``forward`` takes the disparity δ (B, H, W) from elsewhere (e.g. an
+    optimal-transport regression), as STTR's uncertainty head does.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        hidden_channels: int = 64,
+        num_layers: int = 2,
+        predict_delta: bool = True,
+        min_evidence: float = DEFAULT_MIN_EVIDENCE,
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        channels = in_channels
+        for _ in range(num_layers):
+            layers += [nn.Conv2d(channels, hidden_channels, 3, padding=1), nn.ReLU(inplace=True)]
+            channels = hidden_channels
+        self.body = nn.Sequential(*layers)
+        self.predict_delta = predict_delta
+        self.out = nn.Conv2d(channels, 4 if predict_delta else 3, 1)
+        self.activation = NIGActivation(min_evidence)
+
+    def forward(self, features: Tensor, delta: Tensor | None = None) -> NIG:
+        """features (B, C, H, W) [, delta (B, H, W)] → NIG of (B, H, W)."""
+        if features.dim() != 4:
+            raise ValueError(f"NIGHead expects features of shape (B, C, H, W), got {tuple(features.shape)}")
+        logits = self.out(self.body(features))
+        if self.predict_delta:
+            if delta is not None:
+                raise ValueError("this NIGHead predicts delta itself; build it with predict_delta=False to pass one")
+            delta, logits = logits[:, 0].to(_compute_dtype(logits)), logits[:, 1:]
+        elif delta is None:
+            raise ValueError("NIGHead(predict_delta=False) needs the disparity: call head(features, delta)")
+        gamma, alpha, beta = self.activation(logits[:, 0], logits[:, 1], logits[:, 2])
+        return NIG(delta, gamma, alpha, beta)
+
+
+def linear_resize_indices(
+    in_size: int, out_size: int, device: torch.device
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Source indices (i0, i1) and the weight λ of i1 for 1-D linear resizing with align_corners=True.
+
+    Output position j samples the input at s = j·(in−1)/(out−1); value = (1−λ)·x[i0] + λ·x[i1],
+    i0 = ⌊s⌋, i1 = min(i0+1, in−1), λ = s − i0 (the convention of ``F.interpolate``).
+    Returns int64 (out,), int64 (out,), float64 (out,).
+    """
+    if out_size == 1 or in_size == 1:
+        zeros = torch.zeros(out_size, dtype=torch.int64, device=device)
+        return zeros, zeros, torch.zeros(out_size, dtype=torch.float64, device=device)
+    scale = (in_size - 1) / (out_size - 1)
+    source = torch.arange(out_size, dtype=torch.float64, device=device) * scale
+    i0 = source.floor().long().clamp_max(in_size - 1)
+    i1 = (i0 + 1).clamp_max(in_size - 1)
+    return i0, i1, source - i0
+
+
+def _resize_axis(x: Tensor, dim: int, index: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """Linear resize of ``x`` along ``dim`` with precomputed (i0, i1, λ)."""
+    i0, i1, lam = index
+    shape = [1] * x.dim()
+    shape[dim] = -1
+    lam = lam.to(x.dtype).view(shape)
+    return x.index_select(dim, i0) * (1 - lam) + x.index_select(dim, i1) * lam
+
+
+class CostVolumeNIGHead(nn.Module):
+    """ELFNet's trustworthy regression on a cost volume: (B, 4, D, h, w) → NIG of (B, H, W).
+
+    The four channels are (V_δ, V_γ, V_α, V_β). The volume is resized (trilinear, align_corners=True)
+    to (``max_disp``, H, W); then p = softmax_k(V_δ), δ = Σ_k k·p_k and logit_i = Σ_k V_i,k·p_k for
+    i ∈ {γ, α, β}, and :class:`NIGActivation` gives (γ, α, β).
+
+    Cost: only V_δ is resized along disparity. Because the disparity resize is linear,
+    Σ_k V_i,k p_k = Σ_d V_i,d q_d with q = Rᵀp (R the k←d resize weights), so V_γ, V_α, V_β stay at the
+    coarse D. Work is done in chunks of output rows holding at most ``chunk_elements`` values of the
+    resized V_δ, so no dense 4×max_disp×H×W buffer is ever allocated; the result equals the dense
+    computation up to float rounding.
+    """
+
+    def __init__(
+        self,
+        max_disp: int = 192,
+        min_evidence: float = DEFAULT_MIN_EVIDENCE,
+        chunk_elements: int = 1 << 23,
+    ) -> None:
+        super().__init__()
+        if max_disp < 1:
+            raise ValueError(f"max_disp must be >= 1, got {max_disp}")
+        self.max_disp = int(max_disp)
+        self.chunk_elements = int(chunk_elements)
+        self.activation = NIGActivation(min_evidence)
+
+    def forward(self, volume: Tensor, output_size: tuple[int, int] | None = None) -> NIG:
+        """volume (B, 4, D, h, w); output_size (H, W) or None for (h, w) → NIG with fields (B, H, W)."""
+        if volume.dim() != 5 or volume.shape[1] != 4:
+            raise ValueError(
+                "CostVolumeNIGHead expects a 4-channel cost volume (B, 4, D, h, w) holding "
+                f"(cost, gamma, alpha, beta) logits; got shape {tuple(volume.shape)}"
+            )
+        batch, _, depth, height, width = volume.shape
+        out_h, out_w = (height, width) if output_size is None else (int(output_size[0]), int(output_size[1]))
+        volume = volume.to(_compute_dtype(volume))
+        device = volume.device
+        d_index = linear_resize_indices(depth, self.max_disp, device)
+        h_index = linear_resize_indices(height, out_h, device)
+        w_index = linear_resize_indices(width, out_w, device)
+        if out_w != width:
+            volume = _resize_axis(volume, 4, w_index)  # (B, 4, D, h, W): small, coarse D and h
+        disparities = torch.arange(self.max_disp, dtype=volume.dtype, device=device)
+
+        rows_per_chunk = max(1, self.chunk_elements // max(1, batch * self.max_disp * out_w))
+        deltas, logits = [], []
+        for start in range(0, out_h, rows_per_chunk):
+            stop = min(out_h, start + rows_per_chunk)
+            if out_h != height:
+                rows = tuple(t[start:stop] for t in h_index)
+                chunk = _resize_axis(volume, 3, rows)  # (B, 4, D, r, W)
+            else:
+                chunk = volume[:, :, :, start:stop]
+            cost = _resize_axis(chunk[:, 0], 1, d_index) if self.max_disp != depth else chunk[:, 0]
+            prob = torch.softmax(cost, dim=1)  # (B, K, r, W)
+            deltas.append(torch.einsum("bkhw,k->bhw", prob, disparities))
+            coarse_prob = _project_back(prob, d_index, depth) if self.max_disp != depth else prob
+            logits.append(torch.einsum("bcdhw,bdhw->bchw", chunk[:, 1:], coarse_prob))
+        delta = torch.cat(deltas, dim=1)
+        logit = torch.cat(logits, dim=2)
+        gamma, alpha, beta = self.activation(logit[:, 0], logit[:, 1], logit[:, 2])
+        return NIG(delta, gamma, alpha, beta)
+
+    def extra_repr(self) -> str:
+        return f"max_disp={self.max_disp}, chunk_elements={self.chunk_elements}"
+
+
+def _project_back(prob: Tensor, index: tuple[Tensor, Tensor, Tensor], coarse: int) -> Tensor:
+    """q = Rᵀp along dim 1: the transpose of :func:`_resize_axis` (B, K, r, W) → (B, D, r, W)."""
+    i0, i1, lam = index
+    lam = lam.to(prob.dtype).view(1, -1, 1, 1)
+    shape = (prob.shape[0], coarse, *prob.shape[2:])
+    out = prob.new_zeros(shape).index_add(1, i0, prob * (1 - lam))
+    return out.index_add(1, i1, prob * lam)
+
+
+def dense_cost_volume_regression(
+    volume: Tensor, max_disp: int, output_size: tuple[int, int], min_evidence: float = DEFAULT_MIN_EVIDENCE
+) -> NIG:
+    """Reference (dense, memory-hungry) form of :class:`CostVolumeNIGHead`, as the paper writes it:
+    ``F.interpolate`` of the whole 4-channel volume, then softmax and expectations. For tests and
+    for readers; (B, 4, D, h, w) → NIG of (B, H, W)."""
+    full = F.interpolate(volume, size=(max_disp, *output_size), mode="trilinear", align_corners=True)
+    prob = torch.softmax(full[:, 0], dim=1)
+    disparities = torch.arange(max_disp, dtype=full.dtype, device=full.device).view(1, -1, 1, 1)
+    delta = (prob * disparities).sum(1)
+    logit = (full[:, 1:] * prob.unsqueeze(1)).sum(2)
+    gamma, alpha, beta = NIGActivation(min_evidence)(logit[:, 0], logit[:, 1], logit[:, 2])
+    return NIG(delta, gamma, alpha, beta)

@@ -1,0 +1,64 @@
+"""Checks on a stereo pair given to a network, with errors that say what is wrong and how to fix it."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class StereoInputError(ValueError):
+    """A stereo pair that a network cannot take as it is."""
+
+
+def validate_stereo_pair(
+    left: Tensor,
+    right: Tensor,
+    min_size: tuple[int, int] = (1, 1),
+    channels: int = 3,
+) -> None:
+    """Raise :class:`StereoInputError` unless ``left`` and ``right`` are a usable (B, C, H, W) pair.
+
+    Checks: tensors, 4 dimensions, ``channels`` channels, floating dtype, identical shapes, devices and
+    dtypes, H ≥ min_size[0] and W ≥ min_size[1], all values finite.
+    """
+    for name, image in (("left", left), ("right", right)):
+        if not isinstance(image, Tensor):
+            raise StereoInputError(f"{name} image must be a torch.Tensor, got {type(image).__name__}")
+        if image.dim() != 4:
+            raise StereoInputError(
+                f"{name} image must have shape (B, {channels}, H, W), got {tuple(image.shape)}; "
+                "add a batch dimension with .unsqueeze(0) for a single pair"
+            )
+        if image.shape[1] != channels:
+            raise StereoInputError(
+                f"{name} image must have {channels} channels in dim 1, got shape {tuple(image.shape)}; "
+                "images are (B, C, H, W): permute HWC arrays with .permute(0, 3, 1, 2)"
+            )
+        if not torch.is_floating_point(image):
+            raise StereoInputError(
+                f"{name} image must be floating point (normalised), got {image.dtype}; "
+                "use the model's preprocessing (e.g. normalize_images) on uint8 images"
+            )
+    if left.shape != right.shape:
+        raise StereoInputError(
+            f"left and right images differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}; "
+            "rectified stereo pairs must have the same size"
+        )
+    if left.device != right.device or left.dtype != right.dtype:
+        raise StereoInputError(
+            f"left and right images must share device and dtype, got {left.device}/{left.dtype} and "
+            f"{right.device}/{right.dtype}"
+        )
+    height, width = left.shape[-2:]
+    if height < min_size[0] or width < min_size[1]:
+        raise StereoInputError(
+            f"stereo pair of {height}x{width} is smaller than this model's minimum of "
+            f"{min_size[0]}x{min_size[1]} (HxW); upsample or pad the images to at least that size"
+        )
+    for name, image in (("left", left), ("right", right)):
+        bad = ~torch.isfinite(image)
+        if bad.any():
+            raise StereoInputError(
+                f"{name} image holds {int(bad.sum())} NaN/Inf value(s); replace them (e.g. torch.nan_to_num) "
+                "before running the model"
+            )

@@ -1,0 +1,83 @@
+"""EvidentialFusion: any registered branches fuse with ⊕; outputs, errors and state-dict layout."""
+
+import pytest
+import torch
+from torch import nn
+
+from evidential_fusion import (
+    NIG,
+    BranchOutput,
+    EvidentialFusion,
+    NIGHead,
+    StereoInputError,
+    moe_nig,
+    register_backbone,
+    unregister_backbone,
+)
+
+
+class ToyBranch(nn.Module):
+    """Predicts a NIG from the concatenated pair with a 1×1 head (for wiring tests only)."""
+
+    def __init__(self, scale: float = 1.0) -> None:
+        super().__init__()
+        self.head = NIGHead(6, num_layers=0)
+        self.scale = scale
+        self.seen_kwargs: dict = {}
+
+    def forward(self, left, right, **kwargs):
+        self.seen_kwargs = kwargs
+        nig = self.head(torch.cat([left, right], 1) * self.scale)
+        return BranchOutput(nig, {"features_mean": left.mean()})
+
+
+@pytest.fixture
+def toy_registered():
+    register_backbone("toy_branch", lambda scale=1.0: ToyBranch(scale))
+    yield
+    unregister_backbone("toy_branch")
+
+
+def test_fuses_branches_in_order_and_exposes_everything(toy_registered):
+    torch.manual_seed(0)
+    model = EvidentialFusion({"a": "toy_branch", "b": {"backbone": "toy_branch", "scale": 2.0}, "c": ToyBranch()})
+    left, right = torch.randn(2, 3, 8, 9), torch.randn(2, 3, 8, 9)
+    out = model(left, right, disp=torch.zeros(2, 8, 9))
+    expected = moe_nig([out["a"].nig, out["b"].nig, out["c"].nig])
+    for x, y in zip(out.fused.as_tuple(), expected.as_tuple()):
+        assert torch.equal(x, y)
+    assert torch.equal(out.aleatoric, out.fused.beta / (out.fused.alpha - 1))
+    assert out.disparity.shape == (2, 8, 9)
+    assert "disp" in model.branch("c").seen_kwargs
+    assert set(k.split(".")[0] for k in model.state_dict()) == {"a", "b", "c"}
+
+
+def test_rejects_bad_pairs_and_names():
+    model = EvidentialFusion({"only": ToyBranch()})
+    with pytest.raises(StereoInputError, match="differ in shape"):
+        model(torch.zeros(1, 3, 8, 8), torch.zeros(1, 3, 8, 9))
+    with pytest.raises(StereoInputError, match="NaN/Inf"):
+        model(torch.full((1, 3, 8, 8), float("nan")), torch.zeros(1, 3, 8, 8))
+    with pytest.raises(StereoInputError, match=r"\(B, 3, H, W\)"):
+        model(torch.zeros(3, 8, 8), torch.zeros(3, 8, 8))
+    with pytest.raises(StereoInputError, match="floating point"):
+        model(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), torch.zeros(1, 3, 8, 8, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="identifier"):
+        EvidentialFusion({"fusion": ToyBranch()})
+
+
+def test_min_input_size_is_enforced():
+    branch = ToyBranch()
+    branch.min_input_size = (16, 32)
+    model = EvidentialFusion({"x": branch})
+    with pytest.raises(StereoInputError, match="minimum of 16x32"):
+        model(torch.zeros(1, 3, 16, 31), torch.zeros(1, 3, 16, 31))
+
+
+def test_branch_must_return_branch_output():
+    class Bad(nn.Module):
+        def forward(self, left, right, **kwargs):
+            return NIG(left, left, left, left)
+
+    with pytest.raises(TypeError, match="must return BranchOutput"):
+        EvidentialFusion({"bad": Bad()})(torch.zeros(1, 3, 4, 4), torch.zeros(1, 3, 4, 4))
