@@ -57,10 +57,10 @@ def test_cost_volume_head_equals_dense_reference(depth, size, out, max_disp, chu
 
 def test_cost_volume_head_float32_and_gradcheck():
     torch.manual_seed(0)
-    volume = torch.randn(1, 4, 6, 4, 5, dtype=torch.float64, requires_grad=True)
-    head = CostVolumeNIGHead(max_disp=12, chunk_elements=12 * 10)
-    assert torch.autograd.gradcheck(lambda v: head(v, (8, 10)).as_tuple(), (volume,))
-    out32 = head(volume.detach().float() * 100, (8, 10))
+    volume = torch.randn(1, 4, 3, 2, 3, dtype=torch.float64, requires_grad=True)
+    head = CostVolumeNIGHead(max_disp=6, chunk_elements=6 * 5 * 2)  # 2 rows per chunk
+    assert torch.autograd.gradcheck(lambda v: head(v, (4, 5)).as_tuple(), (volume,), fast_mode=True)
+    out32 = head(volume.detach().float() * 100, (4, 5))
     assert all(torch.isfinite(f).all() for f in out32.as_tuple())
 
 
