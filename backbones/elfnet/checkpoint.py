@@ -1,0 +1,90 @@
+"""Official ELFNet checkpoints: load them into our composition and write ours in their layout.
+
+The official ``main.py`` saves ``{"state_dict": DataParallel(model).state_dict(), ...}`` in a ``.tar``/
+``.pth`` file: every key starts with ``module.``, and weight-normed convolutions (the old
+``torch.nn.utils.weight_norm`` API) store ``weight_g``/``weight_v``. Our modules use the same names
+(``pcwnet.*``, ``sttr.*``), so loading strips the prefix and, if a model uses the newer parametrised
+weight norm, renames ``weight_g/weight_v`` ↔ ``parametrizations.weight.original0/1``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+from torch import Tensor, nn
+
+from evidential_fusion.checkpoint import (
+    CheckpointError,
+    KeyReport,
+    compare_keys,
+    extract_state_dict,
+    load_matching_state_dict,
+    load_safely,
+    save_atomic,
+    strip_prefix,
+)
+
+_OLD_WEIGHT_NORM = ("weight_g", "weight_v")
+_NEW_WEIGHT_NORM = ("parametrizations.weight.original0", "parametrizations.weight.original1")
+_MIN_SHARED_FRACTION = 0.5
+
+
+def _rename_weight_norm(state: Mapping[str, Tensor], expected: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """Rename weight-norm keys of either API to the one ``expected`` uses."""
+    renamed: dict[str, Tensor] = {}
+    for key, value in state.items():
+        target = key
+        if key not in expected:
+            for old, new in zip(_OLD_WEIGHT_NORM, _NEW_WEIGHT_NORM):
+                if key.endswith(old) and key.removesuffix(old) + new in expected:
+                    target = key.removesuffix(old) + new
+                elif key.endswith(new) and key.removesuffix(new) + old in expected:
+                    target = key.removesuffix(new) + old
+        renamed[target] = value
+    return renamed
+
+
+def official_state_to_model(state: Mapping[str, Tensor], model: nn.Module) -> dict[str, Tensor]:
+    """Map an official(-layout) state dict onto ``model``'s key names (no loading)."""
+    return _rename_weight_norm(strip_prefix(state, "module."), model.state_dict())
+
+
+def load_official_checkpoint(model: nn.Module, source: str | os.PathLike | Mapping[str, Tensor]) -> KeyReport:
+    """Load an official ELFNet checkpoint (path or already-loaded dict) into ``model``.
+
+    Raises :class:`CheckpointError` with every missing, unexpected and mis-shaped key in one message,
+    and a plain "not an ELFNet checkpoint" when it shares few keys with the model.
+    """
+    what = f"checkpoint {str(source)!r}" if isinstance(source, str | os.PathLike) else "state dict"
+    payload = load_safely(source) if isinstance(source, str | os.PathLike) else source
+    state = official_state_to_model(extract_state_dict(payload), model)
+    expected = model.state_dict()
+    report = compare_keys(state, expected)
+    if report.matched < _MIN_SHARED_FRACTION * len(expected):
+        sample = ", ".join(list(state)[:4])
+        raise CheckpointError(
+            f"{what} is not a checkpoint of this model ({type(model).__name__}): only {report.matched} of "
+            f"{len(expected)} keys match (its keys look like: {sample}). Check that it is an ELFNet "
+            "checkpoint for this configuration"
+        )
+    return load_matching_state_dict(model, state, what)
+
+
+def official_state_dict(model: nn.Module, weight_norm: str = "old") -> dict[str, Tensor]:
+    """``model``'s state dict in the official layout: ``module.`` prefixes, ``weight_g``/``weight_v``."""
+    state = model.state_dict()
+    out: dict[str, Tensor] = {}
+    for key, value in state.items():
+        if weight_norm == "old":
+            for old, new in zip(_OLD_WEIGHT_NORM, _NEW_WEIGHT_NORM):
+                if key.endswith(new):
+                    key = key.removesuffix(new) + old
+        out[f"module.{key}"] = value.detach().clone()
+    return out
+
+
+def save_official_checkpoint(model: nn.Module, path: str | os.PathLike, **extra: int | float | str) -> Path:
+    """Write ``{"state_dict": official_state_dict(model), **extra}`` atomically (e.g. epoch=…)."""
+    return save_atomic({"state_dict": official_state_dict(model), **extra}, path)
