@@ -1,0 +1,100 @@
+"""Stereo data: readers for the real formats, dataset classes, a bundled real pair, synthetic scenes
+and seeded augmentations — all producing one :class:`StereoSample` (see :mod:`.sample`)."""
+
+from evidential_fusion.data.bundled import available_samples, load_sample
+from evidential_fusion.data.datasets import (
+    Eth3dDataset,
+    KittiDataset,
+    Middlebury2014Dataset,
+    SceneFlowDataset,
+    StereoFileDataset,
+)
+from evidential_fusion.data.errors import DataFormatError
+from evidential_fusion.data.geometry import (
+    left_out_of_view,
+    occlusion_from_consistency,
+    right_out_of_view,
+    warp_right_to_left,
+)
+from evidential_fusion.data.image_io import read_gray_u8, read_rgb, write_rgb
+from evidential_fusion.data.kitti_png import read_kitti_disparity, write_kitti_disparity
+from evidential_fusion.data.middlebury import (
+    MiddleburyCalib,
+    load_middlebury_scene,
+    parse_middlebury_calib,
+    read_middlebury_calib,
+    read_nocc_mask,
+    read_pfm_disparity,
+)
+from evidential_fusion.data.optional import MissingOptionalDependencyError
+from evidential_fusion.data.pfm import encode_pfm, parse_pfm, read_pfm, write_pfm
+from evidential_fusion.data.sample import IMAGENET_MEAN, IMAGENET_STD, StereoSample, collate_stereo
+from evidential_fusion.data.synthetic import (
+    InfiniteSyntheticStereoDataset,
+    SyntheticScene,
+    SyntheticSceneConfig,
+    SyntheticStereoDataset,
+    generate_scene,
+)
+from evidential_fusion.data.transforms import (
+    BrightnessContrast,
+    ColourShift,
+    Compose,
+    GaussianNoise,
+    HorizontalFlipSwap,
+    OneOf,
+    RandomCrop,
+    RightShiftRotate,
+    kitti_training_augmentation,
+    sceneflow_training_augmentation,
+)
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "BrightnessContrast",
+    "ColourShift",
+    "Compose",
+    "DataFormatError",
+    "Eth3dDataset",
+    "GaussianNoise",
+    "HorizontalFlipSwap",
+    "InfiniteSyntheticStereoDataset",
+    "KittiDataset",
+    "Middlebury2014Dataset",
+    "MiddleburyCalib",
+    "MissingOptionalDependencyError",
+    "OneOf",
+    "RandomCrop",
+    "RightShiftRotate",
+    "SceneFlowDataset",
+    "StereoFileDataset",
+    "StereoSample",
+    "SyntheticScene",
+    "SyntheticSceneConfig",
+    "SyntheticStereoDataset",
+    "available_samples",
+    "collate_stereo",
+    "encode_pfm",
+    "generate_scene",
+    "kitti_training_augmentation",
+    "left_out_of_view",
+    "load_middlebury_scene",
+    "load_sample",
+    "occlusion_from_consistency",
+    "parse_middlebury_calib",
+    "parse_pfm",
+    "read_gray_u8",
+    "read_kitti_disparity",
+    "read_middlebury_calib",
+    "read_nocc_mask",
+    "read_pfm",
+    "read_pfm_disparity",
+    "read_rgb",
+    "right_out_of_view",
+    "sceneflow_training_augmentation",
+    "warp_right_to_left",
+    "write_kitti_disparity",
+    "write_pfm",
+    "write_rgb",
+]

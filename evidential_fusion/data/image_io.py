@@ -1,0 +1,80 @@
+"""Reading and writing 8-bit images and masks with OpenCV, with clear errors.
+
+Every image this package hands out is RGB channel order (OpenCV itself works in BGR).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from evidential_fusion.data.errors import DataFormatError
+
+
+def _decode(path: Path, flags: int) -> np.ndarray:
+    if not path.is_file():
+        raise FileNotFoundError(f"image file not found: {path}")
+    raw = np.fromfile(str(path), dtype=np.uint8)
+    image = cv2.imdecode(raw, flags) if raw.size else None
+    if image is None:
+        raise DataFormatError(f"{path}: OpenCV cannot decode this file (corrupt, truncated or not an image)")
+    return image
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """Read a colour or grey image as uint8 RGB.
+
+    Returns:
+        (H, W, 3) uint8. Grey files are repeated over the three channels, an alpha channel is dropped
+        and 16-bit files are scaled to 8 bits (value // 257).
+    """
+    path = Path(path)
+    image = _decode(path, cv2.IMREAD_UNCHANGED)
+    if image.dtype == np.uint16:
+        image = (image // 257).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        raise DataFormatError(f"{path}: expected an 8- or 16-bit image, got dtype {image.dtype}")
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    if image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    raise DataFormatError(f"{path}: unsupported channel count {image.shape[2]}")
+
+
+def read_gray_u8(path: str | Path) -> np.ndarray:
+    """Read a single-channel 8-bit image (masks such as ``mask0nocc.png``) as (H, W) uint8.
+
+    Raises:
+        DataFormatError: the file is undecodable, or has several distinct channels or 16 bits.
+    """
+    path = Path(path)
+    image = _decode(path, cv2.IMREAD_UNCHANGED)
+    if image.dtype != np.uint8:
+        raise DataFormatError(f"{path}: expected an 8-bit mask image, got dtype {image.dtype}")
+    if image.ndim == 3:
+        first = image[:, :, 0]
+        if not all(np.array_equal(first, image[:, :, c]) for c in range(1, min(3, image.shape[2]))):
+            raise DataFormatError(f"{path}: expected a grey mask, got a colour image")
+        image = first
+    return np.ascontiguousarray(image)
+
+
+def write_rgb(path: str | Path, image: np.ndarray) -> None:
+    """Write (H, W, 3) uint8 RGB (or (H, W) grey) to ``path``; the format follows the extension."""
+    array = np.asarray(image)
+    if array.dtype != np.uint8:
+        raise ValueError(f"write_rgb expects uint8, got {array.dtype}")
+    if array.ndim == 3:
+        if array.shape[2] != 3:
+            raise ValueError(f"write_rgb expects (H, W, 3) or (H, W), got {array.shape}")
+        array = cv2.cvtColor(array, cv2.COLOR_RGB2BGR)
+    elif array.ndim != 2:
+        raise ValueError(f"write_rgb expects (H, W, 3) or (H, W), got {array.shape}")
+    ok, encoded = cv2.imencode(Path(path).suffix or ".png", array)
+    if not ok:
+        raise OSError(f"OpenCV could not encode an image for {path}")
+    encoded.tofile(str(path))

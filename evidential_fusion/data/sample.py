@@ -1,0 +1,162 @@
+"""The one sample type every reader, generator and transform in :mod:`evidential_fusion.data` uses.
+
+Conventions (all arrays are NumPy, pixel-indexed ``[row, column]``, top-left origin):
+
+* ``left``, ``right``: (H, W, 3) RGB images. Readers and the synthetic generator give ``uint8``;
+  float32 on the same 0–255 scale is accepted everywhere too, and transforms keep the dtype.
+* ``disparity``: (H, W) float32 left-view disparity in pixels, ``x_right = x_left − d`` (d ≥ 0). Where
+  ``valid`` is False the value is 0 (never inf/NaN, so it can go straight into a loss).
+* ``valid``: (H, W) bool, True where ground truth exists (Middlebury: finite; KITTI: code > 0).
+* ``occlusion``: (H, W) bool or None. True where the left pixel is not seen by the right camera —
+  hidden behind a nearer surface or falling outside the right image (``x − d < 0``). None = unknown.
+* ``disparity_right``/``valid_right``/``occlusion_right``: the same for the right view, where the
+  dataset has it (Scene Flow, Middlebury, synthetic); needed for the flip-and-swap augmentation.
+* ``disparity``/``valid`` are None for splits without ground truth (benchmark test sets).
+* ``meta``: free-form dict (``dataset``, ``name``, file paths, calibration, ...).
+
+:meth:`StereoSample.to_tensors` and :func:`collate_stereo` produce the torch view used by models:
+``left``/``right`` (B, 3, H, W) float32, ``disp`` (B, H, W), ``valid``, ``occ_mask``,
+``occ_mask_right`` (B, H, W) bool — the keyword names the branches accept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+_IMAGE_FIELDS = ("left", "right")
+_MAP_FIELDS = ("disparity", "valid", "occlusion", "disparity_right", "valid_right", "occlusion_right")
+_BOOL_FIELDS = ("valid", "occlusion", "valid_right", "occlusion_right")
+_TENSOR_KEYS = {
+    "disparity": "disp",
+    "valid": "valid",
+    "occlusion": "occ_mask",
+    "disparity_right": "disp_right",
+    "valid_right": "valid_right",
+    "occlusion_right": "occ_mask_right",
+}
+
+
+@dataclass
+class StereoSample:
+    """A rectified stereo pair with its (optional) ground truth; see the module docstring."""
+
+    left: np.ndarray
+    right: np.ndarray
+    disparity: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    occlusion: np.ndarray | None = None
+    disparity_right: np.ndarray | None = None
+    valid_right: np.ndarray | None = None
+    occlusion_right: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def height(self) -> int:
+        return int(self.left.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.left.shape[1])
+
+    def validate(self) -> StereoSample:
+        """Check shapes and dtypes; raise ``ValueError`` naming the offending field."""
+        for name in _IMAGE_FIELDS:
+            image = getattr(self, name)
+            if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
+                shape = getattr(image, "shape", type(image).__name__)
+                raise ValueError(f"StereoSample.{name} must be an (H, W, 3) array, got {shape}")
+            if image.dtype not in (np.uint8, np.float32):
+                raise ValueError(f"StereoSample.{name} must be uint8 or float32, got {image.dtype}")
+        if self.right.shape != self.left.shape:
+            raise ValueError(f"left {self.left.shape} and right {self.right.shape} differ in shape")
+        size = self.left.shape[:2]
+        for name in _MAP_FIELDS:
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if not isinstance(value, np.ndarray) or value.shape != size:
+                shape = getattr(value, "shape", type(value).__name__)
+                raise ValueError(f"StereoSample.{name} must be an array of shape {size}, got {shape}")
+            expected = np.bool_ if name in _BOOL_FIELDS else np.float32
+            if value.dtype != expected:
+                raise ValueError(f"StereoSample.{name} must be {np.dtype(expected)}, got {value.dtype}")
+        if (self.disparity is None) != (self.valid is None):
+            raise ValueError("StereoSample.disparity and .valid must be given together")
+        if (self.disparity_right is None) != (self.valid_right is None):
+            raise ValueError("StereoSample.disparity_right and .valid_right must be given together")
+        return self
+
+    def replace(self, **changes: Any) -> StereoSample:
+        """A copy with some fields replaced (``meta`` is copied shallowly, never shared)."""
+        changes.setdefault("meta", dict(self.meta))
+        return dataclasses.replace(self, **changes)
+
+    def to_tensors(
+        self,
+        normalize: bool = True,
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+    ) -> dict[str, Any]:
+        """Torch view of one sample (no batch dimension).
+
+        Returns:
+            ``left``/``right``: (3, H, W) float32, ``(x/255 − mean)/std`` if ``normalize`` else
+            ``x/255``; ``disp``/``disp_right``: (H, W) float32; ``valid``/``occ_mask``/
+            ``valid_right``/``occ_mask_right``: (H, W) bool; ``meta``: the dict. Absent fields are
+            left out.
+        """
+        out: dict[str, Any] = {name: _image_to_tensor(getattr(self, name), normalize, mean, std)
+                               for name in _IMAGE_FIELDS}
+        for name, key in _TENSOR_KEYS.items():
+            value = getattr(self, name)
+            if value is not None:
+                out[key] = torch.from_numpy(np.ascontiguousarray(value))
+        out["meta"] = self.meta
+        return out
+
+
+def _image_to_tensor(image: np.ndarray, normalize: bool, mean: Sequence[float], std: Sequence[float]) -> Tensor:
+    tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+    if normalize:
+        mean_t = torch.tensor(mean, dtype=torch.float32).view(3, 1, 1)
+        std_t = torch.tensor(std, dtype=torch.float32).view(3, 1, 1)
+        tensor = (tensor - mean_t) / std_t
+    return tensor
+
+
+def collate_stereo(samples: Sequence[StereoSample], normalize: bool = True) -> dict[str, Any]:
+    """``collate_fn`` for a ``DataLoader`` over :class:`StereoSample`: stack into a batch dict.
+
+    All samples must share one size (crop them first). A ground-truth key is included only when
+    every sample has it. ``meta`` becomes a list of dicts.
+
+    Returns:
+        ``left``/``right`` (B, 3, H, W) float32, ``disp`` (B, H, W) float32, masks (B, H, W) bool,
+        ``meta`` list.
+    """
+    if not samples:
+        raise ValueError("collate_stereo needs at least one sample")
+    sizes = {s.left.shape[:2] for s in samples}
+    if len(sizes) != 1:
+        raise ValueError(f"cannot batch samples of different sizes {sorted(sizes)}; crop or resize them first")
+    views = [s.to_tensors(normalize=normalize) for s in samples]
+    batch: dict[str, Any] = {}
+    keys = [k for k in views[0] if k != "meta"]
+    for key in keys:
+        if all(key in v for v in views):
+            batch[key] = torch.stack([v[key] for v in views])
+    batch["meta"] = [v["meta"] for v in views]
+    return batch

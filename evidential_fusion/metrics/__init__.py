@@ -1,0 +1,68 @@
+"""Evaluation metrics: disparity errors (:mod:`.disparity`) and uncertainty quality (:mod:`.uncertainty`).
+
+Each module's docstring states its conventions (masks, strict thresholds, pooled vs per-image).
+"""
+
+from evidential_fusion.metrics.disparity import (
+    BadPixelRate,
+    D1Error,
+    DisparityMetrics,
+    EndPointError,
+    OcclusionIoU,
+    RateResult,
+    RatioAccumulator,
+    bad_pixel_rate,
+    d1_error,
+    end_point_error,
+    occlusion_iou,
+)
+from evidential_fusion.metrics.uncertainty import (
+    DEFAULT_CALIBRATION_LEVELS,
+    DEFAULT_COVERAGE_LEVELS,
+    DEFAULT_NUM_BINS,
+    PredictiveMetrics,
+    Sparsification,
+    SparsificationMetrics,
+    UncertaintyMetrics,
+    average_ranks,
+    calibration_curve,
+    calibration_error,
+    interval_coverage,
+    pearson_correlation,
+    predictive_nll,
+    probability_integral_transform,
+    removal_fractions,
+    sparsification,
+    spearman_correlation,
+)
+
+__all__ = [
+    "DEFAULT_CALIBRATION_LEVELS",
+    "DEFAULT_COVERAGE_LEVELS",
+    "DEFAULT_NUM_BINS",
+    "BadPixelRate",
+    "D1Error",
+    "DisparityMetrics",
+    "EndPointError",
+    "OcclusionIoU",
+    "PredictiveMetrics",
+    "RateResult",
+    "RatioAccumulator",
+    "Sparsification",
+    "SparsificationMetrics",
+    "UncertaintyMetrics",
+    "average_ranks",
+    "bad_pixel_rate",
+    "calibration_curve",
+    "calibration_error",
+    "d1_error",
+    "end_point_error",
+    "interval_coverage",
+    "occlusion_iou",
+    "pearson_correlation",
+    "predictive_nll",
+    "probability_integral_transform",
+    "removal_fractions",
+    "sparsification",
+    "spearman_correlation",
+]
