@@ -1,0 +1,166 @@
+"""The exact-resume training state: what it holds, how it is written and how it is read back.
+
+A training checkpoint is a dict of tensors and plain values only, so it loads with
+``torch.load(..., weights_only=True)``::
+
+    format         "evidential_fusion.training_state"
+    version        1
+    model          the model's state dict (without any DDP ``module.`` prefix)
+    optimizer      optimizer.state_dict() (group names included)
+    scheduler      scheduler.state_dict()
+    progress       {"step", "epoch", "step_in_epoch"}: optimiser steps done, the current epoch and the
+                   steps done inside it (the data position, see :mod:`.sampling`)
+    rng            one entry per process: Python, NumPy, PyTorch CPU (and CUDA) RNG states as tensors
+    world_size     number of processes that wrote it
+    config         TrainConfig.to_dict() of the run
+
+Files are written with :func:`evidential_fusion.checkpoint.save_atomic` (temporary file + rename), so
+an interrupted save leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.optim import Optimizer
+from torch.optim.lr_scheduler import LRScheduler
+
+from evidential_fusion.checkpoint import CheckpointError, load_matching_state_dict, load_safely, save_atomic
+
+STATE_FORMAT = "evidential_fusion.training_state"
+STATE_VERSION = 1
+_REQUIRED = ("model", "optimizer", "scheduler", "progress", "rng")
+
+
+@dataclass
+class Progress:
+    """Where training stands: optimiser steps done, current epoch, steps done within it."""
+
+    step: int = 0
+    epoch: int = 0
+    step_in_epoch: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+# ----------------------------------------------------------------------------- RNG states
+def capture_rng_state(device: torch.device | None = None) -> dict[str, Any]:
+    """The global Python, NumPy and PyTorch RNG states as tensors and plain values."""
+    python_version, python_internal, python_gauss = random.getstate()
+    numpy_kind, numpy_key, numpy_pos, numpy_has_gauss, numpy_gauss = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": {
+            "version": int(python_version),
+            "internal": torch.tensor(python_internal, dtype=torch.int64),
+            "gauss_next": python_gauss,
+        },
+        "numpy": {
+            "kind": str(numpy_kind),
+            "key": torch.from_numpy(np.asarray(numpy_key, dtype=np.int64)),
+            "pos": int(numpy_pos),
+            "has_gauss": int(numpy_has_gauss),
+            "cached_gaussian": float(numpy_gauss),
+        },
+        "torch": torch.get_rng_state(),
+        "cuda": None,
+    }
+    if device is not None and device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def restore_rng_state(state: dict[str, Any], device: torch.device | None = None) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    python = state["python"]
+    random.setstate((python["version"], tuple(int(v) for v in python["internal"].tolist()), python["gauss_next"]))
+    numpy = state["numpy"]
+    key = numpy["key"].numpy().astype(np.uint32)
+    np.random.set_state((numpy["kind"], key, numpy["pos"], numpy["has_gauss"], numpy["cached_gaussian"]))
+    torch.set_rng_state(state["torch"].cpu())
+    if device is not None and device.type == "cuda" and state.get("cuda") is not None:
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
+
+
+# ----------------------------------------------------------------------------- write / read
+def build_training_state(
+    model: nn.Module,
+    optimizer: Optimizer,
+    scheduler: LRScheduler,
+    progress: Progress,
+    rng_states: list[dict[str, Any]],
+    config: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The checkpoint payload (see the module docstring); ``model`` must be the unwrapped module."""
+    return {
+        "format": STATE_FORMAT,
+        "version": STATE_VERSION,
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "progress": progress.as_dict(),
+        "rng": list(rng_states),
+        "world_size": len(rng_states),
+        "config": config or {},
+    }
+
+
+def save_training_state(payload: dict[str, Any], path: str | os.PathLike) -> Path:
+    """Write ``payload`` atomically (the previous file at ``path`` survives a failed write)."""
+    return save_atomic(payload, path)
+
+
+def load_training_state(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a training checkpoint with ``weights_only=True`` and check that it is one.
+
+    Raises:
+        CheckpointError: unreadable/corrupt file, or a file that is not a training state of this engine
+            (e.g. a bare model state dict: load that into the model instead of resuming from it).
+    """
+    payload = load_safely(path, map_location=map_location)
+    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
+        found = sorted(map(str, payload))[:8] if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(
+            f"{str(path)!r} is not a training checkpoint of evidential_fusion.engine (found {found}); "
+            "to start from model weights only, load them into the model before training instead of resuming"
+        )
+    if payload.get("version") != STATE_VERSION:
+        raise CheckpointError(
+            f"{str(path)!r} is training-state version {payload.get('version')!r}; this engine reads version "
+            f"{STATE_VERSION}"
+        )
+    missing = [key for key in _REQUIRED if key not in payload]
+    if missing:
+        raise CheckpointError(f"training checkpoint {str(path)!r} lacks {missing}; the file is incomplete")
+    return payload
+
+
+def apply_training_state(
+    payload: dict[str, Any], model: nn.Module, optimizer: Optimizer, scheduler: LRScheduler, path: str = "checkpoint"
+) -> Progress:
+    """Load model, optimiser and scheduler state from ``payload``; return its :class:`Progress`.
+
+    Raises :class:`CheckpointError` naming what does not fit (model keys/shapes, optimiser groups).
+    """
+    load_matching_state_dict(model, payload["model"], what=f"training checkpoint {path!r}")
+    saved_groups = [g.get("name") for g in payload["optimizer"].get("param_groups", [])]
+    current_groups = [g.get("name") for g in optimizer.param_groups]
+    if saved_groups != current_groups:
+        raise CheckpointError(
+            f"training checkpoint {path!r} has optimiser groups {saved_groups} but this run builds {current_groups}; "
+            "resume with the same param_groups rules"
+        )
+    try:
+        optimizer.load_state_dict(payload["optimizer"])
+        scheduler.load_state_dict(payload["scheduler"])
+    except (ValueError, KeyError, RuntimeError) as err:
+        raise CheckpointError(f"training checkpoint {path!r} does not fit this optimiser/scheduler: {err}") from err
+    progress = payload["progress"]
+    return Progress(int(progress["step"]), int(progress["epoch"]), int(progress["step_in_epoch"]))

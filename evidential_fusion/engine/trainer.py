@@ -1,0 +1,472 @@
+"""The training loop: any model, any objective, any map-style dataset, one or N processes.
+
+    from evidential_fusion.engine import TrainConfig, train
+    result = train(model, objective, dataset, TrainConfig(epochs=16, output_dir="runs/elfnet"))
+
+* ``model(left, right, **ground_truth)`` is called on each micro-batch (see :func:`default_model_inputs`).
+* ``objective(output, batch)`` returns a 0-dim loss tensor, or a mapping with the loss under
+  ``"aggregated"`` (or ``"loss"``) and any other 0-dim values, which are logged as metrics.
+* One optimiser step = ``grad_accum_steps`` micro-batches (losses divided by that count, gradients
+  summed; under DDP the gradients are averaged over processes as well, synchronised on the last
+  micro-batch only), then gradient clipping and AdamW. A step whose gradient norm is not finite is
+  skipped (no update, a warning, ``skipped: 1`` in the log).
+* The LR schedule is stepped at the end of each epoch (or after each step, ``scheduler_interval``).
+* Checkpoints (every ``checkpoint_every`` steps and at the end) hold the whole state of
+  :mod:`.state`; ``fit(resume=path)`` continues bit-exactly where that checkpoint was written — given
+  the same code, process count, device and number of CPU threads (float reductions depend on them),
+  and on GPUs ``deterministic=True``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import random
+import time
+import warnings
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+
+from evidential_fusion.checkpoint import CheckpointError
+
+from . import distributed as dist_utils
+from .config import TrainConfig
+from .logging import JsonlLog, ProgressBar, TensorBoardLog, truncate_jsonl
+from .optim import build_optimizer, build_scheduler, clip_gradients, group_learning_rates
+from .sampling import BatchPlan, Collate, SampleTransform, derive_seed, epoch_loader
+from .state import (
+    Progress,
+    apply_training_state,
+    build_training_state,
+    capture_rng_state,
+    load_training_state,
+    restore_rng_state,
+    save_training_state,
+)
+
+GROUND_TRUTH_KEYS = ("disp", "occ_mask", "occ_mask_right")
+LOSS_KEYS = ("aggregated", "loss")
+CHECKPOINT_DIR = "checkpoints"
+LOG_FILE = "log.jsonl"
+_GLOBAL_RNG_STREAM = 3
+# Config fields that change the training trajectory: a resume with other values is not exact.
+_TRAJECTORY_KEYS = ("batch_size", "grad_accum_steps", "seed", "shuffle", "lr", "weight_decay", "betas", "eps",
+                    "param_groups", "clip_grad_norm", "lr_milestones", "lr_gamma", "scheduler_interval", "bf16")
+
+ModelInputs = Callable[[Mapping[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
+Objective = Callable[[Any, Mapping[str, Any]], "Tensor | Mapping[str, Any]"]
+
+
+def default_model_inputs(batch: Mapping[str, Any]) -> tuple[tuple[Any, ...], dict[str, Any]]:
+    """``(left, right)`` positionally and the ground truth present in ``batch`` (``disp``, ``occ_mask``,
+    ``occ_mask_right``) as keyword arguments — what evidential-fusion branches accept."""
+    try:
+        args = (batch["left"], batch["right"])
+    except (KeyError, TypeError):
+        raise TypeError(
+            "the default model inputs need batches with 'left' and 'right' entries; pass model_inputs= "
+            "to map your batches to model arguments"
+        ) from None
+    return args, {key: batch[key] for key in GROUND_TRUTH_KEYS if key in batch}
+
+
+def move_to_device(value: Any, device: torch.device, non_blocking: bool = False) -> Any:
+    """Tensors inside dicts/lists/tuples moved to ``device``; everything else unchanged."""
+    if isinstance(value, Tensor):
+        return value.to(device, non_blocking=non_blocking)
+    if isinstance(value, Mapping):
+        return {k: move_to_device(v, device, non_blocking) for k, v in value.items()}
+    if isinstance(value, tuple) and hasattr(value, "_fields"):  # a namedtuple
+        return type(value)(*(move_to_device(v, device, non_blocking) for v in value))
+    if isinstance(value, list | tuple):
+        return type(value)(move_to_device(v, device, non_blocking) for v in value)
+    return value
+
+
+def split_objective_output(value: Any) -> tuple[Tensor, dict[str, Tensor]]:
+    """``(loss, metrics)`` from an objective's return value (a 0-dim tensor or a mapping)."""
+    if isinstance(value, Tensor):
+        if value.numel() != 1:
+            raise ValueError(f"the objective returned a tensor of shape {tuple(value.shape)}; it must be a scalar")
+        return value.reshape(()), {}
+    if isinstance(value, Mapping):
+        key = next((k for k in LOSS_KEYS if k in value), None)
+        if key is None:
+            raise KeyError(
+                f"the objective's result needs the loss under one of {list(LOSS_KEYS)}; it has {list(value)}"
+            )
+        metrics = {}
+        for name, item in value.items():
+            if name == key:
+                continue
+            if isinstance(item, Tensor) and item.numel() == 1:
+                metrics[str(name)] = item.detach().reshape(())
+            elif isinstance(item, int | float) and not isinstance(item, bool):
+                metrics[str(name)] = torch.tensor(float(item))
+        return value[key].reshape(()), metrics
+    raise TypeError(f"the objective must return a scalar tensor or a mapping, got {type(value).__name__}")
+
+
+def checkpoint_path(output_dir: str | Path, step: int) -> Path:
+    return Path(output_dir) / CHECKPOINT_DIR / f"step_{step:08d}.pt"
+
+
+def list_checkpoints(output_dir: str | Path) -> list[Path]:
+    """Step checkpoints in ``output_dir`` sorted by step (oldest first)."""
+    folder = Path(output_dir) / CHECKPOINT_DIR
+    return sorted(folder.glob("step_*.pt")) if folder.is_dir() else []
+
+
+def latest_checkpoint(output_dir: str | Path) -> Path | None:
+    found = list_checkpoints(output_dir)
+    return found[-1] if found else None
+
+
+@dataclass
+class TrainResult:
+    """What :meth:`Trainer.fit` returns (``history`` holds this process's logged records)."""
+
+    step: int
+    epoch: int
+    metrics: dict[str, Any]
+    history: list[dict[str, Any]] = field(default_factory=list)
+    checkpoint: Path | None = None
+
+
+class Trainer:
+    """Train ``model`` on ``dataset`` with ``objective`` under ``config`` (see the module docstring).
+
+    Args:
+        model: any ``nn.Module``; moved to the chosen device and wrapped in DDP under ``torchrun``.
+        objective: ``(output, batch) -> loss tensor | mapping`` (see :func:`split_objective_output`).
+        dataset: a map-style dataset (``len`` and ``[i]``) of :class:`StereoSample` s, dicts of tensors, …
+        config: a :class:`TrainConfig`.
+        transform: ``transform(sample, rng)`` applied to every loaded item with a per-(epoch, item)
+            generator, e.g. the paper's augmentations.
+        collate_fn: list of items → batch (default :func:`.sampling.collate_samples`).
+        model_inputs: batch → ``(args, kwargs)`` for the model (default :func:`default_model_inputs`).
+        context: a :class:`.distributed.DistributedContext` (default: from the environment).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        objective: Objective,
+        dataset: Dataset,
+        config: TrainConfig | None = None,
+        *,
+        transform: SampleTransform | None = None,
+        collate_fn: Collate | None = None,
+        model_inputs: ModelInputs | None = None,
+        context: dist_utils.DistributedContext | None = None,
+    ) -> None:
+        self.config = config or TrainConfig()
+        if self.config.deterministic:
+            use_deterministic_kernels()
+        self._owns_context = context is None
+        self.context = context or dist_utils.setup_distributed(self.config.device, self.config.dist_timeout_s)
+        self.device = self.context.device
+        self.model = model.to(self.device)
+        self.objective = objective
+        self.dataset = dataset
+        self.transform = transform
+        self.collate_fn = collate_fn
+        self.model_inputs = model_inputs or default_model_inputs
+        self.optimizer = build_optimizer(self.model, self.config)
+        self.scheduler = build_scheduler(self.optimizer, self.config)
+        self.network = dist_utils.wrap_model(self.model, self.context, self.config.find_unused_parameters)
+        self.plan = BatchPlan(
+            dataset_length=len(dataset),
+            batch_size=self.config.batch_size,
+            grad_accum_steps=self.config.grad_accum_steps,
+            world_size=self.context.world_size,
+            rank=self.context.rank,
+            seed=self.config.seed,
+            shuffle=self.config.shuffle,
+        )
+        self.progress = Progress()
+        self.history: list[dict[str, Any]] = []
+        self.last_checkpoint: Path | None = None
+        seed_global_rngs(derive_seed(self.config.seed, self.context.rank, _GLOBAL_RNG_STREAM))
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def steps_per_epoch(self) -> int:
+        return self.plan.steps_per_epoch
+
+    @property
+    def total_steps(self) -> int:
+        """Optimiser steps of the whole run: ``epochs × steps_per_epoch``, capped by ``max_steps``."""
+        total = self.config.epochs * self.steps_per_epoch
+        return total if self.config.max_steps is None else min(total, self.config.max_steps)
+
+    @property
+    def output_dir(self) -> Path | None:
+        return None if self.config.output_dir is None else Path(self.config.output_dir)
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self, path: str | Path | None = None) -> Path | None:
+        """Write the full training state (rank 0 writes; every rank must call this together).
+
+        Returns the path on rank 0, ``None`` elsewhere.
+        """
+        rng_states = dist_utils.all_gather_objects(capture_rng_state(self.device), self.context)
+        if not self.context.is_main:
+            return None
+        if path is None:
+            if self.output_dir is None:
+                raise ValueError("save_checkpoint needs a path when TrainConfig.output_dir is None")
+            path = checkpoint_path(self.output_dir, self.progress.step)
+        payload = build_training_state(
+            self.model, self.optimizer, self.scheduler, self.progress, rng_states, self.config.to_dict()
+        )
+        written = save_training_state(payload, path)
+        self.last_checkpoint = written
+        self._prune_checkpoints()
+        return written
+
+    def load_checkpoint(self, path: str | Path) -> Progress:
+        """Restore model, optimiser, scheduler, data position and this process's RNG states."""
+        payload = load_training_state(path, map_location="cpu")
+        if int(payload["progress"]["step_in_epoch"]) > self.steps_per_epoch:
+            raise CheckpointError(
+                f"checkpoint {str(path)!r} is at step {payload['progress']['step_in_epoch']} of an epoch but this "
+                f"dataset and batch give {self.steps_per_epoch} steps per epoch"
+            )
+        self.progress = apply_training_state(payload, self.model, self.optimizer, self.scheduler, str(path))
+        self._warn_config_changes(payload.get("config", {}), path)
+        rng_states = payload["rng"]
+        if len(rng_states) == self.context.world_size:
+            restore_rng_state(rng_states[self.context.rank], self.device)
+        else:
+            warnings.warn(
+                f"checkpoint {str(path)!r} was written by {len(rng_states)} process(es), this run has "
+                f"{self.context.world_size}: the RNG states are re-seeded, so the resume is not bit-exact",
+                stacklevel=2,
+            )
+            seed_global_rngs(derive_seed(self.config.seed, self.context.rank, self.progress.step, _GLOBAL_RNG_STREAM))
+        return self.progress
+
+    def _resolve_resume(self, resume: str | Path | None) -> Path | None:
+        if resume is None:
+            return None
+        if str(resume) == "latest":
+            if self.output_dir is None:
+                raise ValueError("resume='latest' needs TrainConfig.output_dir")
+            return latest_checkpoint(self.output_dir)
+        return Path(resume)
+
+    def _prune_checkpoints(self) -> None:
+        keep = self.config.keep_checkpoints
+        if keep is None or self.output_dir is None:
+            return
+        for old in list_checkpoints(self.output_dir)[:-keep]:
+            old.unlink(missing_ok=True)
+
+    def _warn_config_changes(self, saved: Mapping[str, Any], path: str | Path) -> None:
+        current = self.config.to_dict()
+        changed = [key for key in _TRAJECTORY_KEYS if key in saved and saved[key] != current[key]]
+        if changed:
+            warnings.warn(
+                f"resuming from {str(path)!r} with other {changed} than it was trained with: the continuation "
+                "is not the run the checkpoint came from",
+                stacklevel=3,
+            )
+
+    # ------------------------------------------------------------------ the loop
+    def fit(self, resume: str | Path | None = None) -> TrainResult:
+        """Train until :attr:`total_steps`; ``resume``: a checkpoint path or ``"latest"`` (newest in
+        ``output_dir``, or a fresh start when there is none)."""
+        resume_path = self._resolve_resume(resume)
+        if resume_path is not None:
+            self.load_checkpoint(resume_path)
+        jsonl, board, bar = self._open_logs()
+        record: dict[str, Any] = {}
+        try:
+            while self.progress.step < self.total_steps:
+                epoch = self.progress.epoch
+                batches = iter(self._epoch_loader())
+                while self.progress.step < self.total_steps and self.progress.epoch == epoch:
+                    record = self._train_one_step(batches)
+                    if record:
+                        self.history.append(record)
+                        if jsonl is not None:
+                            jsonl.write(record)
+                        if board is not None:
+                            board.write(record["step"], record)
+                        bar.update(self.progress.step, record)
+                    if self._checkpoint_due():
+                        self.save_checkpoint()
+        finally:
+            bar.close()
+            if jsonl is not None:
+                jsonl.close()
+            if board is not None:
+                board.close()
+        return TrainResult(self.progress.step, self.progress.epoch, dict(record), list(self.history),
+                           self.last_checkpoint)
+
+    def _epoch_loader(self):
+        return epoch_loader(
+            self.dataset,
+            self.plan,
+            self.progress.epoch,
+            self.progress.step_in_epoch,
+            transform=self.transform,
+            collate_fn=self.collate_fn,
+            num_workers=self.config.num_workers,
+            pin_memory=self.device.type == "cuda",
+        )
+
+    def _checkpoint_due(self) -> bool:
+        if self.output_dir is None:
+            return False
+        every = self.config.checkpoint_every
+        step = self.progress.step
+        return step == self.total_steps or (every is not None and step % every == 0)
+
+    def _open_logs(self) -> tuple[JsonlLog | None, TensorBoardLog | None, ProgressBar]:
+        main = self.context.is_main
+        jsonl = board = None
+        if main and self.output_dir is not None:
+            log_path = self.output_dir / LOG_FILE
+            truncate_jsonl(log_path, self.progress.step)
+            jsonl = JsonlLog(log_path)
+            if self.config.tensorboard:
+                board = TensorBoardLog(self.output_dir / "tensorboard")
+        bar = ProgressBar(self.total_steps, initial=self.progress.step, enabled=main and self.config.progress)
+        return jsonl, board, bar
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if not self.config.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def _train_one_step(self, batches: Iterator[Any]) -> dict[str, Any]:
+        """One optimiser step over ``grad_accum_steps`` micro-batches; the log record if due, else ``{}``."""
+        started = time.perf_counter()
+        self.network.train()
+        accum = self.config.grad_accum_steps
+        totals: dict[str, Tensor] = {}
+        for micro in range(accum):
+            batch = move_to_device(next(batches), self.device, non_blocking=True)
+            syncing = micro == accum - 1 or not self.context.distributed
+            sync_context = contextlib.nullcontext() if syncing else self.network.no_sync()
+            with sync_context:
+                with self._autocast():
+                    args, kwargs = self.model_inputs(batch)
+                    loss, metrics = split_objective_output(self.objective(self.network(*args, **kwargs), batch))
+                (loss.float() / accum).backward()
+            for name, value in {"loss": loss.detach(), **metrics}.items():
+                value = value.detach().to(self.device, torch.float64)
+                totals[name] = totals[name] + value if name in totals else value
+        grad_norm = clip_gradients(self.model.parameters(), self.config.clip_grad_norm)
+        learning_rates = group_learning_rates(self.optimizer)
+        finite = bool(torch.isfinite(grad_norm))
+        if finite:
+            self.optimizer.step()
+        else:
+            warnings.warn(
+                f"step {self.progress.step + 1}: gradient norm is {float(grad_norm)}; the update is skipped",
+                stacklevel=2,
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        epoch = self.progress.epoch
+        self._advance()
+        if self.progress.step % self.config.log_every and self.progress.step != self.total_steps:
+            return {}
+        names = sorted(totals)
+        values = [totals[name] / accum for name in names] + [grad_norm.detach().to(self.device, torch.float64)]
+        reduced = dist_utils.all_reduce_mean(torch.stack(values), self.context).cpu().tolist()
+        elapsed = time.perf_counter() - started
+        record: dict[str, Any] = {"step": self.progress.step, "epoch": epoch}
+        record.update({name: value for name, value in zip(names, reduced[:-1])})
+        record["grad_norm"] = reduced[-1]
+        record.update({f"lr/{name}": lr for name, lr in learning_rates.items()})
+        if not finite:
+            record["skipped"] = 1
+        record["time_s"] = elapsed
+        record["samples_per_s"] = self.plan.global_batch_size / elapsed if elapsed > 0 else math.inf
+        return record
+
+    def _advance(self) -> None:
+        """Count the step, roll the epoch over and step the LR schedule as configured."""
+        self.progress.step += 1
+        self.progress.step_in_epoch += 1
+        if self.config.scheduler_interval == "step":
+            self.scheduler.step()
+        if self.progress.step_in_epoch == self.steps_per_epoch:
+            self.progress.epoch += 1
+            self.progress.step_in_epoch = 0
+            if self.config.scheduler_interval == "epoch":
+                self.scheduler.step()
+
+    def close(self) -> None:
+        """Leave the process group if this trainer joined it."""
+        if self._owns_context:
+            dist_utils.teardown_distributed(self.context)
+
+
+def use_deterministic_kernels() -> None:
+    """Deterministic PyTorch kernels (warn, not fail, where an op has none) and no cuDNN autotuning."""
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.backends.cudnn.benchmark = False
+
+
+class BatchObjective:
+    """Adapt a loss taking ``(output, *targets)`` to the trainer's ``(output, batch)`` protocol.
+
+    ``BatchObjective(ELFNetLoss.preset("paper"))`` calls ``loss(output, batch["disp"],
+    batch.get("occ_mask"), batch.get("occ_mask_right"))``; entries missing from the batch are ``None``.
+    """
+
+    def __init__(self, loss: Callable[..., Any], keys: tuple[str, ...] = GROUND_TRUTH_KEYS) -> None:
+        self.loss = loss
+        self.keys = tuple(keys)
+
+    def __call__(self, output: Any, batch: Mapping[str, Any]) -> Any:
+        return self.loss(output, *(batch.get(key) for key in self.keys))
+
+    def __repr__(self) -> str:
+        return f"BatchObjective({self.loss!r}, keys={self.keys})"
+
+
+def seed_global_rngs(seed: int) -> None:
+    """Seed Python's, NumPy's and PyTorch's global RNGs (all devices) from one integer."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def train(
+    model: nn.Module,
+    objective: Objective,
+    dataset: Dataset,
+    config: TrainConfig | None = None,
+    *,
+    resume: str | Path | None = None,
+    transform: SampleTransform | None = None,
+    collate_fn: Collate | None = None,
+    model_inputs: ModelInputs | None = None,
+) -> TrainResult:
+    """Train ``model`` (one process, or each process of a ``torchrun`` job); see :class:`Trainer`.
+
+    ``resume``: a training checkpoint path, or ``"latest"`` to continue from the newest one in
+    ``config.output_dir`` if any. Under ``torchrun`` the process group is joined at the start and left
+    at the end.
+    """
+    trainer = Trainer(model, objective, dataset, config, transform=transform, collate_fn=collate_fn,
+                      model_inputs=model_inputs)
+    try:
+        return trainer.fit(resume=resume)
+    finally:
+        trainer.close()

@@ -1,0 +1,80 @@
+"""JSONL records, resume truncation, the quiet progress bar and the optional TensorBoard writer."""
+
+from __future__ import annotations
+
+import builtins
+import io
+import json
+
+import pytest
+import torch
+from engine_toys import ToyObjective, build_model, train_dataset
+
+from evidential_fusion.engine import JsonlLog, ProgressBar, TrainConfig, read_jsonl, train
+from evidential_fusion.engine.logging import TensorBoardLog, truncate_jsonl
+
+
+class FakeTerminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_jsonl_log_writes_one_valid_json_object_per_line(tmp_path):
+    log = JsonlLog(tmp_path / "sub" / "log.jsonl")
+    log.write({"step": 1, "loss": torch.tensor(0.5), "bad": float("nan"), "big": float("inf")})
+    log.write({"step": 2, "loss": 0.25})
+    log.close()
+    lines = (tmp_path / "sub" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(line) for line in lines] == [
+        {"step": 1, "loss": 0.5, "bad": "nan", "big": "inf"},
+        {"step": 2, "loss": 0.25},
+    ]
+
+
+def test_truncate_drops_steps_after_the_resume_point_and_torn_lines(tmp_path):
+    path = tmp_path / "log.jsonl"
+    path.write_text("".join(json.dumps({"step": s}) + "\n" for s in range(1, 6)) + '{"step": 6, "lo')
+    assert [r["step"] for r in read_jsonl(path)] == [1, 2, 3, 4, 5]
+    truncate_jsonl(path, 3)
+    assert [r["step"] for r in read_jsonl(path)] == [1, 2, 3]
+
+
+def test_progress_bar_is_silent_off_a_terminal_and_draws_on_one():
+    pipe = io.StringIO()
+    bar = ProgressBar(10, stream=pipe)
+    bar.update(5, {"loss": 1.0}, force=True)
+    bar.close()
+    assert pipe.getvalue() == ""
+
+    terminal = FakeTerminal()
+    bar = ProgressBar(10, stream=terminal, width=10)
+    bar.update(5, {"loss": 0.123456}, force=True)
+    bar.close()
+    text = terminal.getvalue()
+    assert text.startswith("\r5/10 [#####.....]  50% loss=0.1235") and text.endswith("\n")
+    assert ProgressBar(10, stream=FakeTerminal(), enabled=False).enabled is False
+
+
+def test_training_writes_the_log_and_the_bar_follows_the_flag(tmp_path, capsys):
+    config = TrainConfig(epochs=1, max_steps=3, batch_size=1, output_dir=str(tmp_path), log_every=2, progress=True)
+    train(build_model(direct=False), ToyObjective(), train_dataset(4), config)
+    records = read_jsonl(tmp_path / "log.jsonl")
+    assert [r["step"] for r in records] == [2, 3]  # every 2nd step and the last one
+    assert {"loss", "fused", "epe", "volume", "grad_norm", "lr/default", "epoch", "time_s"} <= set(records[0])
+    assert capsys.readouterr().err == ""  # pytest's stderr is not a terminal: no bar
+
+
+def test_tensorboard_is_optional(tmp_path, monkeypatch):
+    real_import = builtins.__import__
+
+    def no_tensorboard(name, *args, **kwargs):
+        if name.startswith(("torch.utils.tensorboard", "tensorboard")):
+            raise ImportError("No module named 'tensorboard'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_tensorboard)
+    with pytest.warns(UserWarning, match="pip install tensorboard"):
+        board = TensorBoardLog(tmp_path)
+    assert not board.active
+    board.write(1, {"loss": 1.0})
+    board.close()
