@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) examples/elfnet.py --help
+	$(PY) examples/elfnet.py demo
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

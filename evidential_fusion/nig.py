@@ -224,9 +224,14 @@ class StudentT:
 
 # --------------------------------------------------------------------------- special functions
 def _betainc(a: Tensor, b: Tensor, x: Tensor) -> Tensor:
-    """Regularised incomplete beta I_x(a, b) in float64 by Lentz's continued fraction (Numerical Recipes
-    form), using the symmetry I_x(a,b) = 1 − I_{1−x}(b,a) for fast convergence. Element-wise."""
-    x = x.clamp(0.0, 1.0)
+    """Regularised incomplete beta I_x(a, b) in float64, element-wise (broadcasting).
+
+    Lentz's modified continued fraction, using the symmetry I_x(a,b) = 1 − I_{1−x}(b,a) so that the
+    fraction converges fast; only the elements that have not converged yet are iterated further.
+    """
+    a, b, x = torch.broadcast_tensors(a.double(), b.double(), x.double().clamp(0.0, 1.0))
+    shape = x.shape
+    a, b, x = a.reshape(-1), b.reshape(-1), x.reshape(-1)
     swap = x > (a + 1) / (a + b + 2)
     aa = torch.where(swap, b, a)
     bb = torch.where(swap, a, b)
@@ -235,34 +240,43 @@ def _betainc(a: Tensor, b: Tensor, x: Tensor) -> Tensor:
         torch.lgamma(aa + bb) - torch.lgamma(aa) - torch.lgamma(bb)
         + aa * torch.log(xx.clamp_min(1e-300)) + bb * torch.log1p(-xx)
     )
+    fraction = _lentz_fraction(aa, bb, xx)
+    result = torch.where(xx <= 0, torch.zeros_like(xx), torch.exp(log_front) * fraction / aa)
+    return torch.where(swap, 1 - result, result).reshape(shape)
+
+
+def _lentz_fraction(a: Tensor, b: Tensor, x: Tensor, max_terms: int = 400, tol: float = 1e-15) -> Tensor:
+    """The continued fraction of I_x(a, b) (flat float64 tensors), iterating only unconverged elements."""
     tiny = 1e-300
-    c = torch.ones_like(xx)
-    d = 1 - (aa + bb) * xx / (aa + 1)
-    d = torch.where(d.abs() < tiny, torch.full_like(d, tiny), d)
-    d = 1 / d
+
+    def guard(t: Tensor) -> Tensor:
+        return torch.where(t.abs() < tiny, torch.full_like(t, tiny), t)
+
+    out = torch.empty_like(x)
+    active = torch.arange(x.numel(), device=x.device)
+    c = torch.ones_like(x)
+    d = 1 / guard(1 - (a + b) * x / (a + 1))
     h = d.clone()
-    for m in range(1, 300):
+    for m in range(1, max_terms + 1):
         m2 = 2 * m
-        num = m * (bb - m) * xx / ((aa + m2 - 1) * (aa + m2))
-        d = 1 + num * d
-        d = torch.where(d.abs() < tiny, torch.full_like(d, tiny), d)
-        c = 1 + num / c
-        c = torch.where(c.abs() < tiny, torch.full_like(c, tiny), c)
-        d = 1 / d
+        num = m * (b - m) * x / ((a + m2 - 1) * (a + m2))
+        d = 1 / guard(1 + num * d)
+        c = guard(1 + num / c)
         h = h * d * c
-        num = -(aa + m) * (aa + bb + m) * xx / ((aa + m2) * (aa + m2 + 1))
-        d = 1 + num * d
-        d = torch.where(d.abs() < tiny, torch.full_like(d, tiny), d)
-        c = 1 + num / c
-        c = torch.where(c.abs() < tiny, torch.full_like(c, tiny), c)
-        d = 1 / d
-        delta = d * c
-        h = h * delta
-        if bool(((delta - 1).abs() < 1e-15).all()):
-            break
-    result = torch.exp(log_front) * h / aa
-    result = torch.where(xx <= 0, torch.zeros_like(result), result)
-    return torch.where(swap, 1 - result, result)
+        num = -(a + m) * (a + b + m) * x / ((a + m2) * (a + m2 + 1))
+        d = 1 / guard(1 + num * d)
+        c = guard(1 + num / c)
+        step = d * c
+        h = h * step
+        done = (step - 1).abs() < tol
+        if bool(done.any()):
+            out[active[done]] = h[done]
+            keep = ~done
+            if not bool(keep.any()):
+                return out
+            active, a, b, x, c, d, h = (t[keep] for t in (active, a, b, x, c, d, h))
+    out[active] = h
+    return out
 
 
 def _student_t_standard_quantile(p: Tensor, nu: Tensor) -> Tensor:

@@ -1,27 +1,19 @@
-"""ELFNet from the command line: ``python examples/elfnet.py {demo,predict,train,evaluate} ...``.
+"""ELFNet from the command line: ``python examples/elfnet.py {demo,predict,evaluate,train} ...``.
 
-At this stage of the project only ``--help`` is wired; the subcommands arrive with the issues that
-deliver them (prediction/training/evaluation and the trained default model).
+A thin wrapper around :func:`backbones.elfnet.cli.main` (installed as the ``elfnet`` console script);
+``python examples/elfnet.py --help`` lists the commands and ``... <command> --help`` their options.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
+from pathlib import Path
 
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="elfnet", description=__doc__.splitlines()[0])
-    parser.add_subparsers(dest="command", metavar="{}")
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    parser.parse_args(argv)
-    parser.print_help()
-    return 0
-
+try:
+    from backbones.elfnet.cli import main
+except ModuleNotFoundError:  # run from a source checkout that is not installed
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from backbones.elfnet.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

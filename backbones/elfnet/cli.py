@@ -1,0 +1,521 @@
+"""The ``elfnet`` command: predict, evaluate, demo and train ELFNet.
+
+    elfnet predict LEFT RIGHT -o OUT          # two files, two folders or two quoted glob patterns
+    elfnet evaluate --dataset motorcycle -o eval/
+    elfnet demo                               # the bundled Motorcycle pair, one picture and a table
+    elfnet train --dataset synthetic --output-dir runs/try --max-steps 10
+
+Without ``--checkpoint`` the model carries the deterministic reference weights of seed 0: they
+reproduce the official code numerically but are **not trained**, and every command says so. Give an
+official ELFNet checkpoint (``elfnet_pretrain.tar``) or one written by ``elfnet train`` for real results.
+
+Errors in what the user gave (missing or unreadable files, mismatched pairs, folders that cannot be
+written, bad options) print one line each, prefixed ``elfnet <command>: error:``, and exit with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from evidential_fusion.checkpoint import CheckpointError
+from evidential_fusion.compose import EvidentialFusion
+from evidential_fusion.data.errors import DataFormatError
+from evidential_fusion.data.optional import MissingOptionalDependencyError
+from evidential_fusion.data.sample import StereoSample
+from evidential_fusion.engine.evaluate import (
+    FUSED,
+    Column,
+    EvaluationConfig,
+    Evaluator,
+    Prediction,
+    evaluate,
+    predictions_from_output,
+)
+from evidential_fusion.engine.predict import (
+    UNCERTAINTY_KINDS,
+    Log,
+    PredictionInputError,
+    check_output_dir,
+    encode_png,
+    predict_files,
+    resolve_device,
+    write_files_atomically,
+)
+
+from .preprocess import normalize_images
+
+MAX_DISPARITY = 192
+LABELS = {"pcwnet": "local (pcwnet)", "sttr": "global (sttr)", FUSED: "fused (ELFNet)", "sgbm": "OpenCV SGBM"}
+DEMO_COLUMNS = (
+    Column("epe", "EPE (px)"),
+    Column("bad_1", "D1-1px (%)", 100, "{:.2f}"),
+    Column("d1", "D1-3px (%)", 100, "{:.2f}"),
+    Column("aleatoric/ause", "AUSE al."),
+    Column("epistemic/ause", "AUSE ep."),
+    Column("aleatoric/pearson", "Pearson al."),
+    Column("epistemic/pearson", "Pearson ep."),
+)
+DATASETS = ("motorcycle", "synthetic", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
+REFERENCE_WEIGHTS_NOTICE = (
+    "weights: deterministic reference weights (seed {seed}), NOT trained. They reproduce the official code "
+    "numerically, so the numbers below check the pipeline, not ELFNet's accuracy; pass --checkpoint "
+    "elfnet_pretrain.tar (the official Scene Flow model) or a checkpoint of `elfnet train` for real results."
+)
+
+
+class UsageError(ValueError):
+    """A problem with what the user asked for; printed as one line, exit status 2."""
+
+
+# ----------------------------------------------------------------------------- model and preprocessing
+def elfnet_preprocess(images: np.ndarray) -> torch.Tensor:
+    """(B, H, W, 3) uint8 RGB → ELFNet input (the official normalisation, bit for bit)."""
+    return normalize_images(np.ascontiguousarray(images))
+
+
+def _register_branches() -> None:
+    """Import the two branch packages so that their backbones are registered (without relying on the
+    installed entry points)."""
+    for module in ("backbones.pcwnet", "backbones.sttr"):
+        importlib.import_module(module)
+
+
+def build_model(checkpoint: str | None, reference_seed: int = 0, log: Log | None = print) -> EvidentialFusion:
+    """ELFNet with ``checkpoint`` loaded, or with the reference weights of ``reference_seed``."""
+    from .model import build_elfnet
+
+    _register_branches()
+    started = time.perf_counter()
+    if checkpoint is not None:
+        if not Path(checkpoint).is_file():
+            raise UsageError(f"checkpoint file not found: {checkpoint}")
+        model = build_elfnet(checkpoint=checkpoint)
+        note = f"weights: {checkpoint}"
+    else:
+        model = build_elfnet(reference_seed=reference_seed)
+        note = REFERENCE_WEIGHTS_NOTICE.format(seed=reference_seed)
+    if log is not None:
+        log(f"{note} (model ready in {time.perf_counter() - started:.1f} s)")
+    return model
+
+
+# ----------------------------------------------------------------------------- sample resizing
+def parse_size(text: str) -> tuple[int, int]:
+    """``"HxW"`` → (H, W)."""
+    try:
+        height, width = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW (e.g. 256x512), got {text!r}") from None
+    if height < 1 or width < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
+    return height, width
+
+
+def rescale_sample(sample: StereoSample, scale: float) -> StereoSample:
+    """Images resized by ``scale`` (area averaging); disparity maps by nearest neighbour, times ``scale``;
+    masks by nearest neighbour. Right-view ground truth is dropped."""
+    if scale == 1.0:
+        return sample
+    height, width = max(1, round(sample.height * scale)), max(1, round(sample.width * scale))
+
+    def resize(array: np.ndarray | None, interpolation: int) -> np.ndarray | None:
+        if array is None:
+            return None
+        resized = cv2.resize(array.astype(np.uint8) if array.dtype == bool else array, (width, height),
+                             interpolation=interpolation)
+        return resized.astype(bool) if array.dtype == bool else np.ascontiguousarray(resized)
+
+    disparity = resize(sample.disparity, cv2.INTER_NEAREST)
+    return StereoSample(
+        left=resize(sample.left, cv2.INTER_AREA), right=resize(sample.right, cv2.INTER_AREA),
+        disparity=None if disparity is None else (disparity * np.float32(scale)).astype(np.float32),
+        valid=resize(sample.valid, cv2.INTER_NEAREST), occlusion=resize(sample.occlusion, cv2.INTER_NEAREST),
+        meta={**sample.meta, "scale": scale},
+    )
+
+
+def centre_crop(sample: StereoSample, size: tuple[int, int]) -> StereoSample:
+    """The central ``size`` = (H, W) window (the whole sample where it is smaller)."""
+    height, width = min(size[0], sample.height), min(size[1], sample.width)
+    top, left = (sample.height - height) // 2, (sample.width - width) // 2
+    window = (slice(top, top + height), slice(left, left + width))
+    fields = ("left", "right", "disparity", "valid", "occlusion", "disparity_right", "valid_right", "occlusion_right")
+    changes = {name: None if getattr(sample, name) is None else np.ascontiguousarray(getattr(sample, name)[window])
+               for name in fields}
+    return sample.replace(**changes)
+
+
+class PreparedDataset:
+    """A dataset view with the CLI's ``--scale``/``--crop``/``--limit`` applied to each item."""
+
+    def __init__(self, dataset: Any, scale: float = 1.0, crop: tuple[int, int] | None = None,
+                 limit: int | None = None) -> None:
+        self.dataset, self.scale, self.crop = dataset, scale, crop
+        self.length = len(dataset) if limit is None else min(limit, len(dataset))
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> StereoSample:
+        if not 0 <= index < self.length:
+            raise IndexError(index)
+        sample = rescale_sample(self.dataset[index], self.scale)
+        return sample if self.crop is None else centre_crop(sample, self.crop)
+
+
+# ----------------------------------------------------------------------------- classical reference
+def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disparity: float = MAX_DISPARITY) -> np.ndarray:
+    """OpenCV semi-global block matching (3-way, 5×5 blocks) on uint8 RGB (H, W, 3) → (H, W) float32,
+    searching ``max_disparity`` rounded up to a multiple of 16 (at most the image width allows).
+
+    Pixels SGBM leaves invalid are filled along their row with the smaller of the nearest valid values
+    to the left and right (the usual background fill), so every pixel gets a disparity.
+    """
+    block = 5
+    widest = max(16, (left.shape[1] - 1) // 16 * 16)  # OpenCV needs numDisparities < image width
+    count = min(widest, max(16, math.ceil(max_disparity / 16) * 16))
+    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=count, blockSize=block,
+                                    P1=8 * 3 * block**2, P2=32 * 3 * block**2, disp12MaxDiff=1,
+                                    uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                    mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    gray = [cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY) for image in (left, right)]
+    disparity = matcher.compute(gray[0], gray[1]).astype(np.float32) / 16.0
+    return fill_invalid_rows(np.where(disparity >= 0, disparity, np.nan).astype(np.float32))
+
+
+def fill_invalid_rows(disparity: np.ndarray) -> np.ndarray:
+    """Replace NaN by min(nearest valid to the left, nearest valid to the right) in each row (0 if a row
+    has no valid value)."""
+    height, width = disparity.shape
+    columns = np.arange(width)
+    valid = np.isfinite(disparity)
+    left_index = np.maximum.accumulate(np.where(valid, columns, -1), axis=1)
+    right_index = np.flip(np.minimum.accumulate(np.flip(np.where(valid, columns, width), axis=1), axis=1), axis=1)
+    rows = np.arange(height)[:, None]
+    from_left = np.where(left_index >= 0, disparity[rows, np.clip(left_index, 0, width - 1)], np.inf)
+    from_right = np.where(right_index < width, disparity[rows, np.clip(right_index, 0, width - 1)], np.inf)
+    filled = np.where(valid, disparity, np.minimum(from_left, from_right))
+    return np.where(np.isfinite(filled), filled, 0.0).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- datasets
+def open_dataset(args: argparse.Namespace) -> Any:
+    """The dataset ``--dataset`` names (with ``--root``, ``--split``...), before ``--scale``/``--crop``."""
+    try:
+        return _open_dataset(args)
+    except ValueError as err:  # a bad split, resolution or size
+        raise UsageError(str(err)) from None
+
+
+def _open_dataset(args: argparse.Namespace) -> Any:
+    name = args.dataset
+    if name == "motorcycle":
+        from evidential_fusion.data import load_sample
+
+        return [load_sample("motorcycle")]
+    if name == "synthetic":
+        from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset
+
+        height, width = args.synthetic_size
+        return SyntheticStereoDataset(args.num_samples, SyntheticSceneConfig(height=height, width=width),
+                                      seed=args.seed)
+    if args.root is None:
+        raise UsageError(f"--dataset {name} needs --root, the folder the dataset was unpacked into")
+    from evidential_fusion import data
+
+    if name == "sceneflow":
+        return data.SceneFlowDataset(args.root, pass_name=args.sceneflow_pass, split=args.split or "test")
+    if name in ("kitti2012", "kitti2015"):
+        return data.KittiDataset(args.root, year=int(name[-4:]), split=args.split or "train")
+    if name == "middlebury":
+        return data.Middlebury2014Dataset(args.root, split=args.split or "training", resolution=args.resolution)
+    return data.Eth3dDataset(args.root, split=args.split or "train")
+
+
+def _dataset_name(args: argparse.Namespace) -> str:
+    parts = [args.dataset]
+    if getattr(args, "scale", 1.0) != 1.0:
+        parts.append(f"scale {args.scale:g}")
+    if getattr(args, "crop", None):
+        parts.append(f"centre crop {args.crop[0]}x{args.crop[1]}")
+    return parts[0] if len(parts) == 1 else f"{parts[0]} ({', '.join(parts[1:])})"
+
+
+# ----------------------------------------------------------------------------- commands
+def _device(spec: str) -> torch.device:
+    try:
+        return resolve_device(spec)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    predict_files(lambda: build_model(args.checkpoint, args.reference_seed), args.left, args.right, args.output,
+                  batch_size=args.batch_size, device=args.device, preprocess=elfnet_preprocess,
+                  max_uncertainty=args.max_uncertainty, uncertainty_kind=args.uncertainty,
+                  max_disparity=args.max_disparity_color)
+    return 0
+
+
+def _evaluation_config(args: argparse.Namespace) -> EvaluationConfig:
+    return EvaluationConfig(max_disparity=args.max_disp, exclude_occluded=args.exclude_occluded,
+                            pooled_sparsification=not args.no_pooled_sparsification,
+                            ground_truth_to_model=args.ground_truth_to_model, batch_size=args.batch_size)
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    device = _device(args.device)
+    check_output_dir(args.output)
+    dataset = PreparedDataset(open_dataset(args), args.scale, args.crop, args.limit)
+    if len(dataset) == 0:
+        raise UsageError(f"dataset {args.dataset} holds no sample")
+    model = build_model(args.checkpoint, args.reference_seed)
+    scale = args.scale
+    references = {"sgbm": lambda s: sgbm_disparity(s.left, s.right, MAX_DISPARITY * scale)} if args.sgbm else None
+    result = evaluate(model, dataset, _evaluation_config(args), preprocess=elfnet_preprocess, device=device,
+                      labels=LABELS, dataset_name=_dataset_name(args), extra_outputs=references)
+    files = result.write(args.output, plots=not args.no_plots, backend=args.plot_backend)
+    print(result.table())
+    print("wrote " + ", ".join(str(p) for p in files.values()))
+    return 0
+
+
+def demo_sample(scale: float, crop: tuple[int, int] | None) -> StereoSample:
+    from evidential_fusion.data import load_sample
+
+    sample = rescale_sample(load_sample("motorcycle"), scale)
+    return sample if crop is None else centre_crop(sample, crop)
+
+
+def demo_picture(sample: StereoSample, output: Any, min_tile_width: int = 360) -> np.ndarray:
+    """Left image, fused disparity, ground truth, error, aleatoric and epistemic maps in one panel
+    (small samples are shown enlarged, so that the titles stay readable)."""
+    from evidential_fusion.viz import uncertainty_panel
+
+    fused = output.fused.float()
+    zoom = max(1, math.ceil(min_tile_width / sample.width))
+    left = cv2.resize(sample.left, (sample.width * zoom, sample.height * zoom), interpolation=cv2.INTER_NEAREST)
+    return uncertainty_panel(left, fused.delta[0].cpu(), target=sample.disparity, valid=sample.valid,
+                             aleatoric=fused.aleatoric[0].cpu(), epistemic=fused.epistemic[0].cpu(), columns=3)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
+    device = _device(args.device)
+    picture_path = Path(args.output)
+    if picture_path.suffix.lower() != ".png":
+        raise UsageError(f"the demo writes a PNG picture; --output must end in .png, got {args.output}")
+    check_output_dir(picture_path.parent)
+    sample = demo_sample(args.scale, args.crop)
+    resized = " (--scale/--crop; the full pair takes minutes on a small CPU: --scale 1)" \
+        if args.scale != 1.0 or args.crop else ""
+    print(f"ELFNet demo on Middlebury 2014 Motorcycle (500x741, bundled with scikit-image), run at "
+          f"{sample.height}x{sample.width}{resized}")
+    model = build_model(args.checkpoint, args.reference_seed).to(device).eval()
+    evaluator = Evaluator(EvaluationConfig(max_disparity=MAX_DISPARITY), LABELS)
+    truth = evaluator.ground_truth([sample], ["Motorcycle"])
+    inputs = [elfnet_preprocess(image[None]).to(device) for image in (sample.left, sample.right)]
+    model_started = time.perf_counter()
+    with torch.inference_mode():
+        output = model(*inputs)
+    model_seconds = time.perf_counter() - model_started
+    evaluator.update(truth, predictions_from_output(output), model_seconds)
+    sgbm_started = time.perf_counter()
+    sgbm = sgbm_disparity(sample.left, sample.right, MAX_DISPARITY * args.scale)
+    sgbm_seconds = time.perf_counter() - sgbm_started
+    evaluator.update(truth, {"sgbm": Prediction(torch.from_numpy(sgbm)[None])})
+    result = evaluator.compute("Motorcycle")
+    write_files_atomically({picture_path: encode_png(demo_picture(sample, output))})
+    print(result.table(DEMO_COLUMNS))
+    print(f"ELFNet forward {model_seconds:.1f} s, SGBM {sgbm_seconds:.2f} s on {device}; picture: {picture_path}; "
+          f"total {time.perf_counter() - started:.1f} s")
+    return 0
+
+
+def _train_dataset(args: argparse.Namespace) -> tuple[Any, Callable | None]:
+    from evidential_fusion.data import kitti_training_augmentation, sceneflow_training_augmentation
+
+    if args.dataset == "motorcycle":
+        raise UsageError("--dataset motorcycle is a single evaluation pair; train on synthetic, sceneflow, kitti...")
+    if args.dataset == "synthetic":
+        args.split = None
+    elif args.split is None:
+        args.split = {"sceneflow": "train", "middlebury": "training"}.get(args.dataset, "train")
+    dataset = open_dataset(args)
+    crop = tuple(args.train_crop) if args.train_crop else None
+    if args.dataset.startswith("kitti"):
+        augmentation = kitti_training_augmentation(crop or (256, 512))
+    else:  # the synthetic scenes keep their full frame unless --train-crop is given
+        augmentation = sceneflow_training_augmentation(crop or (None if args.dataset == "synthetic" else (360, 640)))
+    return dataset, augmentation
+
+
+def build_objective(preset: str) -> Any:
+    """The ELFNet loss ``preset`` in the trainer's ``(output, batch)`` form."""
+    from evidential_fusion.engine import BatchObjective
+
+    from .objective import ELFNetLoss
+
+    return BatchObjective(ELFNetLoss.preset(preset))
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from evidential_fusion.engine import load_recipe, train
+
+    overrides: dict[str, Any] = {"output_dir": args.output_dir, "seed": args.seed, "bf16": args.bf16,
+                                 "device": None if args.device == "auto" else str(_device(args.device)),
+                                 "num_workers": args.num_workers}
+    for key in ("epochs", "max_steps", "batch_size", "grad_accum_steps", "checkpoint_every", "log_every"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    try:
+        config = load_recipe(args.recipe, **overrides)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if args.resume not in (None, "latest") and not Path(args.resume).is_file():
+        raise UsageError(f"training checkpoint to resume from not found: {args.resume}")
+    dataset, augmentation = _train_dataset(args)
+    if args.checkpoint or args.from_reference:
+        model = build_model(args.checkpoint, args.reference_seed)
+    else:
+        model = build_untrained_model(args.seed)
+    result = train(model, build_objective(args.loss), dataset, config, resume=args.resume, transform=augmentation)
+    print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
+          f"log: {Path(args.output_dir) / 'log.jsonl'}")
+    return 0
+
+
+def build_untrained_model(seed: int) -> EvidentialFusion:
+    """ELFNet with the branches' own initialisation, drawn from ``seed``."""
+    from .model import build_elfnet
+
+    _register_branches()
+    torch.manual_seed(seed)
+    return build_elfnet()
+
+
+# ----------------------------------------------------------------------------- parser
+def _add_model_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("model")
+    group.add_argument("--checkpoint", help="official ELFNet checkpoint (.tar/.pth) or one of `elfnet train`")
+    group.add_argument("--reference-seed", type=int, default=0,
+                       help="without --checkpoint: seed of the deterministic (untrained) reference weights")
+    group.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
+
+
+def _add_dataset_options(parser: argparse.ArgumentParser, default: str | None) -> None:
+    group = parser.add_argument_group("data")
+    group.add_argument("--dataset", choices=DATASETS, default=default, required=default is None)
+    group.add_argument("--root", help="dataset folder (all but motorcycle and synthetic)")
+    group.add_argument("--split", help="dataset split (default: test for sceneflow, train/training otherwise)")
+    group.add_argument("--sceneflow-pass", default="final", choices=("clean", "final"))
+    group.add_argument("--resolution", default="Q", choices=("Q", "H", "F"), help="Middlebury 2014 resolution")
+    group.add_argument("--num-samples", type=int, default=8, help="synthetic: number of scenes")
+    group.add_argument("--synthetic-size", type=parse_size, default=(256, 512), metavar="HxW")
+    group.add_argument("--seed", type=int, default=0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="elfnet", description="ELFNet stereo matching with trustworthy "
+                                     "uncertainty: predict, evaluate, demo and train.",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="examples:\n" + "\n".join(__doc__.splitlines()[2:7]) + "\n\n"
+                                     "Without --checkpoint the weights are the untrained reference weights.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="{predict,evaluate,demo,train}")
+
+    predict = commands.add_parser("predict", help="disparity and uncertainty maps of stereo pairs")
+    predict.add_argument("left", help="left image, folder of left images, or quoted glob pattern")
+    predict.add_argument("right", help="right image, folder or pattern (folders pair files by name)")
+    predict.add_argument("-o", "--output", required=True, help="output folder (created if missing)")
+    predict.add_argument("--batch-size", type=int, default=1, help="pairs of one size per forward pass")
+    predict.add_argument("--max-uncertainty", type=float, default=None, metavar="PX2",
+                         help="confidence filter: pixels whose uncertainty is above this are marked invalid")
+    predict.add_argument("--uncertainty", choices=UNCERTAINTY_KINDS, default="variance",
+                         help="uncertainty the filter uses (variance = aleatoric + epistemic)")
+    predict.add_argument("--max-disparity-color", type=float, default=None, metavar="PX",
+                         help="top of the disparity colour scale (default: each map's maximum)")
+    _add_model_options(predict)
+
+    evaluate_cmd = commands.add_parser("evaluate", help="metrics table, JSON, Markdown and plots on a dataset")
+    _add_dataset_options(evaluate_cmd, default="motorcycle")
+    evaluate_cmd.add_argument("-o", "--output", default="elfnet_eval", help="output folder")
+    evaluate_cmd.add_argument("--limit", type=int, default=None, help="only the first N samples")
+    evaluate_cmd.add_argument("--scale", type=float, default=1.0, help="resize every sample by this factor")
+    evaluate_cmd.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop")
+    evaluate_cmd.add_argument("--batch-size", type=int, default=1)
+    evaluate_cmd.add_argument("--max-disp", type=float, default=MAX_DISPARITY, help="score only d < this")
+    evaluate_cmd.add_argument("--exclude-occluded", action="store_true", help="do not score occluded pixels")
+    evaluate_cmd.add_argument("--ground-truth-to-model", action="store_true",
+                              help="pass the ground truth to the model, as the official evaluation does")
+    evaluate_cmd.add_argument("--no-pooled-sparsification", action="store_true",
+                              help="skip pooled AUSE/AURG (they keep every pixel in memory)")
+    evaluate_cmd.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM as a reference")
+    evaluate_cmd.add_argument("--no-plots", action="store_true")
+    evaluate_cmd.add_argument("--plot-backend", choices=("auto", "matplotlib", "opencv"), default="auto")
+    _add_model_options(evaluate_cmd)
+
+    demo = commands.add_parser("demo", help="run on the bundled Motorcycle pair: one picture and a table")
+    demo.add_argument("-o", "--output", default="elfnet_demo.png", help="picture to write (.png)")
+    demo.add_argument("--scale", type=float, default=0.25,
+                      help="resize the 500x741 pair by this factor first (default 0.25: 125x185, quick on a CPU)")
+    demo.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop after scaling")
+    _add_model_options(demo)
+
+    train_cmd = commands.add_parser("train", help="train ELFNet (the official recipe; torchrun for several processes)")
+    _add_dataset_options(train_cmd, default=None)
+    train_cmd.add_argument("--output-dir", required=True, help="log.jsonl and checkpoints/ go here")
+    train_cmd.add_argument("--recipe", default="elfnet", help="training recipe (evidential_fusion/engine/recipes)")
+    train_cmd.add_argument("--loss", default="official_pretrain", choices=("official", "official_pretrain", "paper"),
+                           help="loss preset (official_pretrain: the official terms with weight_reg 0.5)")
+    train_cmd.add_argument("--epochs", type=int)
+    train_cmd.add_argument("--max-steps", type=int)
+    train_cmd.add_argument("--batch-size", type=int)
+    train_cmd.add_argument("--grad-accum-steps", type=int)
+    train_cmd.add_argument("--checkpoint-every", type=int)
+    train_cmd.add_argument("--log-every", type=int)
+    train_cmd.add_argument("--train-crop", type=int, nargs=2, metavar=("H", "W"),
+                           help="random crop of the augmentation (default 360 640; KITTI 256 512; synthetic: none)")
+    train_cmd.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    train_cmd.add_argument("--num-workers", type=int, default=0)
+    train_cmd.add_argument("--resume", help="a training checkpoint, or 'latest' in --output-dir")
+    train_cmd.add_argument("--from-reference", action="store_true",
+                           help="start from the reference weights instead of the branches' initialisation")
+    _add_model_options(train_cmd)
+    return parser
+
+
+_COMMANDS = {"predict": run_predict, "evaluate": run_evaluate, "demo": run_demo, "train": run_train}
+_USER_ERRORS = (UsageError, CheckpointError, FileNotFoundError, DataFormatError, MissingOptionalDependencyError,
+                NotADirectoryError, PermissionError)
+
+
+def _report(command: str, lines: Sequence[str]) -> None:
+    for line in lines:
+        print(f"elfnet {command}: error: {' '.join(str(line).split())}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one ``elfnet`` command; returns the exit status (0 ok, 2 bad input)."""
+    args = build_parser().parse_args(None if argv is None else list(argv))
+    try:
+        return _COMMANDS[args.command](args)
+    except PredictionInputError as err:
+        _report(args.command, err.problems)
+    except _USER_ERRORS as err:
+        _report(args.command, [str(err)])
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""PCWNet's 2-D feature pyramid (the truncated variant used by ELFNet: levels 1/4, 1/8 and 1/16).
+
+A residual trunk (stem at 1/2, then residual stages down to 1/16) feeds three kinds of outputs per
+image: 320-channel features for group-wise correlation and 12-channel features for the concatenation
+volume at each of the three levels, and a 32-channel 1/4-resolution feature for the refinement net.
+Attribute names follow the official checkpoint (``layer7`` is the 1/16 stage; there is no ``layer6``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .layers import conv_bn_2d, projection_head_2d, residual_stage, with_mish
+
+CORRELATION_CHANNELS = 320
+CONCAT_CHANNELS = 12
+REFINE_CHANNELS = 32
+
+
+@dataclass(frozen=True)
+class PyramidFeatures:
+    """Features of one image. ``correlation[i]`` (B, 320, H/4·2⁻ⁱ, W/4·2⁻ⁱ) and ``concat[i]``
+    (B, 12, same) for the levels i = 0, 1, 2 (1/4, 1/8, 1/16); ``refine`` (B, 32, H/4, W/4)."""
+
+    correlation: tuple[Tensor, Tensor, Tensor]
+    concat: tuple[Tensor, Tensor, Tensor]
+    refine: Tensor
+
+
+class FeatureExtractor(nn.Module):
+    """Image (B, 3, H, W), H and W multiples of 16 → :class:`PyramidFeatures`."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.firstconv = with_mish(
+            conv_bn_2d(3, 32, 3, stride=2), conv_bn_2d(32, 32, 3), conv_bn_2d(32, 32, 3)
+        )
+        self.layer1 = residual_stage(32, 32, 3)
+        self.layer2 = residual_stage(32, 64, 16, stride=2)  # 1/4
+        self.layer3 = residual_stage(64, 128, 3)
+        self.layer4 = residual_stage(128, 128, 3, dilation=2)
+        self.layer5 = residual_stage(128, 192, 3, stride=2)  # 1/8
+        self.layer7 = residual_stage(192, 256, 3, stride=2)  # 1/16
+
+        quarter_channels = 64 + 128 + 128  # layer2, layer3 and layer4 side by side
+        self.gw2 = projection_head_2d(192, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
+        self.gw3 = projection_head_2d(256, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
+        self.layer11 = projection_head_2d(quarter_channels, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
+        self.layer_refine = with_mish(conv_bn_2d(quarter_channels, 128, 3), conv_bn_2d(128, REFINE_CHANNELS, 1))
+        self.lastconv = projection_head_2d(quarter_channels, 128, CONCAT_CHANNELS)
+        self.concat2 = projection_head_2d(192, 128, CONCAT_CHANNELS)
+        self.concat3 = projection_head_2d(256, 128, CONCAT_CHANNELS)
+
+    def forward(self, image: Tensor) -> PyramidFeatures:
+        half = self.layer1(self.firstconv(image))
+        quarter_a = self.layer2(half)
+        quarter_b = self.layer3(quarter_a)
+        quarter_c = self.layer4(quarter_b)
+        eighth = self.layer5(quarter_c)
+        sixteenth = self.layer7(eighth)
+        quarter = torch.cat((quarter_a, quarter_b, quarter_c), dim=1)
+        return PyramidFeatures(
+            correlation=(self.layer11(quarter), self.gw2(eighth), self.gw3(sixteenth)),
+            concat=(self.lastconv(quarter), self.concat2(eighth), self.concat3(sixteenth)),
+            refine=self.layer_refine(quarter),
+        )

@@ -1,0 +1,116 @@
+"""Convolution building blocks of the PCWNet branch.
+
+Every block is an ``nn.Sequential`` (or holds ``nn.Sequential`` children) laid out so that parameter
+names match the official ELFNet checkpoint: a "conv-BN" pair is ``Sequential(conv, bn)`` (keys ``.0.*``
+and ``.1.*``), and an activation that follows one takes the next index (it has no parameters, so the
+next conv lands on index 2, 4, ...).
+
+All convolutions are bias-free and keep the spatial size at stride 1 ("same" padding, dilation aware).
+BatchNorm uses PyTorch's defaults (eps 1e-5, momentum 0.1, running statistics in eval mode).
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+
+def same_padding(kernel_size: int, dilation: int = 1) -> int:
+    """Padding that keeps the size of an odd ``kernel_size`` convolution at stride 1."""
+    return dilation * (kernel_size // 2)
+
+
+def with_mish(*blocks: nn.Module, activate_last: bool = True) -> nn.Sequential:
+    """``Sequential(block, Mish, block, Mish, ...)``: a Mish after every block (but the last when
+    ``activate_last=False``). Blocks then sit at the even indices 0, 2, 4, ..."""
+    modules: list[nn.Module] = []
+    for index, block in enumerate(blocks):
+        modules.append(block)
+        if activate_last or index < len(blocks) - 1:
+            modules.append(nn.Mish())
+    return nn.Sequential(*modules)
+
+
+def conv_bn_2d(
+    in_channels: int, out_channels: int, kernel_size: int, stride: int = 1, dilation: int = 1
+) -> nn.Sequential:
+    """``Sequential(Conv2d (no bias), BatchNorm2d)``: (B, C_in, H, W) → (B, C_out, H/stride, W/stride)."""
+    return nn.Sequential(
+        nn.Conv2d(
+            in_channels,
+            out_channels,
+            kernel_size,
+            stride=stride,
+            padding=same_padding(kernel_size, dilation),
+            dilation=dilation,
+            bias=False,
+        ),
+        nn.BatchNorm2d(out_channels),
+    )
+
+
+def conv_bn_3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1) -> nn.Sequential:
+    """``Sequential(Conv3d (no bias), BatchNorm3d)``: (B, C_in, D, H, W) → (B, C_out, D/s, H/s, W/s)."""
+    return nn.Sequential(
+        nn.Conv3d(
+            in_channels, out_channels, kernel_size, stride=stride, padding=same_padding(kernel_size), bias=False
+        ),
+        nn.BatchNorm3d(out_channels),
+    )
+
+
+def conv_bn_mish_3d(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:
+    """``Sequential(conv_bn_3d(3×3×3), Mish)``: keys ``.0.0.weight``, ``.0.1.*``."""
+    return with_mish(conv_bn_3d(in_channels, out_channels, 3, stride))
+
+
+def upconv_bn_3d(in_channels: int, out_channels: int) -> nn.Sequential:
+    """``Sequential(ConvTranspose3d 3×3×3 stride 2, BatchNorm3d)``: doubles D, H and W exactly."""
+    return nn.Sequential(
+        nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
+        nn.BatchNorm3d(out_channels),
+    )
+
+
+def projection_head_2d(in_channels: int, hidden_channels: int, out_channels: int) -> nn.Sequential:
+    """3×3 conv-BN, Mish, then a plain 1×1 conv (no BN, no bias): keys ``.0.0``, ``.0.1``, ``.2``."""
+    return nn.Sequential(
+        conv_bn_2d(in_channels, hidden_channels, 3),
+        nn.Mish(),
+        nn.Conv2d(hidden_channels, out_channels, 1, bias=False),
+    )
+
+
+class BasicBlock(nn.Module):
+    """Residual block: ``conv2(conv1(x)) + shortcut(x)``, with no activation after the sum.
+
+    ``conv1`` is a 3×3 conv-BN (stride ``stride``) followed by Mish, ``conv2`` a 3×3 conv-BN. The
+    shortcut is the identity, or a 1×1 conv-BN (``downsample``) when the stride or width changes.
+
+    Shapes: (B, C_in, H, W) → (B, C_out, H/stride, W/stride).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1, dilation: int = 1) -> None:
+        super().__init__()
+        self.conv1 = with_mish(conv_bn_2d(in_channels, out_channels, 3, stride, dilation))
+        self.conv2 = conv_bn_2d(out_channels, out_channels, 3, 1, dilation)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_channels != out_channels:
+            self.downsample = conv_bn_2d(in_channels, out_channels, 1, stride)
+
+    def forward(self, x: Tensor) -> Tensor:
+        shortcut = x if self.downsample is None else self.downsample(x)
+        return self.conv2(self.conv1(x)) + shortcut
+
+
+def residual_stage(
+    in_channels: int, out_channels: int, num_blocks: int, stride: int = 1, dilation: int = 1
+) -> nn.Sequential:
+    """``num_blocks`` BasicBlocks; only the first one strides and changes the width."""
+    blocks = [BasicBlock(in_channels, out_channels, stride, dilation)]
+    blocks += [BasicBlock(out_channels, out_channels, 1, dilation) for _ in range(num_blocks - 1)]
+    return nn.Sequential(*blocks)
+
+
+def mish(x: Tensor) -> Tensor:
+    """Mish activation x·tanh(softplus(x)) as a function (for sums inside a block's forward)."""
+    return nn.functional.mish(x)

@@ -1,0 +1,187 @@
+"""The PCWNet evidential branch of ELFNet (paper §3.1.2).
+
+Pipeline for a stereo pair padded to a multiple of 16:
+
+1. the shared 2-D :class:`~.features.FeatureExtractor` on each image;
+2. matching volumes at 1/4, 1/8 and 1/16 (group-wise correlation + concatenation);
+3. 3-D aggregation: a stem and residual block at 1/4, a pyramid hourglass that takes in the 1/8 and
+   1/16 volumes, then two hourglasses, giving three stage volumes;
+4. per stage, a classifier to 4 channels and the core's :class:`CostVolumeNIGHead` (trustworthy
+   regression) to a NIG at full resolution;
+5. intra fusion of the three stage NIGs with the core's ⊕, folded as ((s0 ⊕ s1) ⊕ s2) like the
+   official code (⊕ is associative; this order also reproduces its rounding);
+6. refinement: a residual added to the fused δ (γ, α, β stay those of the unrefined fusion).
+
+Parameter names equal the official ``PCWNet_uncertainty`` ones (the ``pcwnet.`` part of an ELFNet
+checkpoint without its prefix). In eval mode every BatchNorm uses its running statistics, so each
+sample of a batch gets its batch-of-one result.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from evidential_fusion.compose import BranchOutput
+from evidential_fusion.fusion import moe_nig
+from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, CostVolumeNIGHead
+from evidential_fusion.nig import NIG
+from evidential_fusion.validation import validate_stereo_pair
+
+from .aggregation import Hourglass, PyramidHourglass, residual_body_3d, stage_classifier, stem_3d
+from .checkpointing import run_segment
+from .cost_volume import matching_volume
+from .features import CONCAT_CHANNELS, FeatureExtractor, PyramidFeatures
+from .refinement import RefinementNet, disparity_embedding, refinement_input
+
+SIZE_MULTIPLE = 16  # the 1/16 pyramid level and the hourglass strides need this
+NUM_GROUPS = 40
+VOLUME_CHANNELS = 32
+LEVEL_STRIDES = (4, 8, 16)
+
+
+def fuse_stages(stages: Sequence[NIG]) -> NIG:
+    """Intra fusion ((s0 ⊕ s1) ⊕ s2 ...) of the stage NIGs, in the official order of operations."""
+    return functools.reduce(lambda fused, stage: moe_nig([fused, stage]), stages)
+
+
+class PCWNetBranch(nn.Module):
+    """PCWNet with ELFNet's evidential stage heads: stereo pair → :class:`BranchOutput`.
+
+    Args:
+        max_disp: disparity range of the stage heads (192 in ELFNet); a multiple of 16.
+        min_evidence: floor added after softplus in the stage heads (0 reproduces the official
+            activation exactly; the default 1e-6 keeps γ > 0 where softplus underflows).
+        gradient_checkpointing: recompute the feature extractor, the 3-D aggregation, the stage
+            heads and the refinement net during backward instead of storing their activations. Only active in
+            training mode with autograd on; it changes no value and no BatchNorm statistic.
+    """
+
+    min_input_size = (1, 1)
+
+    def __init__(
+        self,
+        max_disp: int = 192,
+        min_evidence: float = DEFAULT_MIN_EVIDENCE,
+        gradient_checkpointing: bool = False,
+    ) -> None:
+        super().__init__()
+        if max_disp <= 0 or max_disp % SIZE_MULTIPLE:
+            raise ValueError(f"max_disp must be a positive multiple of {SIZE_MULTIPLE}, got {max_disp}")
+        self.max_disp = int(max_disp)
+        self.gradient_checkpointing = bool(gradient_checkpointing)
+        volume_in = NUM_GROUPS + 2 * CONCAT_CHANNELS
+
+        self.feature_extraction = FeatureExtractor()
+        self.dres0 = stem_3d(volume_in, VOLUME_CHANNELS)
+        self.dres1 = residual_body_3d(VOLUME_CHANNELS)
+        self.combine1 = PyramidHourglass(VOLUME_CHANNELS, volume_in)
+        self.dres2 = Hourglass(VOLUME_CHANNELS)
+        self.dres3 = Hourglass(VOLUME_CHANNELS)
+        self.classif0 = stage_classifier(VOLUME_CHANNELS)
+        self.classif1 = stage_classifier(VOLUME_CHANNELS)
+        self.classif2 = stage_classifier(VOLUME_CHANNELS)
+        self.stage_head = CostVolumeNIGHead(max_disp=self.max_disp, min_evidence=min_evidence)
+        self.refinenet3 = RefinementNet()
+        self.dispupsample = disparity_embedding()
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """PCWNet's initialisation: N(0, 2/fan_out) for Conv2d/Conv3d weights (fan_out = output
+        channels × kernel volume), BatchNorm γ = 1 and β = 0; transposed convs keep PyTorch's default."""
+        for module in self.modules():
+            if isinstance(module, nn.Conv2d | nn.Conv3d):
+                fan_out = module.out_channels * math.prod(module.kernel_size)
+                nn.init.normal_(module.weight, 0.0, math.sqrt(2.0 / fan_out))
+            elif isinstance(module, nn.modules.batchnorm._BatchNorm):
+                nn.init.ones_(module.weight)
+                nn.init.zeros_(module.bias)
+
+    # ------------------------------------------------------------------ stages
+    def _checkpointed(self, function: Any, *inputs: Any, modules: list[nn.Module]) -> Any:
+        enabled = self.gradient_checkpointing and self.training
+        return run_segment(function, *inputs, modules=modules, enabled=enabled)
+
+    def _features(self, image: Tensor) -> PyramidFeatures:
+        extractor = self.feature_extraction
+        return self._checkpointed(extractor, image, modules=[extractor])
+
+    def _stage_volumes(self, volumes: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """Matching volumes at 1/4, 1/8, 1/16 → the three (B, 4, D/4, H/4, W/4) classifier outputs."""
+
+        def aggregate(quarter: Tensor, eighth: Tensor, sixteenth: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            cost0 = self.dres0(quarter)
+            cost0 = self.dres1(cost0) + cost0
+            cost1 = self.dres2(self.combine1(cost0, eighth, sixteenth))
+            cost2 = self.dres3(cost1)
+            return self.classif0(cost0), self.classif1(cost1), self.classif2(cost2)
+
+        modules = [self.dres0, self.dres1, self.combine1, self.dres2, self.dres3,
+                   self.classif0, self.classif1, self.classif2]
+        return self._checkpointed(aggregate, *volumes, modules=modules)
+
+    def _stage_nigs(self, stage_volumes: tuple[Tensor, ...], size: tuple[int, int]) -> list[NIG]:
+        """Classifier outputs (B, 4, D/4, H/4, W/4) → stage NIGs with fields (B, H, W)."""
+
+        def regress(*volumes: Tensor) -> list[NIG]:
+            return [self.stage_head(volume, output_size=size) for volume in volumes]
+
+        return self._checkpointed(regress, *stage_volumes, modules=[])
+
+    def _refinement_residual(self, disparity: Tensor, left: PyramidFeatures, right: PyramidFeatures) -> Tensor:
+        """Fused δ (B, H, W) → residual (B, H, W) predicted by the refinement net."""
+        size = disparity.shape[-2:]
+
+        def refine(delta: Tensor, left_quarter: Tensor, right_quarter: Tensor) -> Tensor:
+            left_full = F.interpolate(left_quarter, size=size, mode="bilinear", align_corners=True)
+            right_full = F.interpolate(right_quarter, size=size, mode="bilinear", align_corners=True)
+            delta = delta.unsqueeze(1)
+            features = refinement_input(left_full, right_full, delta, self.dispupsample(delta))
+            return self.refinenet3(features)[:, 0]
+
+        modules = [self.dispupsample, self.refinenet3]
+        return self._checkpointed(refine, disparity, left.refine, right.refine, modules=modules)
+
+    # ----------------------------------------------------------------- forward
+    def forward(self, left: Tensor, right: Tensor, **_: Any) -> BranchOutput:
+        """Stereo pair of normalised images (B, 3, H, W) → :class:`BranchOutput`.
+
+        ``nig``: the refined PCWNet NIG at the input resolution, fields (B, H, W). ``extras``:
+        ``"stage_nigs"`` (the three stage NIGs before fusion) and ``"fused_before_refine"`` (their
+        ⊕), both at the padded resolution (Hp, Wp) = (H, W) rounded up to a multiple of 16 (crop
+        with ``[:, :H, :W]``). Other keyword arguments (ground truth meant for other branches) are
+        ignored.
+        """
+        validate_stereo_pair(left, right, min_size=self.min_input_size)
+        height, width = left.shape[-2:]
+        pad = (0, -width % SIZE_MULTIPLE, 0, -height % SIZE_MULTIPLE)  # right, bottom
+        if any(pad):
+            left, right = F.pad(left, pad), F.pad(right, pad)
+        padded_size = left.shape[-2:]
+
+        left_features, right_features = self._features(left), self._features(right)
+        volumes = [
+            matching_volume(
+                left_features.correlation[level],
+                right_features.correlation[level],
+                left_features.concat[level],
+                right_features.concat[level],
+                self.max_disp // stride,
+                NUM_GROUPS,
+            )
+            for level, stride in enumerate(LEVEL_STRIDES)
+        ]
+        stage_nigs = self._stage_nigs(self._stage_volumes(volumes), padded_size)
+        fused = fuse_stages(stage_nigs)
+
+        residual = self._refinement_residual(fused.delta, left_features, right_features)
+        refined = NIG(fused.delta + residual, fused.gamma, fused.alpha, fused.beta)
+        return BranchOutput(
+            nig=refined[:, :height, :width],
+            extras={"stage_nigs": stage_nigs, "fused_before_refine": fused},
+        )

@@ -1,0 +1,616 @@
+"""Evaluate an evidential stereo model on a dataset: disparity and uncertainty metrics of every branch
+and of the fused output, per image and over the whole set, written as JSON, Markdown and plots.
+
+    from evidential_fusion.engine.evaluate import evaluate
+    result = evaluate(model, dataset)                 # any dataset of StereoSample with ground truth
+    result.write("eval/")                             # metrics.json, metrics.md, sparsification and correlation plots
+    print(result.to_markdown())
+
+What is scored (the conventions of :mod:`evidential_fusion.metrics`; rates are printed in %):
+
+* **Pixels.** A pixel is scored when its ground truth is valid and ``0 < d < max_disparity`` (192 by
+  default, the "disparity < 192" protocol; ``d > 0`` as in the official ELFNet code), optionally also
+  not occluded (``exclude_occluded``). Every metric of one image uses the same pixels.
+* **EPE** = mean |δ − d|. **D1-1px** = share of pixels with error > 1 px (the official code's
+  "px error" at threshold 1, the paper's Scene Flow column). **D1-3px** = KITTI D1: error > 3 px and
+  > 5 % of d. **3px Err** = share with error > 3 px (the paper's Middlebury column).
+* **Occlusion IoU** (branches whose extras hold ``occ_pred``, a probability, on samples with an
+  occlusion mask): IoU of ``occ_pred > 0.5`` with the true occluded pixels, over the pixels whose
+  status is known (valid ground truth or marked occluded).
+* **Uncertainty** (outputs with a NIG), for the aleatoric β/(α−1) and epistemic β/(γ(α−1)) maps
+  against the error |δ − d|: AUSE, AURG (20 removal fractions, px), Pearson and Spearman correlation;
+  and of the Student-t predictive: NLL and the coverage of its central 50/90/95 % intervals.
+* **Reductions.** ``pooled``: all scored pixels of all images together (pooled AUSE needs every
+  pixel in memory; turn it off with ``pooled_sparsification=False``); ``per_image_mean``: the mean of
+  the per-image values. ``image_level`` correlations: across images, of each image's mean
+  uncertainty against its EPE (the paper's Figure 3c/d analysis).
+
+The model sees only the two images (ground truth is not passed to it unless
+``ground_truth_to_model``: the official STTR code lets the true occlusion mask change its prediction).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from evidential_fusion.data.sample import StereoSample
+from evidential_fusion.metrics import (
+    DEFAULT_COVERAGE_LEVELS,
+    DEFAULT_NUM_BINS,
+    DisparityMetrics,
+    OcclusionIoU,
+    UncertaintyMetrics,
+    bad_pixel_rate,
+    d1_error,
+    end_point_error,
+    occlusion_iou,
+    pearson_correlation,
+    predictive_nll,
+    sparsification,
+)
+from evidential_fusion.nig import NIG
+
+from .predict import ImagePreprocess, Log, imagenet_preprocess, resolve_device, write_files_atomically
+
+FUSED = "fused"
+UNCERTAINTIES = ("aleatoric", "epistemic")
+CORRELATION_VARIABLES = ("EPE", "aleatoric", "epistemic")
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """How pixels are chosen and metrics computed (see the module docstring).
+
+    Attributes:
+        max_disparity: score only ``d < max_disparity`` (None: no upper bound).
+        exclude_occluded: also leave out pixels the sample marks occluded.
+        num_bins: sparsification removal fractions.
+        coverage_levels: central predictive interval levels whose coverage is reported.
+        occlusion_threshold: ``occ_pred`` above it counts as occluded.
+        pooled_sparsification: compute the pooled AUSE/AURG (keeps every scored pixel on the CPU).
+        ground_truth_to_model: pass ``disp``/``occ_mask``/``occ_mask_right`` to the model, as the
+            official evaluation does (STTR's prediction then depends on the true occlusion).
+        batch_size: samples per forward pass (consecutive samples of one size only).
+    """
+
+    max_disparity: float | None = 192.0
+    exclude_occluded: bool = False
+    num_bins: int = DEFAULT_NUM_BINS
+    coverage_levels: tuple[float, ...] = DEFAULT_COVERAGE_LEVELS
+    occlusion_threshold: float = 0.5
+    pooled_sparsification: bool = True
+    ground_truth_to_model: bool = False
+    batch_size: int = 1
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "coverage_levels", tuple(float(c) for c in self.coverage_levels))
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.max_disparity is not None and not self.max_disparity > 0:
+            raise ValueError(f"max_disparity must be > 0 or None, got {self.max_disparity}")
+
+
+# ----------------------------------------------------------------------------- inputs of the evaluator
+@dataclass(frozen=True)
+class Prediction:
+    """One output to score for a batch: disparity (B, H, W), optionally its NIG (fields (B, H, W)) and
+    an occlusion probability (B, H, W)."""
+
+    disparity: Tensor
+    nig: NIG | None = None
+    occlusion: Tensor | None = None
+
+
+def predictions_from_output(output: Any, fused_name: str = FUSED) -> dict[str, Prediction]:
+    """Every branch of a :class:`~evidential_fusion.compose.FusionOutput` (with its ``occ_pred`` extra
+    when present) and the fused NIG, as :class:`Prediction` s named by branch and ``fused_name``."""
+    predictions: dict[str, Prediction] = {}
+    for name, branch in output.branches.items():
+        occlusion = branch.extras.get("occ_pred") if isinstance(branch.extras, Mapping) else None
+        predictions[name] = Prediction(branch.nig.delta, branch.nig, occlusion)
+    predictions[fused_name] = Prediction(output.fused.delta, output.fused)
+    return predictions
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """Ground truth of a batch, on the CPU: ``disparity`` (B, H, W) float32; ``scored`` (B, H, W) bool,
+    the pixels every metric uses; ``occlusion`` and ``known`` (B, H, W) bool or None, the true occlusion
+    and the pixels whose occlusion status is known; ``names`` one per image."""
+
+    disparity: Tensor
+    scored: Tensor
+    occlusion: Tensor | None
+    known: Tensor | None
+    names: list[str]
+
+    @classmethod
+    def from_samples(cls, samples: Sequence[StereoSample], config: EvaluationConfig,
+                     names: Sequence[str] | None = None) -> GroundTruth:
+        missing = [i for i, s in enumerate(samples) if s.disparity is None]
+        if missing:
+            raise ValueError(f"evaluation needs ground-truth disparity; sample(s) {missing} of the batch have none "
+                             "(use prediction instead)")
+        disparity = torch.from_numpy(np.stack([s.disparity for s in samples])).float()
+        valid = torch.from_numpy(np.stack([s.valid for s in samples]))
+        scored = valid & (disparity > 0)
+        if config.max_disparity is not None:
+            scored &= disparity < config.max_disparity
+        occlusion = known = None
+        if all(s.occlusion is not None for s in samples):
+            occlusion = torch.from_numpy(np.stack([s.occlusion for s in samples]))
+            known = valid | occlusion
+            if config.exclude_occluded:
+                scored &= ~occlusion
+        if names is None:
+            names = [str(s.meta.get("name", i)) for i, s in enumerate(samples)]
+        return cls(disparity, scored, occlusion, known, list(names))
+
+
+# ----------------------------------------------------------------------------- streaming pieces
+class CorrelationMatrix:
+    """Exact pooled Pearson correlation matrix of K variables streamed in chunks (float64, Chan et al.)."""
+
+    def __init__(self, num_variables: int) -> None:
+        self.count = 0
+        self.mean = np.zeros(num_variables)
+        self.scatter = np.zeros((num_variables, num_variables))
+
+    def update(self, values: np.ndarray) -> None:
+        """``values``: (N, K) observations."""
+        values = np.asarray(values, dtype=np.float64)
+        if values.shape[0] == 0:
+            return
+        mean = values.mean(axis=0)
+        centred = values - mean
+        total = self.count + values.shape[0]
+        delta = mean - self.mean
+        self.scatter += centred.T @ centred + np.outer(delta, delta) * (self.count * values.shape[0] / total)
+        self.mean += delta * values.shape[0] / total
+        self.count = total
+
+    def compute(self) -> np.ndarray:
+        """(K, K) correlations; NaN where a variable is constant or fewer than two observations were seen."""
+        scale = np.sqrt(np.diag(self.scatter))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            corr = self.scatter / np.outer(scale, scale)
+        corr[~np.isfinite(corr)] = np.nan
+        if self.count < 2:
+            corr[:] = np.nan
+        return corr
+
+
+def _nan_to_none(value: Any) -> Any:
+    """JSON-safe copy: NaN/inf → None, tensors/arrays → lists, numpy scalars → Python numbers."""
+    if isinstance(value, Mapping):
+        return {str(k): _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_nan_to_none(v) for v in value]
+    if isinstance(value, Tensor | np.ndarray):
+        return _nan_to_none(np.asarray(value.tolist() if isinstance(value, Tensor) else value).tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _image_level_matrix(rows: Sequence[Sequence[float]]) -> np.ndarray:
+    """Pearson matrix across images of per-image (EPE, mean aleatoric, mean epistemic)."""
+    values = torch.tensor(rows, dtype=torch.float64).reshape(-1, len(CORRELATION_VARIABLES))
+    k = values.shape[1]
+    matrix = np.full((k, k), np.nan)
+    for i in range(k):
+        for j in range(k):
+            matrix[i, j] = pearson_correlation(values[:, i], values[:, j]) if values.shape[0] >= 2 else math.nan
+    return matrix
+
+
+class SourceMetrics:
+    """Streaming metrics of one output (a branch, the fused NIG or a reference method)."""
+
+    def __init__(self, config: EvaluationConfig, name: str = "output") -> None:
+        self.config = config
+        self.name = name
+        self.disparity = DisparityMetrics(bad_thresholds=(1.0, 3.0))
+        self.occlusion = OcclusionIoU(config.occlusion_threshold)
+        self.uncertainty = UncertaintyMetrics(UNCERTAINTIES, num_bins=config.num_bins,
+                                              keep_pixels=config.pooled_sparsification,
+                                              coverage_levels=config.coverage_levels)
+        self.pixel_correlation = CorrelationMatrix(len(CORRELATION_VARIABLES))
+        self.image_means: list[tuple[float, float, float]] = []
+        self.has_uncertainty = False
+        self.has_occlusion = False
+
+    def update(self, prediction: Prediction, truth: GroundTruth) -> list[dict[str, float]]:
+        """Score one batch; returns the per-image records."""
+        disparity = prediction.disparity.detach().float().cpu()
+        target, scored = truth.disparity, truth.scored
+        if disparity.shape != target.shape:
+            raise ValueError(f"prediction of shape {tuple(disparity.shape)} for ground truth {tuple(target.shape)}")
+        self.disparity.update(disparity, target, scored)
+        records = [self._disparity_record(disparity[b], target[b], scored[b]) for b in range(target.shape[0])]
+        if prediction.occlusion is not None and truth.occlusion is not None:
+            self.has_occlusion = True
+            occ = prediction.occlusion.detach().float().cpu()
+            self.occlusion.update(occ, truth.occlusion, truth.known)
+            for b, record in enumerate(records):
+                record["occ_iou"] = occlusion_iou(occ[b], truth.occlusion[b], truth.known[b],
+                                                  self.config.occlusion_threshold)
+        if prediction.nig is not None:
+            self.has_uncertainty = True
+            nig = prediction.nig.detach().map(lambda f: f.double().cpu())
+            error = (nig.delta - target.double()).abs()
+            maps = {"aleatoric": nig.aleatoric, "epistemic": nig.epistemic}
+            for kind, values in maps.items():
+                bad = int((~torch.isfinite(values) & scored).sum())
+                if bad:
+                    raise ValueError(f"output {self.name!r} has a non-finite {kind} uncertainty at {bad} scored "
+                                     f"pixel(s) of {truth.names}; its NIG needs alpha > 1 and gamma > 0 (a head "
+                                     "with min_evidence > 0 guarantees it)")
+            self.uncertainty.update(nig, target, scored)
+            for b, record in enumerate(records):
+                self._uncertainty_record(record, nig[b], error[b], {k: v[b] for k, v in maps.items()},
+                                         target[b], scored[b])
+        return records
+
+    def _disparity_record(self, pred: Tensor, target: Tensor, scored: Tensor) -> dict[str, float]:
+        return {
+            "epe": end_point_error(pred, target, scored),
+            "bad_1": bad_pixel_rate(pred, target, 1.0, scored),
+            "d1": d1_error(pred, target, scored),
+            "bad_3": bad_pixel_rate(pred, target, 3.0, scored),
+            "num_pixels": int(scored.sum()),
+        }
+
+    def _uncertainty_record(self, record: dict[str, float], nig: NIG, error: Tensor, maps: Mapping[str, Tensor],
+                            target: Tensor, scored: Tensor) -> None:
+        count = int(scored.sum())
+        means = [float(error[scored].mean()) if count else math.nan]
+        for kind in UNCERTAINTIES:
+            values = maps[kind]
+            if count:
+                curves = sparsification(error, values, scored, num_bins=self.config.num_bins)
+                record[f"{kind}/ause"], record[f"{kind}/aurg"] = curves.ause, curves.aurg
+            else:
+                record[f"{kind}/ause"] = record[f"{kind}/aurg"] = math.nan
+            record[f"{kind}/pearson"] = pearson_correlation(values, error, scored)
+            record[f"mean_{kind}"] = float(values[scored].mean()) if count else math.nan
+            means.append(record[f"mean_{kind}"])
+        record["nll"] = predictive_nll(nig, target, scored)
+        if count:
+            self.image_means.append((means[0], means[1], means[2]))
+            stacked = torch.stack([error[scored], maps["aleatoric"][scored], maps["epistemic"][scored]], dim=1)
+            self.pixel_correlation.update(stacked.numpy())
+
+    def summary(self) -> dict[str, Any]:
+        """``pooled``, ``per_image_mean`` and ``image_level`` flat dicts, plus ``sparsification`` curves."""
+        disparity = self.disparity.compute()
+        pooled: dict[str, Any] = {k: disparity[k] for k in ("epe", "bad_1", "d1", "bad_3")}
+        per_image: dict[str, Any] = {k: disparity[f"{k}_per_image"] for k in ("epe", "bad_1", "d1", "bad_3")}
+        pooled["num_pixels"], pooled["num_images"] = disparity["num_pixels"], disparity["num_images"]
+        image_level: dict[str, Any] = {}
+        curves: dict[str, Any] = {}
+        if self.has_occlusion:
+            iou = self.occlusion.compute()
+            pooled["occ_iou"], per_image["occ_iou"] = iou.pooled, iou.per_image
+        if self.has_uncertainty:
+            values = self.uncertainty.compute()
+            for kind in UNCERTAINTIES:
+                for metric in ("ause", "aurg"):
+                    pooled[f"{kind}/{metric}"] = values.get(f"{kind}/{metric}_pooled", math.nan)
+                    per_image[f"{kind}/{metric}"] = values[f"{kind}/{metric}_per_image"]
+                pooled[f"{kind}/pearson"] = values[f"{kind}/pearson_pooled"]
+                per_image[f"{kind}/pearson"] = values[f"{kind}/pearson_per_image"]
+                pooled[f"{kind}/spearman"] = values.get(f"{kind}/spearman_pooled", math.nan)
+                per_image[f"{kind}/spearman"] = values[f"{kind}/spearman_per_image"]
+                image_level[f"{kind}/pearson"] = values[f"{kind}/pearson_image_level"]
+                curves[kind] = self._curves(values, kind)
+            for key in ("nll", "calibration_error", *(f"coverage_{c:g}" for c in self.config.coverage_levels)):
+                pooled[key], per_image[key] = values[f"{key}_pooled"], values[f"{key}_per_image"]
+        return {"pooled": pooled, "per_image_mean": per_image, "image_level": image_level, "sparsification": curves}
+
+    def _curves(self, values: Mapping[str, Any], kind: str) -> dict[str, Any]:
+        reduction = "pooled" if f"{kind}/curve_pooled" in values else "per_image"
+        curve = values.get(f"{kind}/curve_{reduction}")
+        oracle = values.get(f"{kind}/oracle_{reduction}")
+        return {"reduction": reduction, "fractions": values[f"{kind}/fractions"], "curve": curve, "oracle": oracle}
+
+    def correlations(self) -> dict[str, Any]:
+        """3×3 Pearson matrices of (EPE, aleatoric, epistemic): over pixels and across images."""
+        return {"variables": list(CORRELATION_VARIABLES), "pixel": self.pixel_correlation.compute().tolist(),
+                "image": _image_level_matrix(self.image_means).tolist(), "num_images": len(self.image_means)}
+
+
+# ----------------------------------------------------------------------------- the evaluator
+class Evaluator:
+    """Accumulates any number of named outputs over batches; :meth:`compute` gives the result.
+
+    Args:
+        config: an :class:`EvaluationConfig`.
+        labels: display names of outputs (e.g. ``{"pcwnet": "local (pcwnet)"}``); default their names.
+    """
+
+    def __init__(self, config: EvaluationConfig | None = None, labels: Mapping[str, str] | None = None) -> None:
+        self.config = config or EvaluationConfig()
+        self.labels = dict(labels or {})
+        self.sources: dict[str, SourceMetrics] = {}
+        self.images: list[dict[str, Any]] = []
+        self._by_name: dict[str, dict[str, Any]] = {}
+
+    def ground_truth(self, samples: Sequence[StereoSample], names: Sequence[str] | None = None) -> GroundTruth:
+        return GroundTruth.from_samples(samples, self.config, names)
+
+    def update(self, truth: GroundTruth, predictions: Mapping[str, Prediction],
+               seconds: float | None = None) -> None:
+        """Score every prediction of one batch against ``truth`` (outputs may be added in later calls
+        for the same images, e.g. a reference method: records are merged by image name)."""
+        for name, prediction in predictions.items():
+            if name not in self.sources:
+                self.sources[name] = SourceMetrics(self.config, name)
+            source = self.sources[name]
+            for image_name, record in zip(truth.names, source.update(prediction, truth)):
+                entry = self._by_name.get(image_name)
+                if entry is None:
+                    entry = {"image": image_name, "outputs": {}}
+                    self._by_name[image_name] = entry
+                    self.images.append(entry)
+                entry["outputs"][name] = record
+        if seconds is not None:
+            for image_name in truth.names:
+                self._by_name[image_name]["model_seconds"] = seconds / len(truth.names)
+
+    def compute(self, dataset_name: str = "dataset") -> EvaluationResult:
+        summaries = {name: source.summary() for name, source in self.sources.items()}
+        return EvaluationResult(
+            dataset=dataset_name,
+            config=asdict(self.config),
+            outputs=list(self.sources),
+            labels={name: self.labels.get(name, name) for name in self.sources},
+            summary=summaries,
+            correlations={n: s.correlations() for n, s in self.sources.items() if s.has_uncertainty},
+            per_image=[dict(entry) for entry in self.images],
+        )
+
+
+def _batches(dataset: Any, batch_size: int) -> Any:
+    """Consecutive samples of one size, at most ``batch_size`` together: lists of (index, sample)."""
+    batch: list[tuple[int, StereoSample]] = []
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        if not isinstance(sample, StereoSample):
+            raise TypeError(f"item {index} of the dataset is a {type(sample).__name__}, not a StereoSample")
+        if batch and (len(batch) == batch_size or sample.left.shape != batch[0][1].left.shape):
+            yield batch
+            batch = []
+        batch.append((index, sample))
+    if batch:
+        yield batch
+
+
+def _unique_name(name: str, index: int, seen: set[str]) -> str:
+    """``name``, or ``name#index`` when an earlier sample had the same name (records are keyed by name)."""
+    unique = name if name not in seen else f"{name}#{index}"
+    seen.add(unique)
+    return unique
+
+
+def _as_uint8(images: np.ndarray) -> np.ndarray:
+    return images if images.dtype == np.uint8 else np.rint(np.clip(images, 0, 255)).astype(np.uint8)
+
+
+def evaluate(
+    model: nn.Module,
+    dataset: Any,
+    config: EvaluationConfig | None = None,
+    *,
+    preprocess: ImagePreprocess = imagenet_preprocess,
+    device: str | torch.device | None = "auto",
+    labels: Mapping[str, str] | None = None,
+    dataset_name: str | None = None,
+    extra_outputs: Mapping[str, Callable[[StereoSample], np.ndarray]] | None = None,
+    log: Log | None = print,
+) -> EvaluationResult:
+    """Run ``model`` on every sample of ``dataset`` and score each branch and the fused output.
+
+    Args:
+        model: an :class:`~evidential_fusion.compose.EvidentialFusion` (or any module whose output has
+            ``.fused`` and ``.branches`` like :class:`~evidential_fusion.compose.FusionOutput`).
+        dataset: ``len`` and ``[i]`` giving :class:`StereoSample` with ground truth.
+        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input (e.g. ELFNet's ``normalize_images``).
+        device: ``"auto"``, ``"cpu"``, ``"cuda"``...
+        labels: display names of the outputs.
+        extra_outputs: reference methods without uncertainty, name → ``fn(sample) -> (H, W) disparity``
+            (e.g. OpenCV SGBM), scored on the same pixels.
+        log: one line per image (None: silent).
+    """
+    config = config or EvaluationConfig()
+    torch_device = resolve_device(device)
+    model = model.to(torch_device).eval()
+    evaluator = Evaluator(config, labels)
+    seen: set[str] = set()
+    total = len(dataset)
+    done = 0
+    for batch in _batches(dataset, config.batch_size):
+        samples = [sample for _, sample in batch]
+        names = [_unique_name(str(s.meta.get("name", f"{i:05d}")), i, seen) for i, s in batch]
+        truth = evaluator.ground_truth(samples, names)
+        left = preprocess(_as_uint8(np.stack([s.left for s in samples]))).to(torch_device)
+        right = preprocess(_as_uint8(np.stack([s.right for s in samples]))).to(torch_device)
+        kwargs: dict[str, Tensor] = {}
+        if config.ground_truth_to_model:
+            kwargs["disp"] = truth.disparity.to(torch_device)
+            if truth.occlusion is not None:
+                kwargs["occ_mask"] = truth.occlusion.to(torch_device)
+                if all(s.occlusion_right is not None for s in samples):
+                    occ_right = np.stack([s.occlusion_right for s in samples])
+                    kwargs["occ_mask_right"] = torch.from_numpy(occ_right).to(torch_device)
+        if torch_device.type == "cuda":
+            torch.cuda.synchronize(torch_device)
+        started = time.perf_counter()
+        with torch.inference_mode():
+            output = model(left, right, **kwargs)
+        if torch_device.type == "cuda":
+            torch.cuda.synchronize(torch_device)
+        seconds = time.perf_counter() - started
+        evaluator.update(truth, predictions_from_output(output), seconds)
+        if extra_outputs:
+            references = {
+                name: Prediction(torch.from_numpy(np.stack([np.asarray(fn(s), dtype=np.float32) for s in samples])))
+                for name, fn in extra_outputs.items()
+            }
+            evaluator.update(truth, references)
+        done += len(batch)
+        if log is not None:
+            fused = evaluator.images[-1]["outputs"].get(FUSED, {})
+            log(f"[{done}/{total}] {names[-1]}: model {seconds / len(batch):.2f} s/image, "
+                f"fused EPE {fused.get('epe', math.nan):.3f} px")
+    if dataset_name is None:
+        dataset_name = type(dataset).__name__
+    return evaluator.compute(dataset_name)
+
+
+# ----------------------------------------------------------------------------- the result and its writers
+@dataclass(frozen=True)
+class Column:
+    """One table column: a summary key, its header, a factor (100 for %) and a format."""
+
+    key: str
+    header: str
+    factor: float = 1.0
+    fmt: str = "{:.3f}"
+
+
+TABLE_COLUMNS = (
+    Column("epe", "EPE (px)"),
+    Column("bad_1", "D1-1px (%)", 100, "{:.2f}"),
+    Column("d1", "D1-3px (%)", 100, "{:.2f}"),
+    Column("bad_3", "3px Err (%)", 100, "{:.2f}"),
+    Column("occ_iou", "Occ IoU"),
+    Column("aleatoric/ause", "AUSE al."),
+    Column("epistemic/ause", "AUSE ep."),
+    Column("aleatoric/aurg", "AURG al."),
+    Column("epistemic/aurg", "AURG ep."),
+    Column("aleatoric/pearson", "Pearson al."),
+    Column("epistemic/pearson", "Pearson ep."),
+    Column("nll", "NLL"),
+    Column("coverage_0.9", "Cov. 90 (%)", 100, "{:.1f}"),
+)
+PER_IMAGE_COLUMNS = tuple(c for c in TABLE_COLUMNS if c.key not in ("coverage_0.9",))
+
+
+def _cell(value: Any, column: Column) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "—"
+    return column.fmt.format(float(value) * column.factor)
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub-flavoured Markdown table (columns padded for reading in a terminal)."""
+    widths = [max(len(str(h)), *(len(str(r[i])) for r in rows)) if rows else len(str(h)) for i, h in enumerate(headers)]
+    def line(cells: Sequence[str]) -> str:
+        return "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths)) + " |"
+    separator = "|" + "|".join("-" * (w + 2) for w in widths) + "|"
+    return "\n".join([line(headers), separator, *(line(r) for r in rows)])
+
+
+@dataclass
+class EvaluationResult:
+    """Everything :func:`evaluate` measured; :meth:`to_dict` is the JSON layout."""
+
+    dataset: str
+    config: dict[str, Any]
+    outputs: list[str]
+    labels: dict[str, str]
+    summary: dict[str, dict[str, Any]]
+    correlations: dict[str, dict[str, Any]] = field(default_factory=dict)
+    per_image: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def num_images(self) -> int:
+        return len(self.per_image)
+
+    def metric(self, output: str, key: str, reduction: str = "pooled") -> float:
+        """One summary value, e.g. ``metric("fused", "epe")`` (NaN when not measured)."""
+        value = self.summary[output][reduction].get(key, math.nan)
+        return math.nan if value is None else float(value)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _nan_to_none({
+            "dataset": self.dataset,
+            "num_images": self.num_images,
+            "config": self.config,
+            "outputs": {name: {"label": self.labels[name], **self.summary[name]} for name in self.outputs},
+            "correlations": self.correlations,
+            "per_image": self.per_image,
+        })
+
+    def table(self, columns: Sequence[Column] = TABLE_COLUMNS, reduction: str = "pooled") -> str:
+        """Markdown table: one row per output, ``reduction`` ``"pooled"`` or ``"per_image_mean"``."""
+        rows = [[self.labels[name], *(_cell(self.summary[name][reduction].get(c.key), c) for c in columns)]
+                for name in self.outputs]
+        return markdown_table(["output", *(c.header for c in columns)], rows)
+
+    def per_image_table(self, columns: Sequence[Column] = PER_IMAGE_COLUMNS) -> str:
+        rows = [[entry["image"], self.labels[name], *(_cell(record.get(c.key), c) for c in columns)]
+                for entry in self.per_image for name, record in entry["outputs"].items()]
+        return markdown_table(["image", "output", *(c.header for c in columns)], rows)
+
+    def to_markdown(self) -> str:
+        cfg = self.config
+        scope = f"0 < d < {cfg['max_disparity']:g}" if cfg.get("max_disparity") else "d > 0"
+        if cfg.get("exclude_occluded"):
+            scope += ", not occluded"
+        parts = [
+            f"# Evaluation on {self.dataset}",
+            "",
+            f"{self.num_images} image(s); scored pixels: valid ground truth with {scope}. D1-1px = error > 1 px, "
+            "D1-3px = KITTI D1 (error > 3 px and > 5 %), 3px Err = error > 3 px. AUSE/AURG in px "
+            f"({cfg['num_bins']} removal fractions); Pearson = correlation of the uncertainty with the error; "
+            "NLL and coverage of the Student-t predictive.",
+            "",
+            "## Pooled over all pixels",
+            "",
+            self.table(reduction="pooled"),
+            "",
+            "## Mean over images",
+            "",
+            self.table(reduction="per_image_mean"),
+        ]
+        image_level = [(self.labels[n], self.summary[n]["image_level"]) for n in self.outputs
+                       if self.summary[n]["image_level"]]
+        if image_level and self.num_images >= 2:
+            rows = [[label, *(_cell(values.get(f"{k}/pearson"), Column(k, k)) for k in UNCERTAINTIES)]
+                    for label, values in image_level]
+            parts += ["", "## Image-level Pearson correlation (mean uncertainty vs EPE across images)", "",
+                      markdown_table(["output", *UNCERTAINTIES], rows)]
+        parts += ["", "## Per image", "", self.per_image_table(), ""]
+        return "\n".join(parts)
+
+    def write(self, output_dir: str | os.PathLike, plots: bool = True, backend: str = "auto",
+              log: Log | None = print) -> dict[str, Path]:
+        """Write ``metrics.json``, ``metrics.md`` and (``plots``) the sparsification curves and the
+        correlation heat maps into ``output_dir`` (created if needed); returns kind → path."""
+        out = Path(output_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        files = {"json": out / "metrics.json", "markdown": out / "metrics.md"}
+        write_files_atomically({
+            files["json"]: (json.dumps(self.to_dict(), indent=2, allow_nan=False) + "\n").encode(),
+            files["markdown"]: self.to_markdown().encode(),
+        })
+        if plots:
+            from .evaluate_plots import write_plots
+
+            files.update(write_plots(self, out, backend=backend, log=log))
+        return files

@@ -1,0 +1,534 @@
+"""Plain inference on stereo pairs: any evidential model, any image size, files written atomically.
+
+    from evidential_fusion.engine.predict import predict_files
+    report = predict_files(model, "left.png", "right.png", "out/")        # or two folders, or two globs
+
+Inputs. ``left``/``right`` are two image files, two folders (pairs are the files with the same name in
+both; other names are an error) or two glob patterns (pairs in sorted order; the counts must agree).
+**Every** input is checked before anything is written: each file exists and decodes as an image, and
+both images of a pair have the same size; the output folder is (or can be made) a writable folder.
+All problems are reported together, one line each, in a :class:`PredictionInputError`.
+
+Outputs, for a pair named ``NAME`` (the left file's stem), in the output folder:
+
+==============================  ====================================================================
+``NAME_disp.pfm``               fused disparity δ, float32 PFM; filtered pixels are NaN
+``NAME_disp.png``               the same as a KITTI 16-bit PNG (value = round(256·d), 0 = invalid)
+``NAME_disp_color.png``         colour picture of the disparity (filtered pixels black)
+``NAME_aleatoric.pfm``/``.npy`` aleatoric uncertainty β/(α−1), px², float32 (H, W), unfiltered
+``NAME_epistemic.pfm``/``.npy`` epistemic uncertainty β/(γ(α−1)), px², float32 (H, W), unfiltered
+``NAME_aleatoric_color.png``    colour pictures of the two uncertainties
+``NAME_epistemic_color.png``
+==============================  ====================================================================
+
+Confidence filtering (``max_uncertainty``): pixels whose chosen uncertainty (``aleatoric``,
+``epistemic`` or ``variance`` = their sum, all px²) is above the threshold are marked invalid in the
+disparity outputs. A pair's files are first written to temporary files in the output folder and only
+then renamed into place together, so an interruption never leaves a partial file.
+
+Batches: pairs of the same size are stacked into batches of up to ``batch_size``. Images smaller than
+the model's ``min_input_size`` are padded (edge replication, right/bottom) and the outputs cropped back.
+"""
+
+from __future__ import annotations
+
+import glob
+import io
+import os
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from evidential_fusion.data.errors import DataFormatError
+from evidential_fusion.data.image_io import read_rgb
+from evidential_fusion.data.kitti_png import KITTI_DISPARITY_SCALE, encode_kitti_disparity
+from evidential_fusion.data.pfm import encode_pfm
+from evidential_fusion.data.sample import IMAGENET_MEAN, IMAGENET_STD
+from evidential_fusion.viz import colorize_disparity, colorize_uncertainty
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+UNCERTAINTY_KINDS = ("aleatoric", "epistemic", "variance")
+_GLOB_CHARACTERS = set("*?[")
+_MAX_KITTI_DISPARITY = np.iinfo(np.uint16).max / KITTI_DISPARITY_SCALE
+
+ImagePreprocess = Callable[[np.ndarray], Tensor]
+Log = Callable[[str], None]
+
+
+class PredictionInputError(ValueError):
+    """Unusable prediction inputs; ``problems`` holds one self-contained line per bad input."""
+
+    def __init__(self, problems: Sequence[str]) -> None:
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+# ----------------------------------------------------------------------------- preprocessing
+def imagenet_preprocess(images: np.ndarray) -> Tensor:
+    """(B, H, W, 3) uint8 RGB → (B, 3, H, W) float32 ``(x/255 − mean)/std`` with ImageNet statistics
+    (the convention of :meth:`~evidential_fusion.data.sample.StereoSample.to_tensors`)."""
+    tensor = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
+    return ((tensor - mean) / std).contiguous()
+
+
+def resolve_device(spec: str | torch.device | None) -> torch.device:
+    """``"auto"``/None → CUDA when available, else CPU; otherwise the named device, checked to exist.
+
+    Raises:
+        ValueError: an unknown device string, or CUDA/MPS asked for where it is not available.
+    """
+    if spec is None or str(spec) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(spec)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"unknown device {str(spec)!r}; use cpu, cuda, cuda:N or auto") from err
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {str(spec)!r} asked for, but CUDA is not available here; use --device cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            count = torch.cuda.device_count()
+            raise ValueError(f"device {str(spec)!r} does not exist: this machine has {count} GPU(s)")
+    if device.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
+        raise ValueError(f"device {str(spec)!r} asked for, but MPS is not available here")
+    return device
+
+
+# ----------------------------------------------------------------------------- finding pairs
+@dataclass(frozen=True)
+class StereoPairFiles:
+    """One stereo pair on disk; ``name`` prefixes its output files."""
+
+    name: str
+    left: Path
+    right: Path
+
+
+def _is_pattern(text: str) -> bool:
+    return any(c in _GLOB_CHARACTERS for c in text)
+
+
+def _image_files(folder: Path) -> dict[str, Path]:
+    return {p.name: p for p in sorted(folder.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS}
+
+
+def find_pairs(left: str | os.PathLike, right: str | os.PathLike) -> list[StereoPairFiles]:
+    """The stereo pairs that ``left``/``right`` name: two files, two folders or two glob patterns.
+
+    Raises:
+        PredictionInputError: nothing matches, the two sides disagree (kinds, counts, names), a file
+            is missing, or two pairs would write to the same output names.
+    """
+    pairs, problems = match_pairs(left, right)
+    if problems:
+        raise PredictionInputError(problems)
+    return pairs
+
+
+def match_pairs(left: str | os.PathLike, right: str | os.PathLike) -> tuple[list[StereoPairFiles], list[str]]:
+    """The pairs that can be formed and one line per problem (see :func:`find_pairs`); folder files
+    without a partner are problems, the other pairs are still returned so that they can be checked."""
+    left_text, right_text = str(left), str(right)
+    problems: list[str] = []
+    pairs: list[StereoPairFiles] = []
+    if _is_pattern(left_text) or _is_pattern(right_text):
+        lefts = sorted(Path(p) for p in glob.glob(left_text) if Path(p).is_file())
+        rights = sorted(Path(p) for p in glob.glob(right_text) if Path(p).is_file())
+        for side, pattern, found in (("left", left_text, lefts), ("right", right_text, rights)):
+            if not found:
+                problems.append(f"{side} pattern {pattern!r} matches no file")
+        if lefts and rights and len(lefts) != len(rights):
+            problems.append(f"left pattern matches {len(lefts)} files but right pattern matches {len(rights)}; "
+                            "pairs are formed in sorted order, so the counts must agree")
+        if not problems:
+            pairs = [StereoPairFiles(lp.stem, lp, rp) for lp, rp in zip(lefts, rights)]
+    else:
+        left_path, right_path = Path(left_text), Path(right_text)
+        if left_path.is_dir() != right_path.is_dir() and left_path.exists() and right_path.exists():
+            problems.append(f"left {left_text!r} and right {right_text!r} must both be files or both be folders")
+        elif left_path.is_dir() and right_path.is_dir():
+            lefts, rights = _image_files(left_path), _image_files(right_path)
+            if not lefts:
+                problems.append(f"left folder {left_text!r} holds no image file ({', '.join(IMAGE_EXTENSIONS)})")
+            problems += [f"left image {lefts[n]} has no right image of the same name in {right_text!r}"
+                         for n in lefts if n not in rights]
+            problems += [f"right image {rights[n]} has no left image of the same name in {left_text!r}"
+                         for n in rights if n not in lefts]
+            pairs = [StereoPairFiles(Path(n).stem, lefts[n], rights[n]) for n in lefts if n in rights]
+        else:
+            for side, path in (("left", left_path), ("right", right_path)):
+                if not path.exists():
+                    problems.append(f"{side} image not found: {path}")
+            if not problems:
+                pairs = [StereoPairFiles(left_path.stem, left_path, right_path)]
+    seen: dict[str, StereoPairFiles] = {}
+    for pair in pairs:
+        if pair.name in seen:
+            problems.append(f"pairs {seen[pair.name].left} and {pair.left} would both write outputs named "
+                            f"{pair.name!r}; give the left images distinct names")
+        seen.setdefault(pair.name, pair)
+    return pairs, problems
+
+
+# ----------------------------------------------------------------------------- validation
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split())
+
+
+def check_pairs(pairs: Sequence[StereoPairFiles]) -> dict[str, tuple[int, int]]:
+    """Decode every image once and check that the two images of each pair have one size.
+
+    Returns:
+        name → (H, W) of each pair.
+
+    Raises:
+        PredictionInputError: one line per unreadable image and per mismatched pair.
+    """
+    problems: list[str] = []
+    sizes: dict[str, tuple[int, int]] = {}
+    for pair in pairs:
+        shapes = []
+        for path in (pair.left, pair.right):
+            try:
+                shapes.append(read_rgb(path).shape[:2])
+            except (OSError, DataFormatError) as err:
+                problems.append(_one_line(err))
+        if len(shapes) == 2:
+            (lh, lw), (rh, rw) = shapes
+            if (lh, lw) != (rh, rw):
+                problems.append(f"pair {pair.name!r}: left {pair.left} is {lh}x{lw} (HxW) but right {pair.right} "
+                                f"is {rh}x{rw}; the images of a rectified pair must have the same size")
+            else:
+                sizes[pair.name] = (lh, lw)
+    if problems:
+        raise PredictionInputError(problems)
+    return sizes
+
+
+def check_output_dir(path: str | os.PathLike) -> Path:
+    """Check that ``path`` is a writable folder or can be created as one (it is not created here).
+
+    Raises:
+        PredictionInputError: ``path`` or one of its parents is a file, or the folder is not writable.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise PredictionInputError([f"output folder {path} exists and is not a folder"])
+    existing = path
+    while not existing.exists():
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        raise PredictionInputError([f"output folder {path} cannot be created: {existing} is a file, not a folder"])
+    try:
+        with tempfile.NamedTemporaryFile(dir=existing, prefix=".write-probe-", delete=True):
+            pass
+    except OSError as err:
+        raise PredictionInputError([f"output folder {path} is not writable ({err.strerror or err})"]) from None
+    return path
+
+
+# ----------------------------------------------------------------------------- encoding and writing
+def encode_png(image: np.ndarray) -> bytes:
+    """PNG bytes of a uint8 RGB (H, W, 3) picture or a uint8/uint16 (H, W) single-channel image."""
+    array = np.ascontiguousarray(image)
+    if array.ndim == 3:
+        array = cv2.cvtColor(array, cv2.COLOR_RGB2BGR)
+    ok, encoded = cv2.imencode(".png", array)
+    if not ok:
+        raise OSError(f"OpenCV could not encode a PNG of shape {array.shape} and dtype {array.dtype}")
+    return encoded.tobytes()
+
+
+def encode_npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def _current_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
+    """Write every ``path → content`` to a temporary file beside it, then rename them all into place.
+
+    If any write fails, every temporary file is removed and no target is touched.
+    """
+    staged: list[tuple[str, Path]] = []
+    mode = 0o666 & ~_current_umask()  # what open() would give; mkstemp alone makes files private (0600)
+    try:
+        for path, content in files.items():
+            handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            staged.append((temporary, path))
+            os.chmod(temporary, mode)
+            with os.fdopen(handle, "wb") as stream:
+                stream.write(content)
+                stream.flush()
+                os.fsync(stream.fileno())
+        for temporary, path in staged:
+            os.replace(temporary, path)
+    except BaseException:
+        for temporary, _ in staged:
+            Path(temporary).unlink(missing_ok=True)
+        raise
+    return [path for _, path in staged]
+
+
+@dataclass(frozen=True)
+class PairPrediction:
+    """The fused prediction of one pair, float32 NumPy (H, W) each; ``keep`` is False where filtered."""
+
+    disparity: np.ndarray
+    aleatoric: np.ndarray
+    epistemic: np.ndarray
+    keep: np.ndarray
+
+    @property
+    def variance(self) -> np.ndarray:
+        return self.aleatoric + self.epistemic
+
+
+def confidence_mask(aleatoric: np.ndarray, epistemic: np.ndarray, max_uncertainty: float | None,
+                    kind: str = "variance") -> np.ndarray:
+    """(H, W) bool: True where the chosen uncertainty is ≤ ``max_uncertainty`` (all True if None)."""
+    if kind not in UNCERTAINTY_KINDS:
+        raise ValueError(f"uncertainty kind must be one of {UNCERTAINTY_KINDS}, got {kind!r}")
+    if max_uncertainty is None:
+        return np.ones(aleatoric.shape, dtype=bool)
+    value = {"aleatoric": aleatoric, "epistemic": epistemic, "variance": aleatoric + epistemic}[kind]
+    return np.isfinite(value) & (value <= max_uncertainty)
+
+
+def output_names(name: str) -> dict[str, str]:
+    """Output kind → file name for the pair ``name``."""
+    return {
+        "disparity_pfm": f"{name}_disp.pfm",
+        "disparity_png16": f"{name}_disp.png",
+        "disparity_color": f"{name}_disp_color.png",
+        "aleatoric_pfm": f"{name}_aleatoric.pfm",
+        "aleatoric_npy": f"{name}_aleatoric.npy",
+        "aleatoric_color": f"{name}_aleatoric_color.png",
+        "epistemic_pfm": f"{name}_epistemic.pfm",
+        "epistemic_npy": f"{name}_epistemic.npy",
+        "epistemic_color": f"{name}_epistemic_color.png",
+    }
+
+
+def encode_prediction(prediction: PairPrediction, name: str, max_disparity: float | None = None) -> dict[str, bytes]:
+    """File name → bytes of every output of one pair (see the module docstring)."""
+    disparity = prediction.disparity.astype(np.float32)
+    keep = prediction.keep & np.isfinite(disparity)
+    filtered = np.where(keep, disparity, np.float32(np.nan)).astype(np.float32)
+    clipped = np.clip(np.where(keep, disparity, 0.0), 0.0, _MAX_KITTI_DISPARITY)
+    names = output_names(name)
+    contents = {
+        names["disparity_pfm"]: encode_pfm(filtered),
+        names["disparity_png16"]: encode_png(encode_kitti_disparity(clipped, keep)),
+        names["disparity_color"]: encode_png(colorize_disparity(disparity, valid=keep, max_disparity=max_disparity)),
+    }
+    for kind in ("aleatoric", "epistemic"):
+        values = getattr(prediction, kind).astype(np.float32)
+        contents[names[f"{kind}_pfm"]] = encode_pfm(values)
+        contents[names[f"{kind}_npy"]] = encode_npy(values)
+        contents[names[f"{kind}_color"]] = encode_png(colorize_uncertainty(values))
+    return contents
+
+
+# ----------------------------------------------------------------------------- running the model
+def _pad_to(images: np.ndarray, min_size: tuple[int, int]) -> np.ndarray:
+    """(B, H, W, 3) padded right/bottom by edge replication to at least ``min_size``."""
+    height, width = images.shape[1:3]
+    pad_h, pad_w = max(0, min_size[0] - height), max(0, min_size[1] - width)
+    if not (pad_h or pad_w):
+        return images
+    return np.pad(images, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
+
+
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+@torch.inference_mode()
+def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: torch.device,
+              preprocess: ImagePreprocess = imagenet_preprocess) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Fused δ, aleatoric and epistemic maps of a batch of pairs.
+
+    Args:
+        model: an evidential model whose output has ``.fused`` (a NIG with (B, H, W) fields), e.g.
+            :class:`~evidential_fusion.compose.EvidentialFusion`; it should be in eval mode.
+        left, right: (B, H, W, 3) uint8 RGB.
+    Returns:
+        (disparity, aleatoric, epistemic) float32 (B, H, W) NumPy arrays and the model time in seconds.
+    """
+    height, width = left.shape[1:3]
+    min_size = tuple(getattr(model, "min_input_size", (1, 1)))
+    inputs = [preprocess(_pad_to(images, min_size)).to(device) for images in (left, right)]
+    _synchronize(device)
+    started = time.perf_counter()
+    output = model(*inputs)
+    _synchronize(device)
+    elapsed = time.perf_counter() - started
+    fused = output.fused.float()
+    maps = [value[:, :height, :width].detach().cpu().numpy().astype(np.float32)
+            for value in (fused.delta, fused.aleatoric, fused.epistemic)]
+    return maps[0], maps[1], maps[2], elapsed
+
+
+def plan_batches(pairs: Sequence[StereoPairFiles], sizes: Mapping[str, tuple[int, int]],
+                 batch_size: int) -> list[list[StereoPairFiles]]:
+    """Group pairs of equal size (first-seen order of sizes, input order inside a size) into batches."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    by_size: dict[tuple[int, int], list[StereoPairFiles]] = {}
+    for pair in pairs:
+        by_size.setdefault(sizes[pair.name], []).append(pair)
+    return [group[i:i + batch_size] for group in by_size.values() for i in range(0, len(group), batch_size)]
+
+
+def validate_prediction_inputs(
+    left: str | os.PathLike,
+    right: str | os.PathLike,
+    output_dir: str | os.PathLike,
+    *,
+    batch_size: int = 1,
+    device: str | torch.device | None = "auto",
+    max_uncertainty: float | None = None,
+    uncertainty_kind: str = "variance",
+) -> tuple[list[StereoPairFiles], dict[str, tuple[int, int]], torch.device]:
+    """Check every input of :func:`predict_files` and write nothing.
+
+    Returns:
+        (pairs, name → (H, W), device).
+
+    Raises:
+        PredictionInputError: with one line for every problem found (options, device, pairs, images,
+            output folder).
+    """
+    problems: list[str] = []
+    if uncertainty_kind not in UNCERTAINTY_KINDS:
+        problems.append(f"uncertainty kind must be one of {', '.join(UNCERTAINTY_KINDS)}, got {uncertainty_kind!r}")
+    if max_uncertainty is not None and not max_uncertainty >= 0:
+        problems.append(f"the uncertainty threshold must be a number >= 0, got {max_uncertainty}")
+    if batch_size < 1:
+        problems.append(f"batch size must be >= 1, got {batch_size}")
+    torch_device = torch.device("cpu")
+    try:
+        torch_device = resolve_device(device)
+    except ValueError as err:
+        problems.append(str(err))
+    pairs: list[StereoPairFiles] = []
+    sizes: dict[str, tuple[int, int]] = {}
+    pairs, pairing_problems = match_pairs(left, right)
+    problems += pairing_problems
+    try:
+        sizes = check_pairs(pairs)
+    except PredictionInputError as err:
+        problems += err.problems
+    try:
+        check_output_dir(output_dir)
+    except PredictionInputError as err:
+        problems += err.problems
+    if problems:
+        raise PredictionInputError(problems)
+    return pairs, sizes, torch_device
+
+
+@dataclass
+class PredictionReport:
+    """What :func:`predict_files` did: files per pair and timings (seconds)."""
+
+    output_dir: Path
+    device: str
+    files: dict[str, list[Path]] = field(default_factory=dict)
+    model_seconds: dict[str, float] = field(default_factory=dict)
+    total_seconds: float = 0.0
+
+    @property
+    def num_pairs(self) -> int:
+        return len(self.files)
+
+
+def predict_files(
+    model: nn.Module | Callable[[], nn.Module],
+    left: str | os.PathLike,
+    right: str | os.PathLike,
+    output_dir: str | os.PathLike,
+    *,
+    batch_size: int = 1,
+    device: str | torch.device | None = "auto",
+    preprocess: ImagePreprocess = imagenet_preprocess,
+    max_uncertainty: float | None = None,
+    uncertainty_kind: str = "variance",
+    max_disparity: float | None = None,
+    log: Log | None = print,
+) -> PredictionReport:
+    """Predict every pair that ``left``/``right`` name and write its outputs to ``output_dir``.
+
+    Args:
+        model: evidential model (see :func:`run_model`), or a function returning one, called only once
+            every input has been checked (so a slow model build never delays an input error); it is
+            moved to ``device`` and put in eval mode.
+        left, right: two files, two folders or two glob patterns (see :func:`find_pairs`).
+        output_dir: created if missing (only after every input has been checked).
+        batch_size: pairs per forward pass (pairs of the same size only).
+        device: ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"``.
+        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input.
+        max_uncertainty: confidence filter threshold (px²) on ``uncertainty_kind``; None = no filter.
+        max_disparity: top of the disparity colour scale (default: each map's largest value).
+        log: where progress and timing lines go (None: silent).
+
+    Raises:
+        PredictionInputError: any bad input (all reported together); nothing has been written then.
+    """
+    started = time.perf_counter()
+    pairs, sizes, torch_device = validate_prediction_inputs(
+        left, right, output_dir, batch_size=batch_size, device=device, max_uncertainty=max_uncertainty,
+        uncertainty_kind=uncertainty_kind)
+    if not isinstance(model, nn.Module):
+        model = model()
+
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    model = model.to(torch_device).eval()
+    report = PredictionReport(output_dir=out, device=str(torch_device))
+    batches = plan_batches(pairs, sizes, batch_size)
+    done = 0
+    for batch in batches:
+        lefts = np.stack([read_rgb(p.left) for p in batch])
+        rights = np.stack([read_rgb(p.right) for p in batch])
+        disparity, aleatoric, epistemic, seconds = run_model(model, lefts, rights, torch_device, preprocess)
+        for index, pair in enumerate(batch):
+            keep = confidence_mask(aleatoric[index], epistemic[index], max_uncertainty, uncertainty_kind)
+            prediction = PairPrediction(disparity[index], aleatoric[index], epistemic[index], keep)
+            contents = encode_prediction(prediction, pair.name, max_disparity)
+            report.files[pair.name] = write_files_atomically({out / n: c for n, c in contents.items()})
+            report.model_seconds[pair.name] = seconds / len(batch)
+            done += 1
+            if log is not None:
+                height, width = sizes[pair.name]
+                kept = f", {100 * keep.mean():.1f}% kept" if max_uncertainty is not None else ""
+                log(f"[{done}/{len(pairs)}] {pair.name}: {height}x{width}, model {seconds / len(batch):.2f} s"
+                    f"{kept}")
+    report.total_seconds = time.perf_counter() - started
+    if log is not None:
+        model_total = sum(report.model_seconds.values())
+        log(f"predicted {report.num_pairs} pair(s) on {report.device} in {report.total_seconds:.2f} s "
+            f"(model {model_total:.2f} s, {model_total / max(1, report.num_pairs):.2f} s per pair); "
+            f"outputs in {out}")
+    return report
+
+
