@@ -26,9 +26,10 @@ from evidential_fusion.data.middlebury import (
     read_nocc_mask,
     read_pfm_disparity,
 )
+from evidential_fusion.data.normalize import IMAGENET_MEAN, IMAGENET_STD, normalize_images
 from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.data.pfm import encode_pfm, parse_pfm, read_pfm, write_pfm
-from evidential_fusion.data.sample import IMAGENET_MEAN, IMAGENET_STD, StereoSample, collate_stereo
+from evidential_fusion.data.sample import StereoSample, collate_stereo
 from evidential_fusion.data.synthetic import (
     InfiniteSyntheticStereoDataset,
     SyntheticScene,
@@ -81,6 +82,7 @@ __all__ = [
     "left_out_of_view",
     "load_middlebury_scene",
     "load_sample",
+    "normalize_images",
     "occlusion_from_consistency",
     "parse_middlebury_calib",
     "parse_pfm",

@@ -30,8 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+from .normalize import IMAGENET_MEAN, IMAGENET_STD, normalize_images
 
 _IMAGE_FIELDS = ("left", "right")
 _MAP_FIELDS = ("disparity", "valid", "occlusion", "disparity_right", "valid_right", "occlusion_right")
@@ -113,10 +112,10 @@ class StereoSample:
         """Torch view of one sample (no batch dimension).
 
         Returns:
-            ``left``/``right``: (3, H, W) float32, ``(x/255 − mean)/std`` if ``normalize`` else
-            ``x/255``; ``disp``/``disp_right``: (H, W) float32; ``valid``/``occ_mask``/
-            ``valid_right``/``occ_mask_right``: (H, W) bool; ``meta``: the dict. Absent fields are
-            left out.
+            ``left``/``right``: (3, H, W) float32, :func:`~.normalize.normalize_images` (the official,
+            bit-exact ImageNet normalisation) if ``normalize`` else ``x/255``; ``disp``/``disp_right``:
+            (H, W) float32; ``valid``/``occ_mask``/``valid_right``/``occ_mask_right``: (H, W) bool;
+            ``meta``: the dict. Absent fields are left out.
         """
         out: dict[str, Any] = {name: _image_to_tensor(getattr(self, name), normalize, mean, std)
                                for name in _IMAGE_FIELDS}
@@ -129,12 +128,10 @@ class StereoSample:
 
 
 def _image_to_tensor(image: np.ndarray, normalize: bool, mean: Sequence[float], std: Sequence[float]) -> Tensor:
-    tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+    tensor = torch.from_numpy(np.ascontiguousarray(image))
     if normalize:
-        mean_t = torch.tensor(mean, dtype=torch.float32).view(3, 1, 1)
-        std_t = torch.tensor(std, dtype=torch.float32).view(3, 1, 1)
-        tensor = (tensor - mean_t) / std_t
-    return tensor
+        return normalize_images(tensor, mean, std)[0]
+    return tensor.permute(2, 0, 1).float() / 255.0
 
 
 def collate_stereo(samples: Sequence[StereoSample], normalize: bool = True) -> dict[str, Any]:

@@ -49,8 +49,8 @@ from torch import Tensor, nn
 from evidential_fusion.data.errors import DataFormatError
 from evidential_fusion.data.image_io import read_rgb
 from evidential_fusion.data.kitti_png import KITTI_DISPARITY_SCALE, encode_kitti_disparity
+from evidential_fusion.data.normalize import normalize_images
 from evidential_fusion.data.pfm import encode_pfm
-from evidential_fusion.data.sample import IMAGENET_MEAN, IMAGENET_STD
 from evidential_fusion.viz import colorize_disparity, colorize_uncertainty
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
@@ -72,12 +72,9 @@ class PredictionInputError(ValueError):
 
 # ----------------------------------------------------------------------------- preprocessing
 def imagenet_preprocess(images: np.ndarray) -> Tensor:
-    """(B, H, W, 3) uint8 RGB → (B, 3, H, W) float32 ``(x/255 − mean)/std`` with ImageNet statistics
-    (the convention of :meth:`~evidential_fusion.data.sample.StereoSample.to_tensors`)."""
-    tensor = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 255.0
-    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(1, 3, 1, 1)
-    std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(1, 3, 1, 1)
-    return ((tensor - mean) / std).contiguous()
+    """(B, H, W, 3) uint8 RGB → (B, 3, H, W) float32 with the official ImageNet normalisation
+    (:func:`evidential_fusion.data.normalize.normalize_images`, as ``StereoSample.to_tensors``)."""
+    return normalize_images(np.ascontiguousarray(images))
 
 
 def resolve_device(spec: str | torch.device | None) -> torch.device:
