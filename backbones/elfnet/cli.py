@@ -466,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(evaluate_cmd)
 
     demo = commands.add_parser("demo", help="run on the bundled Motorcycle pair: one picture and a table")
-    demo.add_argument("-o", "--output", default="elfnet_demo.png", help="picture to write (.png)")
+    demo.add_argument("-o", "--output", default="out/demo.png", help="picture to write (.png)")
     demo.add_argument("--scale", type=float, default=0.25,
                       help="resize the 500x741 pair by this factor first (default 0.25: 125x185, quick on a CPU)")
     demo.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop after scaling")
