@@ -315,6 +315,15 @@ def test_relative_attention_matches_dense_formula(cross, causal, rows_per_chunk,
     torch.testing.assert_close(out, expected_out, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(fast, expected_out, rtol=1e-5, atol=1e-5)
     assert no_raw is None
+    # gradients flow through the positional bias too (fused path: into the attention mask)
+    weights = torch.randn_like(expected_out)
+    params = (attn.in_proj_weight, attn.in_proj_bias, query)
+    query.requires_grad_(True)
+    ours = torch.autograd.grad((attn(query, other if cross else None, table, causal)[0] * weights).sum(), params)
+    dense_out, _ = _dense_relative_attention(attn, query, other if cross else query, table, causal)
+    expected = torch.autograd.grad((dense_out * weights).sum(), params)
+    for grad, want in zip(ours, expected):
+        torch.testing.assert_close(grad, want, rtol=1e-4, atol=1e-5)
 
 
 def test_position_table_rows_are_offsets():
