@@ -8,7 +8,10 @@ PY     := $(VENV)/bin/python
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint format bench clean
+TIMM_VENV  ?= .venv-timm
+TIMM_STAMP := $(TIMM_VENV)/.installed
+
+.PHONY: demo test test-main test-timm weights lint format bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,9 +23,26 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) examples/elfnet.py demo
 
-test: $(STAMP)
+# The whole suite: lint, the main tests (after fetching the public PSMNet weights they use), and the
+# timm-encoder tests in their own environment (timm needs torchvision, which needs torch 2.14.1).
+test: test-main test-timm
+
+test-main: $(STAMP) weights
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
+
+weights: $(STAMP)
+	$(PY) -m backbones.psmnet
+
+$(TIMM_STAMP): pyproject.toml
+	$(PYTHON) -m venv $(TIMM_VENV)
+	$(TIMM_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(TIMM_VENV)/bin/python -m pip install --quiet torch==2.14.1 torchvision==0.29.1
+	$(TIMM_VENV)/bin/python -m pip install --quiet -e ".[timm,test,sample]"
+	touch $(TIMM_STAMP)
+
+test-timm: $(TIMM_STAMP)
+	EVIDENTIAL_FUSION_REQUIRE_TIMM=1 $(TIMM_VENV)/bin/python -m pytest tests/backbones/test_timm_gwc.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -34,4 +54,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) $(TIMM_VENV) .pytest_cache .ruff_cache .hypothesis

@@ -31,6 +31,7 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp_name, 0o666 & ~_current_umask())  # mkstemp's 0600 → the usual permissions
         with os.fdopen(handle, "wb") as stream:
             torch.save(obj, stream)
             stream.flush()
@@ -40,6 +41,12 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
         Path(tmp_name).unlink(missing_ok=True)
         raise
     return path
+
+
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def load_safely(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Any:

@@ -54,7 +54,9 @@ class CrossAttentionLayer(nn.Module):
 class Transformer(nn.Module):
     """``num_layers`` × (self attention on both images, cross attention between them).
 
-    ``norm`` exists for checkpoint compatibility only (the official forward never applies it).
+    ``norm`` exists for checkpoint compatibility only (the official forward never applies it); its
+    parameters are frozen so that optimisers and DistributedDataParallel see no parameter without a
+    gradient.
     """
 
     def __init__(
@@ -63,7 +65,7 @@ class Transformer(nn.Module):
         super().__init__()
         self.self_attn_layers = nn.ModuleList([SelfAttentionLayer(hidden_dim, num_heads) for _ in range(num_layers)])
         self.cross_attn_layers = nn.ModuleList([CrossAttentionLayer(hidden_dim, num_heads) for _ in range(num_layers)])
-        self.norm = nn.LayerNorm(hidden_dim)
+        self.norm = nn.LayerNorm(hidden_dim).requires_grad_(False)
         self.gradient_checkpointing = gradient_checkpointing
 
     def _run(self, layer: nn.Module, *args):

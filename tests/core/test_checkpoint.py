@@ -28,6 +28,9 @@ def test_atomic_save_round_trip_and_no_partial_file_on_failure(tmp_path, monkeyp
     path = tmp_path / "ckpt.pt"
     save_atomic({"state_dict": {"w": torch.ones(2)}}, path)
     assert torch.equal(load_safely(path)["state_dict"]["w"], torch.ones(2))
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # ordinary permissions, not mkstemp's 0600
 
     def broken_save(obj, stream):
         stream.write(b"partial")

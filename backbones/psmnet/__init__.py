@@ -1,0 +1,69 @@
+"""PSMNet (stacked hourglass) as an evidential branch, registered as the backbone ``"psmnet"``.
+
+    from evidential_fusion import create_backbone
+    branch = create_backbone("psmnet", pretrained=True)   # public KITTI 2015 weights + trained head
+    out = branch(left, right)                             # BranchOutput, out.nig fields (B, H, W)
+
+``pretrained=True`` fetches the weights on first use (see :mod:`.weights`); nothing is downloaded on
+import.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from evidential_fusion.registry import register_backbone
+
+from .checkpoint import BUNDLED_HEAD_PATH, load_evidence_head, load_official_weights
+from .model import EvidentialPSMNet
+from .network import PSMNet, PSMNetVolumes, soft_argmin_disparity
+from .weights import fetch_kitti2015_weights
+
+PathLike = str | os.PathLike
+
+
+@register_backbone("psmnet")
+def build_psmnet(
+    pretrained: bool | PathLike = False,
+    head: bool | PathLike | None = None,
+    cache_dir: PathLike | None = None,
+    download: bool = True,
+    **config: Any,
+) -> EvidentialPSMNet:
+    """Build :class:`EvidentialPSMNet` and optionally load weights.
+
+    Args:
+        pretrained: ``True`` for the public KITTI 2015 weights (fetched into the cache on first use),
+            a path to a checkpoint in the public format, or ``False`` for random initialisation.
+        head: evidence-head weights: ``None`` (default) loads the head shipped with this package when
+            ``pretrained is True`` and leaves it freshly initialised otherwise; ``True`` always loads the
+            shipped head, ``False`` never does, a path loads a file from ``save_evidence_head``.
+        cache_dir, download: passed to :func:`~.weights.fetch_kitti2015_weights` when ``pretrained is True``.
+        **config: :class:`EvidentialPSMNet` arguments (``max_disp``, ``head_channels``, ``min_evidence``,
+            ``freeze_psmnet``).
+    """
+    branch = EvidentialPSMNet(**config)
+    if pretrained is True:
+        load_official_weights(branch.psmnet, fetch_kitti2015_weights(cache_dir, download=download))
+    elif pretrained:
+        load_official_weights(branch.psmnet, pretrained)
+    if head is None:  # the shipped head was trained on top of the public KITTI 2015 weights
+        head = pretrained is True
+    if head is True:
+        load_evidence_head(branch.evidence_head, BUNDLED_HEAD_PATH)
+    elif head is not False:
+        load_evidence_head(branch.evidence_head, head)
+    return branch
+
+
+__all__ = [
+    "EvidentialPSMNet",
+    "PSMNet",
+    "PSMNetVolumes",
+    "build_psmnet",
+    "fetch_kitti2015_weights",
+    "load_evidence_head",
+    "load_official_weights",
+    "soft_argmin_disparity",
+]
