@@ -1,0 +1,263 @@
+"""Speed, memory and FLOP efficiency of ELFNet (seed-0 reference weights, a real Motorcycle crop).
+
+    python benchmarks/elfnet_speed.py --sizes 128x256,256x512 --threads 2
+    python benchmarks/elfnet_speed.py --sizes 128x256 --train-step
+    python benchmarks/elfnet_speed.py --sizes 256x512 --batch 4 --bf16
+
+Every configuration runs in a fresh subprocess, so its peak RSS is its own. Each prints one JSON line
+(``"kind": "measurement"``) and a table follows. Fields:
+
+* ``median_s``: median wall time of ``--repeats`` runs after ``--warmup`` runs; ``per_pair_s`` divides
+  it by the batch; ``cpu_s``: the matching median process CPU time (user + system; on a shared machine
+  it shows how much of the wall time the process really ran);
+* ``peak_rss_gb``: peak resident memory of the process; ``model_rss_gb``: after building the model
+  and inputs, before the first run;
+* ``gflop``: FLOPs of one run counted by ``torch.utils.flop_counter.FlopCounterMode`` (a multiply-add
+  is 2 FLOPs; convolutions, matmuls and attention only); ``gflops``: gflop / median_s;
+  ``sgemm_fraction``: gflops over this machine's sgemm rate, measured first with the same threads;
+* ``evidential_share``: fraction of the forward spent in the evidential parts (NIG heads, ⊕, and for
+  a training step the evidential losses), from timers around those modules and functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+
+# ----------------------------------------------------------------------------- sgemm rate
+
+
+def sgemm_gflops(threads: int, size: int = 2048, repeats: int = 5) -> float:
+    """Best-of-``repeats`` float32 matmul rate (GFLOP/s) of a size×size×size product."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - start)
+    return 2 * size**3 / best / 1e9
+
+
+# ----------------------------------------------------------------------------- evidential timers
+
+
+class SectionTimer:
+    """Accumulates wall time of named sections (forward hooks on modules, wrappers on functions)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._depth = 0
+
+    @contextmanager
+    def section(self, name: str) -> Iterator[None]:
+        outermost = self._depth == 0  # nested sections (⊕ inside a head) are counted once
+        self._depth += 1
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._depth -= 1
+            if outermost:
+                self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+
+    def wrap(self, name: str, function: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            with self.section(name):
+                return function(*args, **kwargs)
+
+        return timed
+
+    def attach(self, name: str, module: nn.Module) -> None:
+        module.forward = self.wrap(name, module.forward)  # type: ignore[method-assign]
+
+
+def instrument_evidential_parts(model: nn.Module, loss: nn.Module | None) -> SectionTimer:
+    """Time the NIG heads, the ⊕ fusions and (when given) the evidential losses of ELFNet."""
+    import backbones.pcwnet.model as pcwnet_model
+    from backbones.sttr.uncertainty_head import UncertaintyHead
+    from evidential_fusion.fusion import MoNIG
+    from evidential_fusion.heads import CostVolumeNIGHead, NIGActivation
+
+    timer = SectionTimer()
+    for module in model.modules():
+        if isinstance(module, CostVolumeNIGHead | UncertaintyHead | NIGActivation):
+            timer.attach("heads", module)
+        elif isinstance(module, MoNIG):
+            timer.attach("fusion", module)
+    pcwnet_model.fuse_stages = timer.wrap("fusion", pcwnet_model.fuse_stages)
+    if loss is not None and hasattr(loss, "uncertainty"):
+        timer.attach("losses", loss.uncertainty)
+    return timer
+
+
+# ----------------------------------------------------------------------------- one configuration
+
+
+def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
+    """Build, warm up and time one configuration in this process; returns the measurement."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from backbones.elfnet import ELFNetLoss, build_elfnet
+    from benchmarks.inputs import make_inputs, parse_size
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    height, width = parse_size(args.size)
+    model = build_elfnet(reference_seed=0)
+    loss_fn = ELFNetLoss() if args.train_step else None
+    inputs = make_inputs(height, width, args.batch)
+    targets = inputs.targets()
+    model.train(args.train_step)
+    timer = instrument_evidential_parts(model, loss_fn)
+    autocast = torch.autocast(inputs.left.device.type, dtype=torch.bfloat16, enabled=args.bf16)
+
+    def once() -> None:
+        if args.train_step:
+            model.zero_grad(set_to_none=True)
+            with autocast:
+                output = model(inputs.left, inputs.right, **targets)
+                loss = loss_fn(output, **targets)["aggregated"]
+            loss.backward()
+        else:
+            with torch.no_grad(), autocast:
+                model(inputs.left, inputs.right)
+
+    model_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    counter = FlopCounterMode(display=False)
+    with counter:
+        once()  # the first warm-up run also counts the FLOPs
+    for _ in range(args.warmup - 1):
+        once()
+    walls, cpus, shares = [], [], []
+    for _ in range(args.repeats):
+        timer.seconds.clear()
+        wall, cpu = time.perf_counter(), time.process_time()
+        once()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+        shares.append({k: v / walls[-1] for k, v in timer.seconds.items()})
+    median = statistics.median(walls)
+    gflop = counter.get_total_flops() / 1e9
+    share = {k: statistics.median(s.get(k, 0.0) for s in shares) for k in ("heads", "fusion", "losses")}
+    return {
+        "kind": "measurement",
+        "mode": "train_step" if args.train_step else "forward",
+        "size": args.size,
+        "batch": args.batch,
+        "dtype": "bf16-autocast" if args.bf16 else "fp32",
+        "threads": args.threads,
+        "median_s": round(median, 4),
+        "per_pair_s": round(median / args.batch, 4),
+        "times_s": [round(t, 4) for t in walls],
+        "cpu_s": round(statistics.median(cpus), 4),
+        "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 3),
+        "model_rss_gb": round(model_rss, 3),
+        "gflop": round(gflop, 2),
+        "gflops": round(gflop / median, 2),
+        "evidential_share": {k: round(v, 5) for k, v in share.items()},
+        "evidential_share_total": round(sum(share.values()), 5),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def configurations(args: argparse.Namespace) -> list[list[str]]:
+    """One worker command line per (size, dtype)."""
+    dtypes = [False, True] if args.bf16 == "both" else [args.bf16 == "on"]
+    common = ["--threads", str(args.threads), "--repeats", str(args.repeats), "--warmup", str(args.warmup)]
+    out = []
+    for size in args.sizes.split(","):
+        for bf16 in dtypes:
+            command = ["--worker", "--size", size, "--batch", str(args.batch), *common]
+            command += ["--train-step"] * args.train_step + ["--bf16"] * bf16
+            out.append(command)
+    return out
+
+
+def print_table(rows: list[dict[str, Any]], sgemm: float) -> None:
+    header = (
+        f"{'mode':10s} {'size':>8s} {'B':>2s} {'dtype':>13s} {'median s':>9s} {'per pair':>9s} {'cpu s':>7s} "
+        f"{'peak GB':>8s} {'GFLOP':>8s} {'GFLOP/s':>8s} {'% sgemm':>8s} {'evid %':>7s}"
+    )
+    cpu = platform.processor() or platform.machine()
+    print(f"\nsgemm: {sgemm:.1f} GFLOP/s; load average {os.getloadavg()[0]:.2f}; {cpu}")
+    print(header)
+    print("-" * len(header))
+    for r in rows:
+        if "error" in r:
+            print(f"{r['command']}: {r['error']}")
+            continue
+        print(
+            f"{r['mode']:10s} {r['size']:>8s} {r['batch']:>2d} {r['dtype']:>13s} {r['median_s']:9.3f} "
+            f"{r['per_pair_s']:9.3f} {r['cpu_s']:7.2f} {r['peak_rss_gb']:8.3f} {r['gflop']:8.1f} "
+            f"{r['gflops']:8.1f} {100 * r['sgemm_fraction']:8.1f} {100 * r['evidential_share_total']:7.2f}"
+        )
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", default="128x256,256x512", help="comma-separated HxW list")
+    parser.add_argument("--size", help=argparse.SUPPRESS)
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--train-step", action="store_true", help="forward + loss + backward in train mode")
+    parser.add_argument("--bf16", nargs="?", const="on", default="off",
+                        help="bf16 autocast: --bf16 (on), --bf16 both (fp32 and bf16), default off")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--warmup", type=int, default=1)
+    parser.add_argument("--timeout", type=float, default=900, help="seconds per configuration")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.worker:
+        args.bf16 = args.bf16 == "on"
+    return args
+
+
+def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
+    args = parse_args(argv)
+    if args.worker:
+        print(json.dumps(run_configuration(args)), flush=True)
+        return []
+    sgemm = sgemm_gflops(args.threads)
+    print(json.dumps({"kind": "sgemm", "threads": args.threads, "gflops": round(sgemm, 1)}), flush=True)
+    rows = []
+    for command in configurations(args):
+        full = [sys.executable, str(Path(__file__).resolve()), *command]
+        try:
+            done = subprocess.run(full, capture_output=True, text=True, timeout=args.timeout, check=True)
+            row = json.loads(done.stdout.strip().splitlines()[-1])
+            row["sgemm_fraction"] = round(row["gflops"] / sgemm, 4)
+        except subprocess.TimeoutExpired:
+            row = {"kind": "skipped", "command": " ".join(command), "error": f"over {args.timeout:.0f} s"}
+        except subprocess.CalledProcessError as error:
+            row = {"kind": "failed", "command": " ".join(command), "error": error.stderr.strip()[-500:]}
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    print_table(rows, sgemm)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
