@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .layers import conv_bn_2d, projection_head_2d, residual_stage, with_mish
+from .layers import activation_factory, conv_bn_2d, projection_head_2d, residual_stage, with_mish
 
 CORRELATION_CHANNELS = 320
 CONCAT_CHANNELS = 12
@@ -30,35 +30,72 @@ class PyramidFeatures:
     refine: Tensor
 
 
-class FeatureExtractor(nn.Module):
-    """Image (B, 3, H, W), H and W multiples of 16 → :class:`PyramidFeatures`."""
+PYRAMID_CHANNELS = (192, 256)  # layer5 (1/8) and layer7 (1/16) in ELFNet
+TRUNK_MODULES = ("firstconv", "layer1", "layer2", "layer3", "layer4")
 
-    def __init__(self) -> None:
+
+class FeatureExtractor(nn.Module):
+    """Image (B, 3, H, W), H and W multiples of 16 → :class:`PyramidFeatures`.
+
+    Args:
+        trunk_activation: activation of the trunk up to 1/4 resolution (:data:`TRUNK_MODULES`),
+            ``"mish"`` as in PCWNet, or ``"relu"``: the trunk is then exactly PSMNet's (and GwcNet's)
+            first five stages, so their pretrained weights load into it unchanged.
+        freeze_trunk: keep the trunk fixed: no gradients (it runs under ``no_grad``, storing no
+            activations), and its BatchNorms stay in eval mode when the model trains.
+        pyramid_channels: widths of ``layer5`` (1/8) and ``layer7`` (1/16); official (192, 256).
+    """
+
+    def __init__(
+        self,
+        trunk_activation: str = "mish",
+        freeze_trunk: bool = False,
+        pyramid_channels: tuple[int, int] = PYRAMID_CHANNELS,
+    ) -> None:
         super().__init__()
+        act = activation_factory(trunk_activation)
+        self.freeze_trunk = bool(freeze_trunk)
         self.firstconv = with_mish(
-            conv_bn_2d(3, 32, 3, stride=2), conv_bn_2d(32, 32, 3), conv_bn_2d(32, 32, 3)
+            conv_bn_2d(3, 32, 3, stride=2), conv_bn_2d(32, 32, 3), conv_bn_2d(32, 32, 3), activation=act
         )
-        self.layer1 = residual_stage(32, 32, 3)
-        self.layer2 = residual_stage(32, 64, 16, stride=2)  # 1/4
-        self.layer3 = residual_stage(64, 128, 3)
-        self.layer4 = residual_stage(128, 128, 3, dilation=2)
-        self.layer5 = residual_stage(128, 192, 3, stride=2)  # 1/8
-        self.layer7 = residual_stage(192, 256, 3, stride=2)  # 1/16
+        self.layer1 = residual_stage(32, 32, 3, activation=act)
+        self.layer2 = residual_stage(32, 64, 16, stride=2, activation=act)  # 1/4
+        self.layer3 = residual_stage(64, 128, 3, activation=act)
+        self.layer4 = residual_stage(128, 128, 3, dilation=2, activation=act)
+        if len(pyramid_channels) != 2 or min(pyramid_channels) < 1:
+            raise ValueError(f"pyramid_channels must be two positive widths, got {pyramid_channels}")
+        eighth, sixteenth = (int(c) for c in pyramid_channels)
+        self.layer5 = residual_stage(128, eighth, 3, stride=2)  # 1/8
+        self.layer7 = residual_stage(eighth, sixteenth, 3, stride=2)  # 1/16
 
         quarter_channels = 64 + 128 + 128  # layer2, layer3 and layer4 side by side
-        self.gw2 = projection_head_2d(192, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
-        self.gw3 = projection_head_2d(256, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
+        self.gw2 = projection_head_2d(eighth, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
+        self.gw3 = projection_head_2d(sixteenth, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
         self.layer11 = projection_head_2d(quarter_channels, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
         self.layer_refine = with_mish(conv_bn_2d(quarter_channels, 128, 3), conv_bn_2d(128, REFINE_CHANNELS, 1))
         self.lastconv = projection_head_2d(quarter_channels, 128, CONCAT_CHANNELS)
-        self.concat2 = projection_head_2d(192, 128, CONCAT_CHANNELS)
-        self.concat3 = projection_head_2d(256, 128, CONCAT_CHANNELS)
+        self.concat2 = projection_head_2d(eighth, 128, CONCAT_CHANNELS)
+        self.concat3 = projection_head_2d(sixteenth, 128, CONCAT_CHANNELS)
+        if self.freeze_trunk:
+            for name in TRUNK_MODULES:
+                getattr(self, name).requires_grad_(False)
+
+    def train(self, mode: bool = True) -> FeatureExtractor:
+        super().train(mode)
+        if self.freeze_trunk:
+            for name in TRUNK_MODULES:
+                getattr(self, name).eval()
+        return self
+
+    def trunk(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Image (B, 3, H, W) → the 1/4-resolution outputs of ``layer2``, ``layer3`` and ``layer4``."""
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_trunk):
+            quarter_a = self.layer2(self.layer1(self.firstconv(image)))
+            quarter_b = self.layer3(quarter_a)
+            return quarter_a, quarter_b, self.layer4(quarter_b)
 
     def forward(self, image: Tensor) -> PyramidFeatures:
-        half = self.layer1(self.firstconv(image))
-        quarter_a = self.layer2(half)
-        quarter_b = self.layer3(quarter_a)
-        quarter_c = self.layer4(quarter_b)
+        quarter_a, quarter_b, quarter_c = self.trunk(image)
         eighth = self.layer5(quarter_c)
         sixteenth = self.layer7(eighth)
         quarter = torch.cat((quarter_a, quarter_b, quarter_c), dim=1)

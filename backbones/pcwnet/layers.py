@@ -11,7 +11,20 @@ BatchNorm uses PyTorch's defaults (eps 1e-5, momentum 0.1, running statistics in
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from torch import Tensor, nn
+
+ActivationFactory = Callable[[], nn.Module]
+ACTIVATIONS: dict[str, ActivationFactory] = {"mish": nn.Mish, "relu": nn.ReLU}
+
+
+def activation_factory(name: str) -> ActivationFactory:
+    """``"mish"`` (PCWNet's own) or ``"relu"`` (the PSMNet/GwcNet trunk) → a module constructor."""
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r}; choose one of {sorted(ACTIVATIONS)}") from None
 
 
 def same_padding(kernel_size: int, dilation: int = 1) -> int:
@@ -19,14 +32,17 @@ def same_padding(kernel_size: int, dilation: int = 1) -> int:
     return dilation * (kernel_size // 2)
 
 
-def with_mish(*blocks: nn.Module, activate_last: bool = True) -> nn.Sequential:
-    """``Sequential(block, Mish, block, Mish, ...)``: a Mish after every block (but the last when
-    ``activate_last=False``). Blocks then sit at the even indices 0, 2, 4, ..."""
+def with_mish(
+    *blocks: nn.Module, activate_last: bool = True, activation: ActivationFactory = nn.Mish
+) -> nn.Sequential:
+    """``Sequential(block, Mish, block, Mish, ...)``: an activation (Mish unless ``activation`` says
+    otherwise) after every block (but the last when ``activate_last=False``). Blocks then sit at the
+    even indices 0, 2, 4, ..."""
     modules: list[nn.Module] = []
     for index, block in enumerate(blocks):
         modules.append(block)
         if activate_last or index < len(blocks) - 1:
-            modules.append(nn.Mish())
+            modules.append(activation())
     return nn.Sequential(*modules)
 
 
@@ -83,15 +99,23 @@ def projection_head_2d(in_channels: int, hidden_channels: int, out_channels: int
 class BasicBlock(nn.Module):
     """Residual block: ``conv2(conv1(x)) + shortcut(x)``, with no activation after the sum.
 
-    ``conv1`` is a 3×3 conv-BN (stride ``stride``) followed by Mish, ``conv2`` a 3×3 conv-BN. The
-    shortcut is the identity, or a 1×1 conv-BN (``downsample``) when the stride or width changes.
+    ``conv1`` is a 3×3 conv-BN (stride ``stride``) followed by Mish (or ``activation``), ``conv2`` a
+    3×3 conv-BN. The shortcut is the identity, or a 1×1 conv-BN (``downsample``) when the stride or
+    width changes.
 
     Shapes: (B, C_in, H, W) → (B, C_out, H/stride, W/stride).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, stride: int = 1, dilation: int = 1) -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        stride: int = 1,
+        dilation: int = 1,
+        activation: ActivationFactory = nn.Mish,
+    ) -> None:
         super().__init__()
-        self.conv1 = with_mish(conv_bn_2d(in_channels, out_channels, 3, stride, dilation))
+        self.conv1 = with_mish(conv_bn_2d(in_channels, out_channels, 3, stride, dilation), activation=activation)
         self.conv2 = conv_bn_2d(out_channels, out_channels, 3, 1, dilation)
         self.downsample: nn.Module | None = None
         if stride != 1 or in_channels != out_channels:
@@ -103,11 +127,16 @@ class BasicBlock(nn.Module):
 
 
 def residual_stage(
-    in_channels: int, out_channels: int, num_blocks: int, stride: int = 1, dilation: int = 1
+    in_channels: int,
+    out_channels: int,
+    num_blocks: int,
+    stride: int = 1,
+    dilation: int = 1,
+    activation: ActivationFactory = nn.Mish,
 ) -> nn.Sequential:
     """``num_blocks`` BasicBlocks; only the first one strides and changes the width."""
-    blocks = [BasicBlock(in_channels, out_channels, stride, dilation)]
-    blocks += [BasicBlock(out_channels, out_channels, 1, dilation) for _ in range(num_blocks - 1)]
+    blocks = [BasicBlock(in_channels, out_channels, stride, dilation, activation)]
+    blocks += [BasicBlock(out_channels, out_channels, 1, dilation, activation) for _ in range(num_blocks - 1)]
     return nn.Sequential(*blocks)
 
 

@@ -36,8 +36,8 @@ from evidential_fusion.validation import validate_stereo_pair
 from .aggregation import Hourglass, PyramidHourglass, residual_body_3d, stage_classifier, stem_3d
 from .checkpointing import run_segment
 from .cost_volume import matching_volume
-from .features import CONCAT_CHANNELS, FeatureExtractor, PyramidFeatures
-from .refinement import RefinementNet, disparity_embedding, refinement_input
+from .features import CONCAT_CHANNELS, PYRAMID_CHANNELS, FeatureExtractor, PyramidFeatures
+from .refinement import REFINE_WIDTHS, RefinementNet, disparity_embedding, refinement_input
 
 SIZE_MULTIPLE = 16  # the 1/16 pyramid level and the hourglass strides need this
 NUM_GROUPS = 40
@@ -60,6 +60,11 @@ class PCWNetBranch(nn.Module):
         gradient_checkpointing: recompute the feature extractor, the 3-D aggregation, the stage
             heads and the refinement net during backward instead of storing their activations. Only active in
             training mode with autograd on; it changes no value and no BatchNorm statistic.
+        volume_channels: width of the 3-D aggregation (32 in ELFNet).
+        refine_widths: widths of the refinement net (see :class:`~.refinement.RefinementNet`).
+        pyramid_channels, trunk_activation, freeze_trunk: see :class:`~.features.FeatureExtractor` (``"relu"`` makes
+            the feature trunk PSMNet's, for initialising it from PSMNet weights; see
+            :func:`load_psmnet_trunk`).
     """
 
     min_input_size = (1, 1)
@@ -69,6 +74,11 @@ class PCWNetBranch(nn.Module):
         max_disp: int = 192,
         min_evidence: float = DEFAULT_MIN_EVIDENCE,
         gradient_checkpointing: bool = False,
+        volume_channels: int = VOLUME_CHANNELS,
+        refine_widths: tuple[int, ...] = REFINE_WIDTHS,
+        pyramid_channels: tuple[int, int] = PYRAMID_CHANNELS,
+        trunk_activation: str = "mish",
+        freeze_trunk: bool = False,
     ) -> None:
         super().__init__()
         if max_disp <= 0 or max_disp % SIZE_MULTIPLE:
@@ -77,17 +87,17 @@ class PCWNetBranch(nn.Module):
         self.gradient_checkpointing = bool(gradient_checkpointing)
         volume_in = NUM_GROUPS + 2 * CONCAT_CHANNELS
 
-        self.feature_extraction = FeatureExtractor()
-        self.dres0 = stem_3d(volume_in, VOLUME_CHANNELS)
-        self.dres1 = residual_body_3d(VOLUME_CHANNELS)
-        self.combine1 = PyramidHourglass(VOLUME_CHANNELS, volume_in)
-        self.dres2 = Hourglass(VOLUME_CHANNELS)
-        self.dres3 = Hourglass(VOLUME_CHANNELS)
-        self.classif0 = stage_classifier(VOLUME_CHANNELS)
-        self.classif1 = stage_classifier(VOLUME_CHANNELS)
-        self.classif2 = stage_classifier(VOLUME_CHANNELS)
+        self.feature_extraction = FeatureExtractor(trunk_activation, freeze_trunk, tuple(pyramid_channels))
+        self.dres0 = stem_3d(volume_in, volume_channels)
+        self.dres1 = residual_body_3d(volume_channels)
+        self.combine1 = PyramidHourglass(volume_channels, volume_in)
+        self.dres2 = Hourglass(volume_channels)
+        self.dres3 = Hourglass(volume_channels)
+        self.classif0 = stage_classifier(volume_channels)
+        self.classif1 = stage_classifier(volume_channels)
+        self.classif2 = stage_classifier(volume_channels)
         self.stage_head = CostVolumeNIGHead(max_disp=self.max_disp, min_evidence=min_evidence)
-        self.refinenet3 = RefinementNet()
+        self.refinenet3 = RefinementNet(widths=tuple(refine_widths))
         self.dispupsample = disparity_embedding()
         self.reset_parameters()
 

@@ -62,19 +62,29 @@ def refinement_input(
     return torch.cat((left_features - warped, left_features, disparity_embedding, disparity, correlation), 1)
 
 
-class RefinementNet(nn.Module):
-    """Dilated residual 2-D network: (B, 146, H, W) → the disparity residual (B, 1, H, W)."""
+REFINE_WIDTHS = (128, 96, 64, 32)  # the official widths of conv1-4, conv5, conv6 and conv7
 
-    def __init__(self, in_channels: int = REFINE_INPUT_CHANNELS) -> None:
+
+class RefinementNet(nn.Module):
+    """Dilated residual 2-D network: (B, 146, H, W) → the disparity residual (B, 1, H, W).
+
+    ``widths`` = (w, w5, w6, w7): channels of conv1-conv4, conv5, conv6 and conv7 (official
+    :data:`REFINE_WIDTHS`; it runs at full resolution, so narrower widths cut its cost quadratically).
+    """
+
+    def __init__(self, in_channels: int = REFINE_INPUT_CHANNELS, widths: tuple[int, ...] = REFINE_WIDTHS) -> None:
         super().__init__()
-        self.conv1 = with_mish(conv_bn_2d(in_channels, 128, 3))
-        self.conv2 = with_mish(conv_bn_2d(128, 128, 3))
-        self.conv3 = with_mish(conv_bn_2d(128, 128, 3, dilation=2))
-        self.conv4 = with_mish(conv_bn_2d(128, 128, 3, dilation=4))
-        self.conv5 = residual_stage(128, 96, 1, dilation=8)
-        self.conv6 = residual_stage(96, 64, 1, dilation=16)
-        self.conv7 = residual_stage(64, 32, 1)
-        self.conv8 = nn.Conv2d(32, 1, 3, padding=1, bias=False)
+        if len(widths) != 4 or min(widths) < 1:
+            raise ValueError(f"refinement widths must be 4 positive channel counts, got {widths}")
+        width, width5, width6, width7 = (int(w) for w in widths)
+        self.conv1 = with_mish(conv_bn_2d(in_channels, width, 3))
+        self.conv2 = with_mish(conv_bn_2d(width, width, 3))
+        self.conv3 = with_mish(conv_bn_2d(width, width, 3, dilation=2))
+        self.conv4 = with_mish(conv_bn_2d(width, width, 3, dilation=4))
+        self.conv5 = residual_stage(width, width5, 1, dilation=8)
+        self.conv6 = residual_stage(width5, width6, 1, dilation=16)
+        self.conv7 = residual_stage(width6, width7, 1)
+        self.conv8 = nn.Conv2d(width7, 1, 3, padding=1, bias=False)
 
     def forward(self, x: Tensor) -> Tensor:
         for layer in (self.conv1, self.conv2, self.conv3, self.conv4, self.conv5, self.conv6, self.conv7):
