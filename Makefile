@@ -11,7 +11,7 @@ STAMP  := $(VENV)/.installed
 TIMM_VENV  ?= .venv-timm
 TIMM_STAMP := $(TIMM_VENV)/.installed
 
-.PHONY: demo test test-main test-timm weights lint format bench clean
+.PHONY: demo test test-main test-timm weights default-model lint format bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,6 +33,12 @@ test-main: $(STAMP) weights
 
 weights: $(STAMP)
 	$(PY) -m backbones.psmnet
+
+# Retrain the shipped default model from scratch (ELFNet-lite on synthetic scenes, about 80 minutes
+# on 2 CPU cores) and export it to backbones/elfnet/default/. RUN is the run folder (resumable).
+RUN ?= runs/default
+default-model: weights
+	$(PY) -m backbones.elfnet.train_default --output-dir $(RUN) --export
 
 $(TIMM_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(TIMM_VENV)

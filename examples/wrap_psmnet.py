@@ -12,6 +12,7 @@ The whole user story with PSMNet and its public KITTI 2015 weights:
     python examples/wrap_psmnet.py                                  # shipped head
     python examples/wrap_psmnet.py --train --scenes 6 --epochs 3    # retrain a small head first
     python examples/wrap_psmnet.py --elfnet-checkpoint elfnet.tar   # also fuse with ELFNet by ⊕
+    python examples/wrap_psmnet.py --elfnet-checkpoint default --scale 0.5  # with the shipped default
     python examples/wrap_psmnet.py --output motorcycle_psmnet.json  # keep every number as JSON
 
 Runs on the CPU (about a minute per full-resolution forward pass) or on ``--device cuda``.
@@ -75,17 +76,20 @@ def build_model(args: argparse.Namespace) -> tuple[EvidentialFusion, dict]:
     # 4. Fusion through the core composition (any registered branches; ELFNet's two when available).
     branches: dict[str, torch.nn.Module] = {"psmnet": branch}
     if args.elfnet_checkpoint:
-        from backbones.elfnet import build_elfnet
+        from backbones.elfnet.cli import build_model as build_elfnet_model
 
-        elfnet = build_elfnet(checkpoint=args.elfnet_checkpoint)
+        checkpoint = None if args.elfnet_checkpoint == "default" else args.elfnet_checkpoint
+        elfnet = build_elfnet_model(checkpoint)  # "default": the project's shipped ELFNet-lite
         branches = {"pcwnet": elfnet.pcwnet, "sttr": elfnet.sttr, "psmnet": branch}
     return EvidentialFusion(branches), report
 
 
-def evaluate_on_motorcycle(model: EvidentialFusion, device: torch.device) -> dict[str, Any]:
+def evaluate_on_motorcycle(model: EvidentialFusion, device: torch.device, scale: float = 1.0) -> dict[str, Any]:
     """5. One forward pass; every output scored with the project's evaluator, plus the uncertainty
     summary this example reports (Pearson r of the predictive std, AUSE vs random and oracle)."""
-    sample = load_sample("motorcycle")
+    from backbones.elfnet.cli import rescale_sample
+
+    sample = rescale_sample(load_sample("motorcycle"), scale)
     view = sample.to_tensors()
     left, right = view["left"][None].to(device), view["right"][None].to(device)
     with torch.inference_mode():
@@ -98,7 +102,7 @@ def evaluate_on_motorcycle(model: EvidentialFusion, device: torch.device) -> dic
         predictions["elfnet"] = Prediction(elfnet.delta, elfnet)
     predictions["sgbm"] = Prediction(torch.from_numpy(sgbm_reference(sample.left, sample.right))[None])
     evaluator.update(truth, predictions)
-    result = evaluator.compute("Middlebury Motorcycle (scikit-image, 500×741)")
+    result = evaluator.compute(f"Middlebury Motorcycle (scikit-image, 500×741, run at {sample.height}×{sample.width})")
 
     scored, target = truth.scored, truth.disparity
     psmnet = output.branches["psmnet"]
@@ -140,14 +144,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train", action="store_true", help="retrain the evidence head instead of loading it")
     parser.add_argument("--scenes", type=int, default=6, help="synthetic training scenes (with --train)")
     parser.add_argument("--epochs", type=int, default=3, help="training epochs (with --train)")
-    parser.add_argument("--elfnet-checkpoint", default=None, help="an ELFNet checkpoint to fuse with")
+    parser.add_argument("--elfnet-checkpoint", default=None,
+                        help="an ELFNet checkpoint to fuse with, or 'default' for the project's default model")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="resize the pair first (0.5 suits the default ELFNet-lite, trained for 48 px)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--output", type=Path, default=None, help="write all numbers to this JSON file")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     model, head_report = build_model(args)
-    found = evaluate_on_motorcycle(model, torch.device(args.device))
+    found = evaluate_on_motorcycle(model, torch.device(args.device), args.scale)
     print_report(found)
     if args.output is not None:
         payload = {"evaluation": found["evaluation"].to_dict(), "psmnet_uncertainty": found["psmnet_uncertainty"],

@@ -18,9 +18,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +58,7 @@ from evidential_fusion.engine.predict import (
 from .preprocess import normalize_images
 
 MAX_DISPARITY = 192
+DEMO_SCALE = 0.5  # Motorcycle's disparities (7-60 px at 500x741) then fit the default model's 48-px range
 LABELS = {"pcwnet": "local (pcwnet)", "sttr": "global (sttr)", FUSED: "fused (ELFNet)", "sgbm": "OpenCV SGBM"}
 DEMO_COLUMNS = (
     Column("epe", "EPE (px)"),
@@ -63,10 +66,16 @@ DEMO_COLUMNS = (
     Column("d1", "D1-3px (%)", 100, "{:.2f}"),
     Column("aleatoric/ause", "AUSE al."),
     Column("epistemic/ause", "AUSE ep."),
+    Column("aleatoric/aurg", "AURG al."),
+    Column("epistemic/aurg", "AURG ep."),
     Column("aleatoric/pearson", "Pearson al."),
     Column("epistemic/pearson", "Pearson ep."),
 )
 DATASETS = ("motorcycle", "synthetic", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
+DEFAULT_MODEL_NOTICE = (
+    "weights: the project's default ELFNet-lite, trained on {trained_on} (backbones/elfnet/default/MODEL_CARD.md); "
+    "a reduced model trained on a CPU, not the paper's. Use --checkpoint elfnet_pretrain.tar for the official one."
+)
 REFERENCE_WEIGHTS_NOTICE = (
     "weights: deterministic reference weights (seed {seed}), NOT trained. They reproduce the official code "
     "numerically, so the numbers below check the pipeline, not ELFNet's accuracy; pass --checkpoint "
@@ -91,23 +100,66 @@ def _register_branches() -> None:
         importlib.import_module(module)
 
 
-def build_model(checkpoint: str | None, reference_seed: int = 0, log: Log | None = print) -> EvidentialFusion:
-    """ELFNet with ``checkpoint`` loaded, or with the reference weights of ``reference_seed``."""
+def build_model(checkpoint: str | None, reference_seed: int | None = None, log: Log | None = print) -> EvidentialFusion:
+    """The ELFNet to run: ``checkpoint`` (an official ``.tar``/``.pth``, a model file of this project
+    or an ``elfnet train`` checkpoint), else the reference weights of ``reference_seed`` when given,
+    else the shipped default model (:data:`~.pretrained.DEFAULT_MODEL`)."""
     from .model import build_elfnet
+    from .pretrained import DEFAULT_MODEL, is_model_file, load_model
 
     _register_branches()
     started = time.perf_counter()
+    if checkpoint is not None and reference_seed is not None:
+        raise UsageError("give either --checkpoint or --reference-seed, not both")
     if checkpoint is not None:
         if not Path(checkpoint).is_file():
             raise UsageError(f"checkpoint file not found: {checkpoint}")
-        model = build_elfnet(checkpoint=checkpoint)
+        if is_model_file(checkpoint):
+            model, _ = load_model(checkpoint)
+        elif is_training_checkpoint(checkpoint):
+            model = model_of_training_checkpoint(checkpoint)
+        else:
+            model = build_elfnet(checkpoint=checkpoint)
         note = f"weights: {checkpoint}"
-    else:
+    elif reference_seed is not None:
         model = build_elfnet(reference_seed=reference_seed)
         note = REFERENCE_WEIGHTS_NOTICE.format(seed=reference_seed)
+    else:
+        model, metadata = load_model(DEFAULT_MODEL)
+        note = DEFAULT_MODEL_NOTICE.format(trained_on=metadata.get("trained_on", "synthetic scenes"))
     if log is not None:
         log(f"{note} (model ready in {time.perf_counter() - started:.1f} s)")
     return model
+
+
+def is_training_checkpoint(path: str | os.PathLike) -> bool:
+    """Whether ``path`` holds an ``elfnet train`` checkpoint (training state of the engine)."""
+    from evidential_fusion.engine.state import load_training_state
+
+    try:
+        load_training_state(path)
+    except CheckpointError:
+        return False
+    return True
+
+
+def model_of_training_checkpoint(path: str | os.PathLike) -> EvidentialFusion:
+    """The ELFNet of an ``elfnet train`` checkpoint, in whichever known configuration (official or
+    ELFNet-lite) its tensor shapes fit."""
+    from evidential_fusion.checkpoint import compare_keys
+
+    from .lite import LITE_CONFIG
+    from .pretrained import build_from_config, model_state_of_training_checkpoint
+
+    state = model_state_of_training_checkpoint(path)
+    for config in ({"pcwnet": {}, "sttr": {}}, LITE_CONFIG):
+        model = build_from_config(config)
+        report = compare_keys(state, model.state_dict())
+        if not (report.missing or report.unexpected or report.mismatched):
+            model.load_state_dict(state)
+            return model.eval()
+    raise CheckpointError(f"{path}: a training checkpoint of neither the official ELFNet nor ELFNet-lite "
+                          f"configuration; export it with its configuration instead")
 
 
 # ----------------------------------------------------------------------------- sample resizing
@@ -228,8 +280,12 @@ def _open_dataset(args: argparse.Namespace) -> Any:
         from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset
 
         height, width = args.synthetic_size
-        return SyntheticStereoDataset(args.num_samples, SyntheticSceneConfig(height=height, width=width),
-                                      seed=args.seed)
+        low, high = args.synthetic_disparity
+        try:
+            config = SyntheticSceneConfig(height=height, width=width, disparity_range=(low, high))
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        return SyntheticStereoDataset(args.num_samples, config, seed=args.seed)
     if args.root is None:
         raise UsageError(f"--dataset {name} needs --root, the folder the dataset was unpacked into")
     from evidential_fusion import data
@@ -318,11 +374,32 @@ def run_demo(args: argparse.Namespace) -> int:
         raise UsageError(f"the demo writes a PNG picture; --output must end in .png, got {args.output}")
     check_output_dir(picture_path.parent)
     sample = demo_sample(args.scale, args.crop)
-    resized = " (--scale/--crop; the full pair takes minutes on a small CPU: --scale 1)" \
+    resized = f" (--scale {args.scale:g}" + (f", --crop {args.crop[0]}x{args.crop[1]}" if args.crop else "") + ")" \
         if args.scale != 1.0 or args.crop else ""
     print(f"ELFNet demo on Middlebury 2014 Motorcycle (500x741, bundled with scikit-image), run at "
           f"{sample.height}x{sample.width}{resized}")
     model = build_model(args.checkpoint, args.reference_seed).to(device).eval()
+    run = evaluate_demo(model, sample, device, sgbm_max_disparity=MAX_DISPARITY * args.scale)
+    write_files_atomically({picture_path: encode_png(demo_picture(sample, run.output))})
+    print(run.result.table(DEMO_COLUMNS))
+    print(f"ELFNet forward {run.model_seconds:.1f} s, SGBM {run.sgbm_seconds:.2f} s on {device}; picture: "
+          f"{picture_path}; total {time.perf_counter() - started:.1f} s")
+    return 0
+
+
+@dataclass
+class DemoRun:
+    """What the demo computed: the metrics (``result.summary[name]["pooled"]``), the model output."""
+
+    result: Any
+    output: Any
+    model_seconds: float
+    sgbm_seconds: float
+
+
+def evaluate_demo(model: EvidentialFusion, sample: StereoSample, device: torch.device,
+                  sgbm_max_disparity: float = MAX_DISPARITY) -> DemoRun:
+    """Run ``model`` and OpenCV SGBM on ``sample`` and score both branches, the fusion and SGBM."""
     evaluator = Evaluator(EvaluationConfig(max_disparity=MAX_DISPARITY), LABELS)
     truth = evaluator.ground_truth([sample], ["Motorcycle"])
     inputs = [elfnet_preprocess(image[None]).to(device) for image in (sample.left, sample.right)]
@@ -332,15 +409,10 @@ def run_demo(args: argparse.Namespace) -> int:
     model_seconds = time.perf_counter() - model_started
     evaluator.update(truth, predictions_from_output(output), model_seconds)
     sgbm_started = time.perf_counter()
-    sgbm = sgbm_disparity(sample.left, sample.right, MAX_DISPARITY * args.scale)
+    sgbm = sgbm_disparity(sample.left, sample.right, sgbm_max_disparity)
     sgbm_seconds = time.perf_counter() - sgbm_started
     evaluator.update(truth, {"sgbm": Prediction(torch.from_numpy(sgbm)[None])})
-    result = evaluator.compute("Motorcycle")
-    write_files_atomically({picture_path: encode_png(demo_picture(sample, output))})
-    print(result.table(DEMO_COLUMNS))
-    print(f"ELFNet forward {model_seconds:.1f} s, SGBM {sgbm_seconds:.2f} s on {device}; picture: {picture_path}; "
-          f"total {time.perf_counter() - started:.1f} s")
-    return 0
+    return DemoRun(evaluator.compute("Motorcycle"), output, model_seconds, sgbm_seconds)
 
 
 def _train_dataset(args: argparse.Namespace) -> tuple[Any, Callable | None]:
@@ -386,8 +458,15 @@ def run_train(args: argparse.Namespace) -> int:
     if args.resume not in (None, "latest") and not Path(args.resume).is_file():
         raise UsageError(f"training checkpoint to resume from not found: {args.resume}")
     dataset, augmentation = _train_dataset(args)
-    if args.checkpoint or args.from_reference:
-        model = build_model(args.checkpoint, args.reference_seed)
+    if args.model == "lite":
+        if args.checkpoint or args.from_reference:
+            raise UsageError("--model lite starts from PSMNet's trunk; --checkpoint/--from-reference are for "
+                             "the full ELFNet (resume a lite run with --resume)")
+        model = build_untrained_lite(args.seed, args.psmnet_trunk)
+    elif args.checkpoint:
+        model = build_model(args.checkpoint)
+    elif args.from_reference:
+        model = build_model(None, 0 if args.reference_seed is None else args.reference_seed)
     else:
         model = build_untrained_model(args.seed)
     result = train(model, build_objective(args.loss), dataset, config, resume=args.resume, transform=augmentation)
@@ -405,12 +484,34 @@ def build_untrained_model(seed: int) -> EvidentialFusion:
     return build_elfnet()
 
 
+def build_untrained_lite(seed: int, psmnet_trunk: str | None) -> EvidentialFusion:
+    """ELFNet-lite drawn from ``seed``, its PCWNet trunk loaded from PSMNet's KITTI 2015 weights
+    (``psmnet_trunk``, or the verified copy the PSMNet fetch step keeps in its cache)."""
+    from backbones.psmnet.weights import WeightsUnavailableError, fetch_kitti2015_weights
+
+    from .lite import build_elfnet_lite, load_psmnet_trunk
+
+    _register_branches()
+    torch.manual_seed(seed)
+    model = build_elfnet_lite()
+    if psmnet_trunk is None:
+        try:
+            psmnet_trunk = str(fetch_kitti2015_weights())
+        except WeightsUnavailableError as err:
+            raise UsageError(f"{err} (or pass --psmnet-trunk pretrained_model_KITTI2015.tar)") from None
+    elif not Path(psmnet_trunk).is_file():
+        raise UsageError(f"PSMNet checkpoint not found: {psmnet_trunk}")
+    load_psmnet_trunk(model, psmnet_trunk)
+    return model
+
+
 # ----------------------------------------------------------------------------- parser
 def _add_model_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("model")
     group.add_argument("--checkpoint", help="official ELFNet checkpoint (.tar/.pth) or one of `elfnet train`")
-    group.add_argument("--reference-seed", type=int, default=0,
-                       help="without --checkpoint: seed of the deterministic (untrained) reference weights")
+    group.add_argument("--reference-seed", type=int, default=None,
+                       help="instead of the default model: the deterministic (untrained) reference weights "
+                       "of this seed")
     group.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
 
 
@@ -423,6 +524,8 @@ def _add_dataset_options(parser: argparse.ArgumentParser, default: str | None) -
     group.add_argument("--resolution", default="Q", choices=("Q", "H", "F"), help="Middlebury 2014 resolution")
     group.add_argument("--num-samples", type=int, default=8, help="synthetic: number of scenes")
     group.add_argument("--synthetic-size", type=parse_size, default=(256, 512), metavar="HxW")
+    group.add_argument("--synthetic-disparity", type=float, nargs=2, default=(1.0, 64.0), metavar=("LOW", "HIGH"),
+                       help="synthetic: range of the scenes' disparities in pixels")
     group.add_argument("--seed", type=int, default=0)
 
 
@@ -467,8 +570,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = commands.add_parser("demo", help="run on the bundled Motorcycle pair: one picture and a table")
     demo.add_argument("-o", "--output", default="out/demo.png", help="picture to write (.png)")
-    demo.add_argument("--scale", type=float, default=0.25,
-                      help="resize the 500x741 pair by this factor first (default 0.25: 125x185, quick on a CPU)")
+    demo.add_argument("--scale", type=float, default=DEMO_SCALE,
+                      help=f"resize the 500x741 pair by this factor first (default {DEMO_SCALE}: 250x370, the "
+                      "scale the default model was trained for)")
     demo.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop after scaling")
     _add_model_options(demo)
 
@@ -491,6 +595,11 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--resume", help="a training checkpoint, or 'latest' in --output-dir")
     train_cmd.add_argument("--from-reference", action="store_true",
                            help="start from the reference weights instead of the branches' initialisation")
+    train_cmd.add_argument("--model", choices=("elfnet", "lite"), default="elfnet",
+                           help="elfnet: the official configuration; lite: the reduced ELFNet-lite "
+                           "(backbones/elfnet/lite.py), its PCWNet trunk from PSMNet's KITTI 2015 weights")
+    train_cmd.add_argument("--psmnet-trunk", metavar="TAR",
+                           help="--model lite: PSMNet checkpoint for the trunk (default: the fetch step's cache)")
     _add_model_options(train_cmd)
     return parser
 

@@ -46,9 +46,9 @@ def tiny(monkeypatch):
     """Replace the (slow) ELFNet build by the tiny model; records each build."""
     built = []
 
-    def fake_build_model(checkpoint, reference_seed=0, log=print):
+    def fake_build_model(checkpoint, reference_seed=None, log=print):
         built.append((checkpoint, reference_seed))
-        return tiny_elfnet(reference_seed)
+        return tiny_elfnet(0 if reference_seed is None else reference_seed)
 
     monkeypatch.setattr(cli, "build_model", fake_build_model)
     return built
@@ -73,7 +73,7 @@ def test_predict_on_the_motorcycle_pair_writes_every_file(tiny, motorcycle_pair,
     left, right = motorcycle_pair
     assert cli.main(["predict", str(left), str(right), "-o", str(tmp_path / "out"), "--device", "cpu"]) == 0
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(output_names("im0").values())
-    assert tiny == [(None, 0)]
+    assert tiny == [(None, None)]  # no --checkpoint, no --reference-seed: the shipped default model
     out = capsys.readouterr().out
     assert "[1/1] im0: 500x741" in out and "predicted 1 pair(s) on cpu" in out
 
@@ -163,7 +163,7 @@ def test_demo_writes_the_picture_and_prints_the_table(tiny, tmp_path, capsys):
     image = cv2.imread(str(picture))
     assert image is not None and image.shape[0] > 200 and image.shape[1] > 600
     out = capsys.readouterr().out
-    assert "run at 125x185" in out
+    assert "run at 250x370" in out
     for row in ("| local (pcwnet)", "| global (sttr)", "| fused (ELFNet)", "| OpenCV SGBM"):
         assert row in out
     for column in ("EPE (px)", "D1-1px (%)", "D1-3px (%)", "AUSE al.", "AUSE ep.", "Pearson al.", "Pearson ep."):
@@ -238,7 +238,7 @@ def test_real_elfnet_predicts_a_small_motorcycle_crop(tmp_path, capsys):
     write_rgb(tmp_path / "left.png", sample.left[window])
     write_rgb(tmp_path / "right.png", sample.right[window])
     assert cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "-o",
-                     str(tmp_path / "out"), "--device", "cpu"]) == 0
+                     str(tmp_path / "out"), "--device", "cpu", "--reference-seed", "0"]) == 0
     out = capsys.readouterr().out
     assert "reference weights (seed 0), NOT trained" in out
     disparity, _ = read_pfm(tmp_path / "out" / "left_disp.pfm")

@@ -107,3 +107,26 @@ def test_model_file_round_trip_in_fp16_and_clear_errors(tmp_path):
         load_model(other)
     with pytest.raises(CheckpointError, match="not found"):
         load_model(tmp_path / "missing.pt")
+
+
+def test_elfnet_commands_load_model_files_and_lite_training_checkpoints(tmp_path):
+    from backbones.elfnet import cli
+    from evidential_fusion.engine.config import TrainConfig
+    from evidential_fusion.engine.optim import build_optimizer, build_scheduler
+    from evidential_fusion.engine.state import Progress, build_training_state, save_training_state
+
+    torch.manual_seed(2)
+    model = build_elfnet_lite().eval()
+    model_file = export_model(model, LITE_CONFIG, tmp_path / "lite.pt")
+    from_file = cli.build_model(str(model_file), log=None)
+    assert from_file.branch("pcwnet").max_disp == 48
+
+    config = TrainConfig()
+    optimizer = build_optimizer(model, config)
+    payload = build_training_state(model, optimizer, build_scheduler(optimizer, config), Progress(), [{}])
+    training = save_training_state(payload, tmp_path / "step.pt")
+    from_training = cli.build_model(str(training), log=None)
+    for key, value in model.state_dict().items():
+        assert torch.equal(from_training.state_dict()[key], value), key
+    with pytest.raises(cli.UsageError, match="not both"):
+        cli.build_model(str(training), reference_seed=0, log=None)
