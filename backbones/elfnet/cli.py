@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
-import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -105,7 +104,7 @@ def build_model(checkpoint: str | None, reference_seed: int | None = None, log: 
     or an ``elfnet train`` checkpoint), else the reference weights of ``reference_seed`` when given,
     else the shipped default model (:data:`~.pretrained.DEFAULT_MODEL`)."""
     from .model import build_elfnet
-    from .pretrained import DEFAULT_MODEL, is_model_file, load_model
+    from .pretrained import DEFAULT_MODEL, load_any, load_model
 
     _register_branches()
     started = time.perf_counter()
@@ -114,12 +113,7 @@ def build_model(checkpoint: str | None, reference_seed: int | None = None, log: 
     if checkpoint is not None:
         if not Path(checkpoint).is_file():
             raise UsageError(f"checkpoint file not found: {checkpoint}")
-        if is_model_file(checkpoint):
-            model, _ = load_model(checkpoint)
-        elif is_training_checkpoint(checkpoint):
-            model = model_of_training_checkpoint(checkpoint)
-        else:
-            model = build_elfnet(checkpoint=checkpoint)
+        model = load_any(checkpoint)
         note = f"weights: {checkpoint}"
     elif reference_seed is not None:
         model = build_elfnet(reference_seed=reference_seed)
@@ -130,36 +124,6 @@ def build_model(checkpoint: str | None, reference_seed: int | None = None, log: 
     if log is not None:
         log(f"{note} (model ready in {time.perf_counter() - started:.1f} s)")
     return model
-
-
-def is_training_checkpoint(path: str | os.PathLike) -> bool:
-    """Whether ``path`` holds an ``elfnet train`` checkpoint (training state of the engine)."""
-    from evidential_fusion.engine.state import load_training_state
-
-    try:
-        load_training_state(path)
-    except CheckpointError:
-        return False
-    return True
-
-
-def model_of_training_checkpoint(path: str | os.PathLike) -> EvidentialFusion:
-    """The ELFNet of an ``elfnet train`` checkpoint, in whichever known configuration (official or
-    ELFNet-lite) its tensor shapes fit."""
-    from evidential_fusion.checkpoint import compare_keys
-
-    from .lite import LITE_CONFIG
-    from .pretrained import build_from_config, model_state_of_training_checkpoint
-
-    state = model_state_of_training_checkpoint(path)
-    for config in ({"pcwnet": {}, "sttr": {}}, LITE_CONFIG):
-        model = build_from_config(config)
-        report = compare_keys(state, model.state_dict())
-        if not (report.missing or report.unexpected or report.mismatched):
-            model.load_state_dict(state)
-            return model.eval()
-    raise CheckpointError(f"{path}: a training checkpoint of neither the official ELFNet nor ELFNet-lite "
-                          f"configuration; export it with its configuration instead")
 
 
 # ----------------------------------------------------------------------------- sample resizing

@@ -21,7 +21,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from evidential_fusion.checkpoint import CheckpointError, load_matching_state_dict, load_safely, save_atomic
+from evidential_fusion.checkpoint import (
+    CheckpointError,
+    compare_keys,
+    load_matching_state_dict,
+    load_safely,
+    save_atomic,
+)
 from evidential_fusion.compose import EvidentialFusion
 
 from .model import build_elfnet
@@ -69,7 +75,10 @@ def export_model(
 
 def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
     """The checked payload of a model file (see the module docstring)."""
-    payload = load_safely(path)
+    return _checked_model_payload(load_safely(path), path)
+
+
+def _checked_model_payload(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT:
         raise CheckpointError(f"{str(path)!r} is not an ELFNet model file of this project ({MODEL_FORMAT})")
     if payload.get("version") != MODEL_VERSION:
@@ -82,7 +91,7 @@ def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def is_model_file(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a model file (cheap for other files only in that it never raises)."""
+    """Whether ``path`` is a model file (never raises)."""
     try:
         read_model_file(path)
     except CheckpointError:
@@ -102,7 +111,10 @@ def load_model(path: str | os.PathLike = DEFAULT_MODEL) -> tuple[EvidentialFusio
     """Build and load the ELFNet of a model file (float32, eval mode). Returns (model, metadata)."""
     if not Path(path).is_file():
         raise CheckpointError(f"model file not found: {path}")
-    payload = read_model_file(path)
+    return _model_from_payload(read_model_file(path), path)
+
+
+def _model_from_payload(payload: dict[str, Any], path: str | os.PathLike) -> tuple[EvidentialFusion, dict[str, Any]]:
     model = build_from_config(payload["config"])
     state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
     load_matching_state_dict(model, state, what=f"model file {path}")
@@ -114,3 +126,31 @@ def model_state_of_training_checkpoint(path: str | os.PathLike) -> dict[str, Ten
     from evidential_fusion.engine.state import load_training_state
 
     return dict(load_training_state(path)["model"])
+
+
+def model_of_training_state(state: Mapping[str, Tensor], path: str | os.PathLike) -> EvidentialFusion:
+    """The ELFNet of a training checkpoint's model state, in whichever known configuration (the
+    official one or ELFNet-lite) its tensor shapes fit."""
+    from .lite import LITE_CONFIG
+
+    for config in ({"pcwnet": {}, "sttr": {}}, LITE_CONFIG):
+        model = build_from_config(config)
+        report = compare_keys(state, model.state_dict())
+        if not (report.missing or report.unexpected or report.mismatched):
+            model.load_state_dict(state)
+            return model.eval()
+    raise CheckpointError(f"{path}: a training checkpoint of neither the official ELFNet nor the ELFNet-lite "
+                          "configuration; export it with its configuration (pretrained.export_model) instead")
+
+
+def load_any(path: str | os.PathLike) -> EvidentialFusion:
+    """ELFNet from any file the commands accept, read once: a model file of this project, an ``elfnet
+    train`` checkpoint, or an official ELFNet ``.tar``/``.pth`` (eval mode)."""
+    from evidential_fusion.engine.state import STATE_FORMAT, load_training_state
+
+    payload = load_safely(path)
+    if isinstance(payload, dict) and payload.get("format") == MODEL_FORMAT:
+        return _model_from_payload(_checked_model_payload(payload, path), path)[0]
+    if isinstance(payload, dict) and payload.get("format") == STATE_FORMAT:
+        return model_of_training_state(load_training_state(path)["model"], path)
+    return build_elfnet(checkpoint=path).eval()

@@ -112,8 +112,12 @@ def test_bad_inputs_get_clear_errors(elfnet):
 
 @pytest.mark.parametrize("autocast", [False, True])
 def test_random_initialisation_gives_finite_outputs(autocast):
+    """fp32 with the official configuration; bf16 autocast with ELFNet-lite (the same layer types and
+    code paths: on a CPU without native bf16 the full model takes minutes there)."""
+    from backbones.elfnet.lite import build_elfnet_lite
+
     torch.manual_seed(3)
-    model = build_elfnet().eval()
+    model = (build_elfnet_lite() if autocast else build_elfnet()).eval()
     left, right = torch.randn(1, 3, 128, 144), torch.randn(1, 3, 128, 144)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
         outputs = official_outputs(model(left, right))
