@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .layers import activation_factory, conv_bn_2d, projection_head_2d, residual_stage, with_mish
+from .layers import activation_factory, conv_bn_2d, projection_head_2d, residual_stage, use_channels_last, with_mish
 
 CORRELATION_CHANNELS = 320
 CONCAT_CHANNELS = 12
@@ -28,6 +28,21 @@ class PyramidFeatures:
     correlation: tuple[Tensor, Tensor, Tensor]
     concat: tuple[Tensor, Tensor, Tensor]
     refine: Tensor
+
+    def split(self, size: int) -> tuple[PyramidFeatures, PyramidFeatures]:
+        """Features of a batch of 2·size images → those of the first and of the last ``size``."""
+
+        def part(index: int) -> PyramidFeatures:
+            def take(x: Tensor) -> Tensor:
+                return x[index * size : (index + 1) * size]
+
+            return PyramidFeatures(
+                correlation=tuple(map(take, self.correlation)),  # type: ignore[arg-type]
+                concat=tuple(map(take, self.concat)),  # type: ignore[arg-type]
+                refine=take(self.refine),
+            )
+
+        return part(0), part(1)
 
 
 PYRAMID_CHANNELS = (192, 256)  # layer5 (1/8) and layer7 (1/16) in ELFNet
@@ -95,12 +110,16 @@ class FeatureExtractor(nn.Module):
             return quarter_a, quarter_b, self.layer4(quarter_b)
 
     def forward(self, image: Tensor) -> PyramidFeatures:
+        if use_channels_last(self.training, image):
+            image = image.contiguous(memory_format=torch.channels_last)
         quarter_a, quarter_b, quarter_c = self.trunk(image)
         eighth = self.layer5(quarter_c)
         sixteenth = self.layer7(eighth)
         quarter = torch.cat((quarter_a, quarter_b, quarter_c), dim=1)
         return PyramidFeatures(
-            correlation=(self.layer11(quarter), self.gw2(eighth), self.gw3(sixteenth)),
-            concat=(self.lastconv(quarter), self.concat2(eighth), self.concat3(sixteenth)),
-            refine=self.layer_refine(quarter),
+            correlation=(self.layer11(quarter).contiguous(), self.gw2(eighth).contiguous(),
+                         self.gw3(sixteenth).contiguous()),
+            concat=(self.lastconv(quarter).contiguous(), self.concat2(eighth).contiguous(),
+                    self.concat3(sixteenth).contiguous()),
+            refine=self.layer_refine(quarter).contiguous(),
         )

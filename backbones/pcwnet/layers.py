@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 ActivationFactory = Callable[[], nn.Module]
@@ -32,6 +34,15 @@ def same_padding(kernel_size: int, dilation: int = 1) -> int:
     return dilation * (kernel_size // 2)
 
 
+def use_channels_last(training: bool, x: Tensor) -> bool:
+    """Whether to run the following 2-D convolutions channels-last: in eval mode in float32 only.
+
+    Measured faster for the folded conv-BN layers in eval; under autocast (bf16 on a CPU without
+    native bf16 instructions in particular) oneDNN's channels-last path was far slower, so it is off.
+    """
+    return not training and x.dtype == torch.float32 and not torch.is_autocast_enabled(x.device.type)
+
+
 def with_mish(
     *blocks: nn.Module, activate_last: bool = True, activation: ActivationFactory = nn.Mish
 ) -> nn.Sequential:
@@ -46,11 +57,40 @@ def with_mish(
     return nn.Sequential(*modules)
 
 
+class ConvBN(nn.Sequential):
+    """``Sequential(conv, BatchNorm)`` (keys ``.0.*`` and ``.1.*``) that folds the BatchNorm into the
+    convolution in eval mode.
+
+    With running statistics the BatchNorm is the per-channel affine map y·s + t (s = γ/√(var+ε),
+    t = β − mean·s), so conv-then-BN equals one convolution with weights W·s and bias t: one pass over
+    the output instead of two. The folded weights are recomputed on every eval call (O(parameters),
+    negligible next to the convolution), so they can never be stale. Training mode runs the two layers
+    as they are (batch statistics, running-statistic updates).
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        conv, norm = self[0], self[1]
+        if self.training or not norm.track_running_stats or norm.running_var is None:
+            return norm(conv(x))
+        scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+        bias = norm.bias - norm.running_mean * scale
+        if conv.bias is not None:
+            bias = bias + conv.bias * scale
+        if isinstance(conv, nn.ConvTranspose3d):  # weight (C_in, C_out, k, k, k)
+            weight = conv.weight * scale.view(1, -1, 1, 1, 1)
+            return F.conv_transpose3d(
+                x, weight, bias, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation
+            )
+        weight = conv.weight * scale.view(-1, *([1] * (conv.weight.dim() - 1)))
+        function = F.conv2d if isinstance(conv, nn.Conv2d) else F.conv3d
+        return function(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
 def conv_bn_2d(
     in_channels: int, out_channels: int, kernel_size: int, stride: int = 1, dilation: int = 1
-) -> nn.Sequential:
-    """``Sequential(Conv2d (no bias), BatchNorm2d)``: (B, C_in, H, W) → (B, C_out, H/stride, W/stride)."""
-    return nn.Sequential(
+) -> ConvBN:
+    """``ConvBN(Conv2d (no bias), BatchNorm2d)``: (B, C_in, H, W) → (B, C_out, H/stride, W/stride)."""
+    return ConvBN(
         nn.Conv2d(
             in_channels,
             out_channels,
@@ -64,9 +104,9 @@ def conv_bn_2d(
     )
 
 
-def conv_bn_3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1) -> nn.Sequential:
-    """``Sequential(Conv3d (no bias), BatchNorm3d)``: (B, C_in, D, H, W) → (B, C_out, D/s, H/s, W/s)."""
-    return nn.Sequential(
+def conv_bn_3d(in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1) -> ConvBN:
+    """``ConvBN(Conv3d (no bias), BatchNorm3d)``: (B, C_in, D, H, W) → (B, C_out, D/s, H/s, W/s)."""
+    return ConvBN(
         nn.Conv3d(
             in_channels, out_channels, kernel_size, stride=stride, padding=same_padding(kernel_size), bias=False
         ),
@@ -79,9 +119,9 @@ def conv_bn_mish_3d(in_channels: int, out_channels: int, stride: int = 1) -> nn.
     return with_mish(conv_bn_3d(in_channels, out_channels, 3, stride))
 
 
-def upconv_bn_3d(in_channels: int, out_channels: int) -> nn.Sequential:
-    """``Sequential(ConvTranspose3d 3×3×3 stride 2, BatchNorm3d)``: doubles D, H and W exactly."""
-    return nn.Sequential(
+def upconv_bn_3d(in_channels: int, out_channels: int) -> ConvBN:
+    """``ConvBN(ConvTranspose3d 3×3×3 stride 2, BatchNorm3d)``: doubles D, H and W exactly."""
+    return ConvBN(
         nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False),
         nn.BatchNorm3d(out_channels),
     )

@@ -24,6 +24,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -37,6 +38,7 @@ from .aggregation import Hourglass, PyramidHourglass, residual_body_3d, stage_cl
 from .checkpointing import run_segment
 from .cost_volume import matching_volume
 from .features import CONCAT_CHANNELS, PYRAMID_CHANNELS, FeatureExtractor, PyramidFeatures
+from .layers import use_channels_last
 from .refinement import REFINE_WIDTHS, RefinementNet, disparity_embedding, refinement_input
 
 SIZE_MULTIPLE = 16  # the 1/16 pyramid level and the hourglass strides need this
@@ -152,6 +154,8 @@ class PCWNetBranch(nn.Module):
             right_full = F.interpolate(right_quarter, size=size, mode="bilinear", align_corners=True)
             delta = delta.unsqueeze(1)
             features = refinement_input(left_full, right_full, delta, self.dispupsample(delta))
+            if use_channels_last(self.training, features):
+                features = features.contiguous(memory_format=torch.channels_last)
             return self.refinenet3(features)[:, 0]
 
         modules = [self.dispupsample, self.refinenet3]
@@ -174,7 +178,10 @@ class PCWNetBranch(nn.Module):
             left, right = F.pad(left, pad), F.pad(right, pad)
         padded_size = left.shape[-2:]
 
-        left_features, right_features = self._features(left), self._features(right)
+        if self.training:  # batch statistics: each image alone, as the official code does
+            left_features, right_features = self._features(left), self._features(right)
+        else:  # running statistics: one batched call gives each image its own result, faster
+            left_features, right_features = self._features(torch.cat((left, right))).split(left.shape[0])
         volumes = [
             matching_volume(
                 left_features.correlation[level],
