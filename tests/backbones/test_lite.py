@@ -49,7 +49,9 @@ def test_relu_trunk_loaded_from_psmnet_computes_psmnets_features():
     reference = psmnet_trunk_outputs(state, image)
     assert copied == sum(1 for k in state if k.removeprefix("module.").startswith(TRUNK_PREFIXES))
     for mine, theirs in zip(ours, reference):
-        torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-5)
+        # random weights make activations reach ~1e5; eval folds BatchNorm into the convolutions,
+        # so the two differ by rounding only: the parity criterion max|Δ| <= 2e-5 max|reference|
+        assert (mine - theirs).abs().max() <= 2e-5 * theirs.abs().max()
 
 
 def test_psmnet_trunk_refuses_a_mish_trunk_and_a_foreign_checkpoint():

@@ -1,0 +1,97 @@
+"""The shipped default model: what it records, the demo's numbers against the README (they are
+computed now, from the checkpoint), its uncertainty on Motorcycle, and the reproducibility of its
+training recipe."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+from backbones.elfnet import cli, train_default
+from backbones.elfnet.lite import LITE_CONFIG
+from backbones.elfnet.pretrained import DEFAULT_DIR, DEFAULT_MODEL, load_model, read_model_file
+
+REPO = Path(__file__).resolve().parents[2]
+TABLE_START, TABLE_END = "<!-- demo-table:start -->", "<!-- demo-table:end -->"
+# How far a number may move between machines (float32 kernels differ slightly across CPUs).
+TOLERANCE = {"EPE (px)": 0.01, "D1-1px (%)": 0.1, "D1-3px (%)": 0.1}
+DEFAULT_TOLERANCE = 0.01
+
+
+def readme_demo_table() -> dict[str, dict[str, float | None]]:
+    """The demo table of README.md, as {row label: {column header: value or None for —}}."""
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    block = text[text.index(TABLE_START) + len(TABLE_START) : text.index(TABLE_END)]
+    lines = [line.strip() for line in block.splitlines() if line.strip().startswith("|")]
+    headers = [cell.strip() for cell in lines[0].strip("|").split("|")]
+    table = {}
+    for line in lines[2:]:
+        cells = [cell.strip() for cell in line.strip("|").split("|")]
+        table[cells[0]] = {h: (None if c == "—" else float(c)) for h, c in zip(headers[1:], cells[1:])}
+    return table
+
+
+@pytest.fixture(scope="module")
+def demo_run():
+    model, _ = load_model(DEFAULT_MODEL)
+    sample = cli.demo_sample(cli.DEMO_SCALE, None)
+    return cli.evaluate_demo(model, sample, torch.device("cpu"), cli.MAX_DISPARITY * cli.DEMO_SCALE)
+
+
+def pooled(run, name: str) -> dict[str, float]:
+    return run.result.summary[name]["pooled"]
+
+
+def test_default_model_is_small_and_records_how_it_was_made():
+    assert DEFAULT_MODEL.stat().st_size < 25 * 2**20
+    payload = read_model_file(DEFAULT_MODEL)
+    assert payload["config"] == LITE_CONFIG
+    metadata = payload["metadata"]
+    for key in ("trained_on", "command", "train_arguments", "seed", "steps", "training_seconds", "machine"):
+        assert key in metadata, key
+    log = train_default.read_log(DEFAULT_DIR / train_default.LOG_NAME)
+    assert [record["step"] for record in log] == list(range(1, metadata["steps"] + 1))
+    assert metadata["train_arguments"] == train_default.train_arguments("RUN")
+
+
+def test_demo_numbers_are_the_ones_the_readme_shows(demo_run):
+    claimed = readme_demo_table()
+    computed = {cli.LABELS[name]: name for name in demo_run.result.summary}
+    assert set(claimed) == set(computed)
+    for label, row in claimed.items():
+        values = pooled(demo_run, computed[label])
+        for column in cli.DEMO_COLUMNS:
+            shown, value = row[column.header], values.get(column.key)
+            if shown is None:
+                assert value is None or not math.isfinite(value), (label, column.header)
+                continue
+            tolerance = TOLERANCE.get(column.header, DEFAULT_TOLERANCE)
+            assert abs(value * column.factor - shown) <= tolerance, (label, column.header, value * column.factor)
+
+
+def test_fused_uncertainty_tracks_the_error_better_than_a_random_ranking(demo_run):
+    fused = pooled(demo_run, cli.FUSED)
+    for kind in ("aleatoric", "epistemic"):
+        assert fused[f"{kind}/pearson"] > 0
+        assert fused[f"{kind}/aurg"] > 0  # AUSE below that of a random ranking
+
+
+def test_recipe_reproduces_the_logged_loss_curve(tmp_path):
+    steps = 3
+    assert train_default.main(["--output-dir", str(tmp_path), "--max-steps", str(steps)]) == 0
+    rerun = train_default.read_log(tmp_path / "log.jsonl")
+    logged = train_default.read_log(DEFAULT_DIR / train_default.LOG_NAME)[:steps]
+    assert len(rerun) == steps
+    for mine, theirs in zip(rerun, logged):
+        for key in ("loss", "l1_pcw", "l1", "l1_combine", "epe_combine"):
+            assert mine[key] == pytest.approx(theirs[key], rel=1e-3), (mine["step"], key)
+
+
+def test_readme_table_is_delimited_once():
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    assert text.count(TABLE_START) == text.count(TABLE_END) == 1
+    assert re.search(r"\| fused \(ELFNet\)", text)
