@@ -13,7 +13,15 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .layers import activation_factory, conv_bn_2d, projection_head_2d, residual_stage, use_channels_last, with_mish
+from .layers import (
+    ConvBN,
+    activation_factory,
+    conv_bn_2d,
+    projection_head_2d,
+    residual_stage,
+    use_channels_last,
+    with_mish,
+)
 
 CORRELATION_CHANNELS = 320
 CONCAT_CHANNELS = 12
@@ -96,10 +104,15 @@ class FeatureExtractor(nn.Module):
                 getattr(self, name).requires_grad_(False)
 
     def train(self, mode: bool = True) -> FeatureExtractor:
+        """Training mode leaves a frozen trunk in eval mode (running statistics), computing conv-then-BN
+        as written (no folding: training results do not depend on that inference optimisation)."""
         super().train(mode)
         if self.freeze_trunk:
             for name in TRUNK_MODULES:
                 getattr(self, name).eval()
+                for module in getattr(self, name).modules():
+                    if isinstance(module, ConvBN):
+                        module.fold = not mode
         return self
 
     def trunk(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor]:

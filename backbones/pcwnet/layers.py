@@ -65,12 +65,15 @@ class ConvBN(nn.Sequential):
     t = β − mean·s), so conv-then-BN equals one convolution with weights W·s and bias t: one pass over
     the output instead of two. The folded weights are recomputed on every eval call (O(parameters),
     negligible next to the convolution), so they can never be stale. Training mode runs the two layers
-    as they are (batch statistics, running-statistic updates).
+    as they are (batch statistics, running-statistic updates), and so does eval mode with ``fold``
+    False (a frozen part of a model in training: its arithmetic then stays that of conv-then-BN).
     """
+
+    fold: bool = True
 
     def forward(self, x: Tensor) -> Tensor:
         conv, norm = self[0], self[1]
-        if self.training or not norm.track_running_stats or norm.running_var is None:
+        if self.training or not self.fold or not norm.track_running_stats or norm.running_var is None:
             return norm(conv(x))
         scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
         bias = norm.bias - norm.running_mean * scale
