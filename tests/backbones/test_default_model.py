@@ -81,14 +81,24 @@ def test_fused_uncertainty_tracks_the_error_better_than_a_random_ranking(demo_ru
 
 
 def test_recipe_reproduces_the_logged_loss_curve(tmp_path):
+    """The first steps of the recipe, rerun with the logged run's thread count: bit-identical on the
+    machine that trained it; elsewhere float32 kernels differ slightly and batch-1 training amplifies
+    that, hence the looser bound after the first step (another seed or learning rate misses it by far)."""
     steps = 3
-    assert train_default.main(["--output-dir", str(tmp_path), "--max-steps", str(steps)]) == 0
+    logged_threads = read_model_file(DEFAULT_MODEL)["metadata"]["machine"]["torch_threads"]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(logged_threads)
+    try:
+        assert train_default.main(["--output-dir", str(tmp_path), "--max-steps", str(steps)]) == 0
+    finally:
+        torch.set_num_threads(threads)
     rerun = train_default.read_log(tmp_path / "log.jsonl")
     logged = train_default.read_log(DEFAULT_DIR / train_default.LOG_NAME)[:steps]
     assert len(rerun) == steps
     for mine, theirs in zip(rerun, logged):
+        tolerance = 1e-5 if mine["step"] == 1 else 1e-2
         for key in ("loss", "l1_pcw", "l1", "l1_combine", "epe_combine"):
-            assert mine[key] == pytest.approx(theirs[key], rel=1e-3), (mine["step"], key)
+            assert mine[key] == pytest.approx(theirs[key], rel=tolerance), (mine["step"], key)
 
 
 def test_readme_table_is_delimited_once():
