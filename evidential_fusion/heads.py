@@ -131,12 +131,10 @@ class CostVolumeNIGHead(nn.Module):
     i ∈ {γ, α, β}, and :class:`NIGActivation` gives (γ, α, β).
 
     Cost: only V_δ is resized along disparity. Because the disparity resize is linear,
-    Σ_k V_i,k p_k = Σ_d V_i,d q_d with q = Rᵀp (R the K×D resize matrix), so V_γ, V_α, V_β stay at the
+    Σ_k V_i,k p_k = Σ_d V_i,d q_d with q = Rᵀp (R the k←d resize weights), so V_γ, V_α, V_β stay at the
     coarse D. Work is done in chunks of output rows holding at most ``chunk_elements`` values of the
-    resized V_δ, so no dense 4×max_disp×H×W buffer is ever allocated. Per chunk: rows resized by a
-    gather-lerp, columns by the 1-D linear kernel, then pixel-major GEMMs (R, then [k; Rᵀ] giving δ and
-    q at once) around a softmax along contiguous memory. The result equals the dense computation up to
-    float rounding.
+    resized V_δ, so no dense 4×max_disp×H×W buffer is ever allocated; the result equals the dense
+    computation up to float rounding.
     """
 
     def __init__(
@@ -165,10 +163,10 @@ class CostVolumeNIGHead(nn.Module):
         device = volume.device
         d_index = linear_resize_indices(depth, self.max_disp, device)
         h_index = linear_resize_indices(height, out_h, device)
-        # Along disparity everything is a matrix product: the resize is R (K×D), and δ and the
-        # projection q = Rᵀp are the rows of one (1+D)×K matrix [k; Rᵀ] applied to p.
-        resize = _resize_matrix(d_index, depth, self.max_disp, volume.dtype)  # (K, D)
-        readout = torch.cat((torch.arange(self.max_disp, dtype=volume.dtype, device=device)[None], resize.t()))
+        w_index = linear_resize_indices(width, out_w, device)
+        if out_w != width:
+            volume = _resize_axis(volume, 4, w_index)  # (B, 4, D, h, W): small, coarse D and h
+        disparities = torch.arange(self.max_disp, dtype=volume.dtype, device=device)
 
         rows_per_chunk = max(1, self.chunk_elements // max(1, batch * self.max_disp * out_w))
         deltas, logits = [], []
@@ -176,21 +174,14 @@ class CostVolumeNIGHead(nn.Module):
             stop = min(out_h, start + rows_per_chunk)
             if out_h != height:
                 rows = tuple(t[start:stop] for t in h_index)
-                chunk = _resize_axis(volume, 3, rows)  # (B, 4, D, r, w): rows of w contiguous values
+                chunk = _resize_axis(volume, 3, rows)  # (B, 4, D, r, W)
             else:
                 chunk = volume[:, :, :, start:stop]
-            if out_w != width:  # the fast 1-D kernel along the last axis
-                flat = chunk.reshape(batch * 4 * depth, stop - start, width)
-                chunk = F.interpolate(flat, size=out_w, mode="linear", align_corners=True)
-            chunk = chunk.reshape(batch, 4, depth, -1)  # (B, 4, D, r·W)
-            # pixel-major (B, r·W, K): the softmax then runs along contiguous memory
-            cost = chunk[:, 0].transpose(1, 2)
-            cost = torch.matmul(cost, resize.t()) if self.max_disp != depth else cost
-            prob = torch.softmax(cost, dim=-1)
-            read = torch.matmul(readout, prob.transpose(1, 2))  # (B, 1 + D, r·W): δ, then q
-            deltas.append(read[:, 0].unflatten(-1, (stop - start, out_w)))
-            logit = (chunk[:, 1:] * read[:, None, 1:]).sum(2)  # (B, 3, r·W)
-            logits.append(logit.unflatten(-1, (stop - start, out_w)))
+            cost = _resize_axis(chunk[:, 0], 1, d_index) if self.max_disp != depth else chunk[:, 0]
+            prob = torch.softmax(cost, dim=1)  # (B, K, r, W)
+            deltas.append(torch.einsum("bkhw,k->bhw", prob, disparities))
+            coarse_prob = _project_back(prob, d_index, depth) if self.max_disp != depth else prob
+            logits.append(torch.einsum("bcdhw,bdhw->bchw", chunk[:, 1:], coarse_prob))
         delta = torch.cat(deltas, dim=1)
         logit = torch.cat(logits, dim=2)
         gamma, alpha, beta = self.activation(logit[:, 0], logit[:, 1], logit[:, 2])
@@ -200,15 +191,13 @@ class CostVolumeNIGHead(nn.Module):
         return f"max_disp={self.max_disp}, chunk_elements={self.chunk_elements}"
 
 
-def _resize_matrix(index: tuple[Tensor, Tensor, Tensor], in_size: int, out_size: int, dtype: torch.dtype) -> Tensor:
-    """The (out, in) matrix R of 1-D linear resizing with precomputed (i0, i1, λ): (R x)[j] =
-    (1−λ_j)·x[i0_j] + λ_j·x[i1_j] (equal indices add up)."""
+def _project_back(prob: Tensor, index: tuple[Tensor, Tensor, Tensor], coarse: int) -> Tensor:
+    """q = Rᵀp along dim 1: the transpose of :func:`_resize_axis` (B, K, r, W) → (B, D, r, W)."""
     i0, i1, lam = index
-    matrix = torch.zeros(out_size, in_size, dtype=torch.float64, device=lam.device)
-    rows = torch.arange(out_size, device=lam.device)
-    matrix.index_put_((rows, i0), 1 - lam, accumulate=True)
-    matrix.index_put_((rows, i1), lam, accumulate=True)
-    return matrix.to(dtype)
+    lam = lam.to(prob.dtype).view(1, -1, 1, 1)
+    shape = (prob.shape[0], coarse, *prob.shape[2:])
+    out = prob.new_zeros(shape).index_add(1, i0, prob * (1 - lam))
+    return out.index_add(1, i1, prob * lam)
 
 
 def dense_cost_volume_regression(
