@@ -6,3 +6,18 @@ import os
 # small training step 22-27 s with spinning vs 1.1-1.3 s passive on a loaded 2-core box). Set before
 # torch is imported; numerics are unaffected.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def motorcycle_png_pair(tmp_path_factory):
+    """The bundled Motorcycle pair written as im0.png / im1.png: (left path, right path, sample)."""
+    from evidential_fusion.data import load_sample, write_rgb
+
+    folder = tmp_path_factory.mktemp("motorcycle")
+    sample = load_sample("motorcycle")
+    write_rgb(folder / "im0.png", sample.left)
+    write_rgb(folder / "im1.png", sample.right)
+    return folder / "im0.png", folder / "im1.png", sample

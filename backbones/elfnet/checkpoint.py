@@ -51,13 +51,19 @@ def official_state_to_model(state: Mapping[str, Tensor], model: nn.Module) -> di
     return _rename_weight_norm(strip_prefix(state, "module."), model.state_dict())
 
 
-def load_official_checkpoint(model: nn.Module, source: str | os.PathLike | Mapping[str, Tensor]) -> KeyReport:
+def load_official_checkpoint(
+    model: nn.Module, source: str | os.PathLike | Mapping[str, Tensor], name: str | os.PathLike | None = None
+) -> KeyReport:
     """Load an official ELFNet checkpoint (path or already-loaded dict) into ``model``.
+
+    ``name``: the file an already-loaded dict came from, for the error messages.
 
     Raises :class:`CheckpointError` with every missing, unexpected and mis-shaped key in one message,
     and a plain "not an ELFNet checkpoint" when it shares few keys with the model.
     """
-    what = f"checkpoint {str(source)!r}" if isinstance(source, str | os.PathLike) else "state dict"
+    if isinstance(source, str | os.PathLike):
+        name = source
+    what = f"checkpoint {str(name)!r}" if name is not None else "state dict"
     payload = load_safely(source) if isinstance(source, str | os.PathLike) else source
     state = official_state_to_model(extract_state_dict(payload), model)
     expected = model.state_dict()

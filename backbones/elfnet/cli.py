@@ -36,7 +36,7 @@ from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.engine.evaluate import (
     FUSED,
-    Column,
+    TABLE_COLUMNS,
     EvaluationConfig,
     Evaluator,
     Prediction,
@@ -59,17 +59,9 @@ from .preprocess import normalize_images
 MAX_DISPARITY = 192
 DEMO_SCALE = 0.5  # Motorcycle's disparities (7-60 px at 500x741) then fit the default model's 48-px range
 LABELS = {"pcwnet": "local (pcwnet)", "sttr": "global (sttr)", FUSED: "fused (ELFNet)", "sgbm": "OpenCV SGBM"}
-DEMO_COLUMNS = (
-    Column("epe", "EPE (px)"),
-    Column("bad_1", "D1-1px (%)", 100, "{:.2f}"),
-    Column("d1", "D1-3px (%)", 100, "{:.2f}"),
-    Column("aleatoric/ause", "AUSE al."),
-    Column("epistemic/ause", "AUSE ep."),
-    Column("aleatoric/aurg", "AURG al."),
-    Column("epistemic/aurg", "AURG ep."),
-    Column("aleatoric/pearson", "Pearson al."),
-    Column("epistemic/pearson", "Pearson ep."),
-)
+DEMO_KEYS = ("epe", "bad_1", "d1", "aleatoric/ause", "epistemic/ause", "aleatoric/aurg", "epistemic/aurg",
+             "aleatoric/pearson", "epistemic/pearson")
+DEMO_COLUMNS = tuple(column for column in TABLE_COLUMNS if column.key in DEMO_KEYS)
 DATASETS = ("motorcycle", "synthetic", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
 DEFAULT_MODEL_NOTICE = (
     "weights: the project's default ELFNet-lite, trained on {trained_on} (backbones/elfnet/default/MODEL_CARD.md); "

@@ -77,7 +77,7 @@ def load_psmnet_trunk(model: EvidentialFusion, psmnet_checkpoint: str | os.PathL
     or :class:`CheckpointError` names the ones that are missing or mis-shaped.
     """
     branch = model.branch("pcwnet")
-    if branch.feature_extraction.firstconv[1].__class__.__name__ != "ReLU":
+    if not isinstance(branch.feature_extraction.firstconv[1], torch.nn.ReLU):
         raise ValueError("PSMNet's trunk was trained with ReLU; build the PCWNet branch with trunk_activation='relu'")
     if isinstance(psmnet_checkpoint, Mapping):
         state: Mapping[str, Tensor] = psmnet_checkpoint

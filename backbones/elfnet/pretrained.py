@@ -146,11 +146,15 @@ def model_of_training_state(state: Mapping[str, Tensor], path: str | os.PathLike
 def load_any(path: str | os.PathLike) -> EvidentialFusion:
     """ELFNet from any file the commands accept, read once: a model file of this project, an ``elfnet
     train`` checkpoint, or an official ELFNet ``.tar``/``.pth`` (eval mode)."""
-    from evidential_fusion.engine.state import STATE_FORMAT, load_training_state
+    from evidential_fusion.engine.state import STATE_FORMAT, check_training_state
+
+    from .checkpoint import load_official_checkpoint
 
     payload = load_safely(path)
     if isinstance(payload, dict) and payload.get("format") == MODEL_FORMAT:
         return _model_from_payload(_checked_model_payload(payload, path), path)[0]
     if isinstance(payload, dict) and payload.get("format") == STATE_FORMAT:
-        return model_of_training_state(load_training_state(path)["model"], path)
-    return build_elfnet(checkpoint=path).eval()
+        return model_of_training_state(check_training_state(payload, path)["model"], path)
+    model = build_elfnet()
+    load_official_checkpoint(model, payload, name=path)
+    return model.eval()

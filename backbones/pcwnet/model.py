@@ -20,7 +20,6 @@ sample of a batch gets its batch-of-one result.
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -28,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.initialization import fan_out_normal_init_
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.fusion import moe_nig
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, CostVolumeNIGHead
@@ -104,15 +104,8 @@ class PCWNetBranch(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """PCWNet's initialisation: N(0, 2/fan_out) for Conv2d/Conv3d weights (fan_out = output
-        channels × kernel volume), BatchNorm γ = 1 and β = 0; transposed convs keep PyTorch's default."""
-        for module in self.modules():
-            if isinstance(module, nn.Conv2d | nn.Conv3d):
-                fan_out = module.out_channels * math.prod(module.kernel_size)
-                nn.init.normal_(module.weight, 0.0, math.sqrt(2.0 / fan_out))
-            elif isinstance(module, nn.modules.batchnorm._BatchNorm):
-                nn.init.ones_(module.weight)
-                nn.init.zeros_(module.bias)
+        """PCWNet's published initialisation (:func:`backbones.initialization.fan_out_normal_init_`)."""
+        fan_out_normal_init_(self)
 
     # ------------------------------------------------------------------ stages
     def _checkpointed(self, function: Any, *inputs: Any, modules: list[nn.Module]) -> Any:

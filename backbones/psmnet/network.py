@@ -16,12 +16,13 @@ PSMNet's disparity is the soft argmin of a volume: trilinear upsampling to (max_
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from backbones.initialization import fan_out_normal_init_
 
 from .aggregation import AGGREGATION_CHANNELS, StackedHourglassUnit, cost_classifier, cost_residual, cost_stem
 from .cost_volume import concatenation_volume
@@ -79,15 +80,8 @@ class PSMNet(nn.Module):
         return self.max_disp // 4
 
     def reset_parameters(self) -> None:
-        """The published initialisation: conv weights ~ N(0, 2/n) with n = kernel volume × output
-        channels, BatchNorm scale 1 and shift 0; transposed convolutions keep PyTorch's default."""
-        for module in self.modules():
-            if isinstance(module, nn.Conv2d | nn.Conv3d):
-                fan_out = module.out_channels * math.prod(module.kernel_size)
-                nn.init.normal_(module.weight, 0.0, math.sqrt(2.0 / fan_out))
-            elif isinstance(module, nn.modules.batchnorm._BatchNorm):
-                nn.init.ones_(module.weight)
-                nn.init.zeros_(module.bias)
+        """PSMNet's published initialisation (:func:`backbones.initialization.fan_out_normal_init_`)."""
+        fan_out_normal_init_(self)
 
     def forward(self, left: Tensor, right: Tensor) -> PSMNetVolumes:
         if left.shape[-2] % SIZE_MULTIPLE or left.shape[-1] % SIZE_MULTIPLE:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .layers import WeightNormConv2d, conv3x3
+from .layers import WeightNormConv2d, conv3x3, paired_conv_stack
 
 
 class ResBlock(nn.Module):
@@ -40,16 +40,7 @@ class ContextAdjustmentLayer(nn.Module):
         self.in_conv = conv3x3(4, features, bias=True)
         self.layers = nn.ModuleList([ResBlock(features, expansion) for _ in range(num_blocks)])
         self.out_conv = conv3x3(features, 1, bias=True)
-        self.occ_head = nn.Sequential(
-            WeightNormConv2d(1 + 3, features),
-            WeightNormConv2d(features, features),
-            nn.ReLU(inplace=True),
-            WeightNormConv2d(features, features),
-            WeightNormConv2d(features, features),
-            nn.ReLU(inplace=True),
-            conv3x3(features, 1, bias=True),
-            nn.Sigmoid(),
-        )
+        self.occ_head = nn.Sequential(*paired_conv_stack(1 + 3, features), nn.Sigmoid())
 
     def forward(self, disparity: Tensor, occlusion: Tensor, image: Tensor) -> tuple[Tensor, Tensor]:
         feat = self.in_conv(torch.cat([disparity, image], dim=1))

@@ -131,3 +131,18 @@ class SubpixelConvTranspose2d(nn.ConvTranspose2d):
                 taps = kernel[:, :, row_taps][:, :, :, col_taps]
                 out[..., row_parity::2, col_parity::2] = F.conv2d(padded[..., rows, cols], taps, self.bias)
         return out
+
+
+def paired_conv_stack(in_channels: int, features: int) -> list[nn.Module]:
+    """WN-conv → WN-conv → ReLU → WN-conv → WN-conv → ReLU → conv to one channel (3×3 throughout):
+    the shape of STTR's occlusion head and of ELFNet's evidence heads (indices 0-6 as in the
+    official checkpoints). (B, in_channels, h, w) → (B, 1, h, w)."""
+    return [
+        WeightNormConv2d(in_channels, features),
+        WeightNormConv2d(features, features),
+        nn.ReLU(inplace=True),
+        WeightNormConv2d(features, features),
+        WeightNormConv2d(features, features),
+        nn.ReLU(inplace=True),
+        conv3x3(features, 1, bias=True),
+    ]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .layers import WeightNormConv2d, conv3x3
+from .layers import paired_conv_stack
 
 
 class UncertaintyHead(nn.Sequential):
@@ -18,15 +18,7 @@ class UncertaintyHead(nn.Sequential):
     the paired convs); (B, in_channels, h, w) → (B, 1, h, w)."""
 
     def __init__(self, in_channels: int = 256, features: int = 32) -> None:
-        super().__init__(
-            WeightNormConv2d(in_channels, features),
-            WeightNormConv2d(features, features),
-            nn.ReLU(inplace=True),
-            WeightNormConv2d(features, features),
-            WeightNormConv2d(features, features),
-            nn.ReLU(inplace=True),
-            conv3x3(features, 1, bias=True),
-        )
+        super().__init__(*paired_conv_stack(in_channels, features))
 
     def upsampled(self, features: Tensor, size: tuple[int, int]) -> Tensor:
         """(B, in_channels, h, w) → (B, H, W) logits, nearest-neighbour resized to ``size``."""

@@ -124,7 +124,12 @@ def load_training_state(path: str | os.PathLike, map_location: str | torch.devic
         CheckpointError: unreadable/corrupt file, or a file that is not a training state of this engine
             (e.g. a bare model state dict: load that into the model instead of resuming from it).
     """
-    payload = load_safely(path, map_location=map_location)
+    return check_training_state(load_safely(path, map_location=map_location), path)
+
+
+def check_training_state(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
+    """``payload`` (a loaded checkpoint of ``path``) if it is a complete training state of this engine;
+    otherwise :class:`CheckpointError` as in :func:`load_training_state`."""
     if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
         found = sorted(map(str, payload))[:8] if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(

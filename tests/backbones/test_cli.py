@@ -54,13 +54,9 @@ def tiny(monkeypatch):
     return built
 
 
-@pytest.fixture(scope="module")
-def motorcycle_pair(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("pair")
-    sample = load_sample("motorcycle")
-    write_rgb(folder / "im0.png", sample.left)
-    write_rgb(folder / "im1.png", sample.right)
-    return folder / "im0.png", folder / "im1.png"
+@pytest.fixture
+def motorcycle_pair(motorcycle_png_pair):
+    return motorcycle_png_pair[:2]
 
 
 def error_lines(text: str, command: str) -> list[str]:

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from evidential_fusion import NIG, BranchOutput, EvidentialFusion
-from evidential_fusion.data import load_sample, read_kitti_disparity, read_pfm, read_rgb, write_rgb
+from evidential_fusion.data import read_kitti_disparity, read_pfm, read_rgb, write_rgb
 from evidential_fusion.engine.predict import (
     PredictionInputError,
     StereoPairFiles,
@@ -54,13 +54,9 @@ def random_image(height, width, seed):
     return np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
 
 
-@pytest.fixture(scope="module")
-def motorcycle_files(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("motorcycle")
-    sample = load_sample("motorcycle")
-    write_rgb(folder / "im0.png", sample.left)
-    write_rgb(folder / "im1.png", sample.right)
-    return folder / "im0.png", folder / "im1.png", sample
+@pytest.fixture
+def motorcycle_files(motorcycle_png_pair):
+    return motorcycle_png_pair
 
 
 def test_motorcycle_pair_writes_every_promised_file_with_the_model_values(motorcycle_files, tmp_path):
