@@ -16,10 +16,12 @@ Command line::
 
     python -m backbones.psmnet.train_head --output evidence_head.pt [--num-scenes 28 --epochs 25 ...]
 
-Cost: one PSMNet forward per scene (about 12 CPU-seconds at 256×320) and about 2.3 CPU-seconds per
-training step. The shipped head took 57 min of wall time on the project's shared two-core machine under
-a load average of 5–10 from other jobs (23 min caching, 34 min training); the time scales with
-``num_scenes`` and ``num_scenes × epochs`` respectively (the loss had flattened by epoch 15 of 25).
+Cost, measured on the project's two-core CPU (2 threads, otherwise idle machine, the shipped head):
+6.0 min of wall time in all (``/usr/bin/time``), of which 117 s cache the 28 PSMNet forwards (about 4 s
+each at 256×320) and 244 s train the 25 epochs (600 steps, about 0.4 s each), peak RSS 1.5 GB. Caching
+scales with ``num_scenes``, training with ``(num_scenes − validation_scenes) × epochs``; the loss has
+flattened by about epoch 15. The run shares the CPU fairly, so other jobs on the machine stretch it
+(an earlier head took 57 min under a load average of 5–10).
 """
 
 from __future__ import annotations

@@ -314,4 +314,4 @@ def test_real_kitti2015_checkpoint_is_key_compatible_and_predicts_motorcycle(kit
     epe = end_point_error(nig.delta, target, valid)
     assert epe < 3.5  # measured 2.35 px (the full image gives 2.15 px here); a broken mapping gives tens
     error = (nig.delta - target).abs()
-    assert pearson_correlation(nig.variance.sqrt(), error, valid) > 0.15  # measured 0.30; an untrained head: NaN
+    assert pearson_correlation(nig.variance.sqrt(), error, valid) > 0.15  # measured 0.36; an untrained head: NaN
