@@ -131,21 +131,29 @@ class CostVolumeNIGHead(nn.Module):
     i ∈ {γ, α, β}, and :class:`NIGActivation` gives (γ, α, β).
 
     Cost: only V_δ is resized along disparity. Because the disparity resize is linear,
-    Σ_k V_i,k p_k = Σ_d V_i,d q_d with q = Rᵀp (R the k←d resize weights), so V_γ, V_α, V_β stay at the
+    Σ_k V_i,k p_k = Σ_d V_i,d q_d with q = Rᵀp (R the K×D resize matrix), so V_γ, V_α, V_β stay at the
     coarse D. Work is done in chunks of output rows holding at most ``chunk_elements`` values of the
-    resized V_δ, so no dense 4×max_disp×H×W buffer is ever allocated; the result equals the dense
-    computation up to float rounding.
+    resized V_δ, so no dense 4×max_disp×H×W buffer is ever allocated. Two equivalent evaluations
+    (equal to the dense computation up to float rounding):
+
+    * with autograd recording (training): gather-lerp resizes and einsum readouts, whose rounding the
+      shipped default model's logged training curve was produced with;
+    * otherwise (inference): per chunk, rows by a gather-lerp, columns by the 1-D linear kernel, then
+      pixel-major GEMMs (R, then [k; Rᵀ] giving δ and q at once) around a softmax along contiguous
+      memory — several times faster on CPU.
     """
 
     def __init__(
         self,
         max_disp: int = 192,
         min_evidence: float = DEFAULT_MIN_EVIDENCE,
-        chunk_elements: int = 1 << 23,
+        chunk_elements: int = 1 << 21,
     ) -> None:
         super().__init__()
         if max_disp < 1:
             raise ValueError(f"max_disp must be >= 1, got {max_disp}")
+        if chunk_elements < 1:
+            raise ValueError(f"chunk_elements must be >= 1, got {chunk_elements}")
         self.max_disp = int(max_disp)
         self.chunk_elements = int(chunk_elements)
         self.activation = NIGActivation(min_evidence)
@@ -157,24 +165,35 @@ class CostVolumeNIGHead(nn.Module):
                 "CostVolumeNIGHead expects a 4-channel cost volume (B, 4, D, h, w) holding "
                 f"(cost, gamma, alpha, beta) logits; got shape {tuple(volume.shape)}"
             )
-        batch, _, depth, height, width = volume.shape
-        out_h, out_w = (height, width) if output_size is None else (int(output_size[0]), int(output_size[1]))
+        height, width = volume.shape[-2:]
+        out_size = (height, width) if output_size is None else (int(output_size[0]), int(output_size[1]))
         volume = volume.to(_compute_dtype(volume))
+        if torch.is_grad_enabled() and volume.requires_grad:
+            delta, logit = self._regress_differentiable(volume, out_size)
+        else:
+            delta, logit = self._regress_inference(volume, out_size)
+        gamma, alpha, beta = self.activation(logit[:, 0], logit[:, 1], logit[:, 2])
+        return NIG(delta, gamma, alpha, beta)
+
+    def _rows_per_chunk(self, batch: int, out_w: int) -> int:
+        return max(1, self.chunk_elements // max(1, batch * self.max_disp * out_w))
+
+    def _regress_differentiable(self, volume: Tensor, out_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """(B, 4, D, h, w) → δ (B, H, W) and logits (B, 3, H, W), gather-lerp and einsum form."""
+        batch, _, depth, height, width = volume.shape
+        out_h, out_w = out_size
         device = volume.device
         d_index = linear_resize_indices(depth, self.max_disp, device)
         h_index = linear_resize_indices(height, out_h, device)
-        w_index = linear_resize_indices(width, out_w, device)
         if out_w != width:
-            volume = _resize_axis(volume, 4, w_index)  # (B, 4, D, h, W): small, coarse D and h
+            volume = _resize_axis(volume, 4, linear_resize_indices(width, out_w, device))  # (B, 4, D, h, W)
         disparities = torch.arange(self.max_disp, dtype=volume.dtype, device=device)
-
-        rows_per_chunk = max(1, self.chunk_elements // max(1, batch * self.max_disp * out_w))
+        rows_per_chunk = self._rows_per_chunk(batch, out_w)
         deltas, logits = [], []
         for start in range(0, out_h, rows_per_chunk):
             stop = min(out_h, start + rows_per_chunk)
             if out_h != height:
-                rows = tuple(t[start:stop] for t in h_index)
-                chunk = _resize_axis(volume, 3, rows)  # (B, 4, D, r, W)
+                chunk = _resize_axis(volume, 3, tuple(t[start:stop] for t in h_index))  # (B, 4, D, r, W)
             else:
                 chunk = volume[:, :, :, start:stop]
             cost = _resize_axis(chunk[:, 0], 1, d_index) if self.max_disp != depth else chunk[:, 0]
@@ -182,10 +201,39 @@ class CostVolumeNIGHead(nn.Module):
             deltas.append(torch.einsum("bkhw,k->bhw", prob, disparities))
             coarse_prob = _project_back(prob, d_index, depth) if self.max_disp != depth else prob
             logits.append(torch.einsum("bcdhw,bdhw->bchw", chunk[:, 1:], coarse_prob))
-        delta = torch.cat(deltas, dim=1)
-        logit = torch.cat(logits, dim=2)
-        gamma, alpha, beta = self.activation(logit[:, 0], logit[:, 1], logit[:, 2])
-        return NIG(delta, gamma, alpha, beta)
+        return torch.cat(deltas, dim=1), torch.cat(logits, dim=2)
+
+    def _regress_inference(self, volume: Tensor, out_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """(B, 4, D, h, w) → δ (B, H, W) and logits (B, 3, H, W), GEMM form (no autograd)."""
+        batch, _, depth, height, width = volume.shape
+        out_h, out_w = out_size
+        device = volume.device
+        h_index = linear_resize_indices(height, out_h, device)
+        # Along disparity everything is a matrix product: the resize is R (K×D), and δ and the
+        # projection q = Rᵀp are the rows of one (1+D)×K matrix [k; Rᵀ] applied to p.
+        resize = _resize_matrix(linear_resize_indices(depth, self.max_disp, device), depth, self.max_disp,
+                                volume.dtype)  # (K, D)
+        readout = torch.cat((torch.arange(self.max_disp, dtype=volume.dtype, device=device)[None], resize.t()))
+        rows_per_chunk = self._rows_per_chunk(batch, out_w)
+        deltas, logits = [], []
+        for start in range(0, out_h, rows_per_chunk):
+            stop = min(out_h, start + rows_per_chunk)
+            if out_h != height:
+                chunk = _resize_axis(volume, 3, tuple(t[start:stop] for t in h_index))  # (B, 4, D, r, w)
+            else:
+                chunk = volume[:, :, :, start:stop]
+            if out_w != width:  # the fast 1-D kernel along the last axis
+                flat = chunk.reshape(batch * 4 * depth, stop - start, width)
+                chunk = F.interpolate(flat, size=out_w, mode="linear", align_corners=True)
+            chunk = chunk.reshape(batch, 4, depth, -1)  # (B, 4, D, r·W)
+            cost = chunk[:, 0].transpose(1, 2)  # pixel-major (B, r·W, D): the softmax runs along memory
+            cost = torch.matmul(cost, resize.t()) if self.max_disp != depth else cost
+            prob = torch.softmax(cost, dim=-1)
+            read = torch.matmul(readout, prob.transpose(1, 2))  # (B, 1 + D, r·W): δ, then q
+            deltas.append(read[:, 0].unflatten(-1, (stop - start, out_w)))
+            logit = (chunk[:, 1:] * read[:, None, 1:]).sum(2)  # (B, 3, r·W)
+            logits.append(logit.unflatten(-1, (stop - start, out_w)))
+        return torch.cat(deltas, dim=1), torch.cat(logits, dim=2)
 
     def extra_repr(self) -> str:
         return f"max_disp={self.max_disp}, chunk_elements={self.chunk_elements}"
@@ -198,6 +246,17 @@ def _project_back(prob: Tensor, index: tuple[Tensor, Tensor, Tensor], coarse: in
     shape = (prob.shape[0], coarse, *prob.shape[2:])
     out = prob.new_zeros(shape).index_add(1, i0, prob * (1 - lam))
     return out.index_add(1, i1, prob * lam)
+
+
+def _resize_matrix(index: tuple[Tensor, Tensor, Tensor], in_size: int, out_size: int, dtype: torch.dtype) -> Tensor:
+    """The (out, in) matrix R of 1-D linear resizing with precomputed (i0, i1, λ): (R x)[j] =
+    (1−λ_j)·x[i0_j] + λ_j·x[i1_j] (equal indices add up)."""
+    i0, i1, lam = index
+    matrix = torch.zeros(out_size, in_size, dtype=torch.float64, device=lam.device)
+    rows = torch.arange(out_size, device=lam.device)
+    matrix.index_put_((rows, i0), 1 - lam, accumulate=True)
+    matrix.index_put_((rows, i1), lam, accumulate=True)
+    return matrix.to(dtype)
 
 
 def dense_cost_volume_regression(

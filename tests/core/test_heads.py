@@ -45,14 +45,17 @@ def test_nig_head_shapes_and_delta_modes():
     ("depth", "size", "out", "max_disp", "chunk"),
     [(12, (8, 10), (32, 40), 48, 1 << 23), (12, (8, 10), (32, 40), 48, 48 * 40 * 3), (48, (7, 9), (7, 9), 48, 500)],
 )
-def test_cost_volume_head_equals_dense_reference(depth, size, out, max_disp, chunk):
+@pytest.mark.parametrize("recording", [False, True], ids=["inference", "autograd"])
+def test_cost_volume_head_equals_dense_reference(depth, size, out, max_disp, chunk, recording):
+    """Both evaluations (GEMM form without autograd, einsum form while recording) equal the dense one."""
     torch.manual_seed(0)
     volume = torch.randn(2, 4, depth, *size, dtype=torch.float64) * 3
     head = CostVolumeNIGHead(max_disp=max_disp, chunk_elements=chunk)
-    ours = head(volume, output_size=out if out != size else None)
+    ours = head(volume.clone().requires_grad_(recording), output_size=out if out != size else None)
+    assert ours.delta.requires_grad is recording
     reference = dense_cost_volume_regression(volume, max_disp, out)
     for a, b in zip(ours.as_tuple(), reference.as_tuple()):
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(a.detach(), b, rtol=1e-10, atol=1e-10)
 
 
 def test_cost_volume_head_float32_and_gradcheck():
