@@ -42,7 +42,10 @@ class STTRBranch(nn.Module):
         uncertainty_dim: width of the evidential heads.
         min_evidence: floor added after softplus to γ, α−1 and β (the core's default; 0 = official).
         gradient_checkpointing: recompute the tokenizer, transformer layers and CAL in backward
-            (training only; never active in eval or without autograd).
+            (training only; never active in eval or without autograd). On by default, as in the
+            official STTR, whose attention layers always recompute: measured on the project's 2-core
+            CPU, an ELFNet training step at 128×256 peaks at 3.63 GB with it and 4.63 GB without, in the
+            same time within noise (18.9–20.4 s against 19.6–20.7 s).
 
     State-dict keys are the official ``sttr.*`` keys without the prefix.
     """
@@ -61,7 +64,7 @@ class STTRBranch(nn.Module):
         sinkhorn_iterations: int = SINKHORN_ITERATIONS,
         uncertainty_dim: int = 32,
         min_evidence: float = DEFAULT_MIN_EVIDENCE,
-        gradient_checkpointing: bool = False,
+        gradient_checkpointing: bool = True,
     ) -> None:
         super().__init__()
         if downsample < 1:

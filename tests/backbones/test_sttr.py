@@ -180,8 +180,8 @@ def _train_step(model: STTRBranch, inputs: dict) -> dict[str, torch.Tensor]:
 
 def test_training_backward_with_and_without_checkpointing(monkeypatch):
     torch.manual_seed(0)
-    plain = STTRBranch(**SMALL).train()
-    checkpointed = STTRBranch(**SMALL, gradient_checkpointing=True).train()
+    plain = STTRBranch(**SMALL, gradient_checkpointing=False).train()
+    checkpointed = STTRBranch(**SMALL).train()  # on by default
     checkpointed.load_state_dict(plain.state_dict())
     left = torch.randn(1, 3, 122, 128)
     inputs = {
