@@ -123,12 +123,6 @@ def _resize_axis(x: Tensor, dim: int, index: tuple[Tensor, Tensor, Tensor]) -> T
     return x.index_select(dim, i0) * (1 - lam) + x.index_select(dim, i1) * lam
 
 
-# The inference form works on at most this many resized-cost values at a time (1 MiB in float32): its
-# GEMM/softmax/GEMM sequence then stays in cache; on the project's CPU it measured 57 ms per ELFNet stage
-# head at 128×256 against 73 ms with 2M-element chunks.
-INFERENCE_CHUNK_ELEMENTS = 1 << 18
-
-
 class CostVolumeNIGHead(nn.Module):
     """ELFNet's trustworthy regression on a cost volume: (B, 4, D, h, w) → NIG of (B, H, W).
 
@@ -139,14 +133,14 @@ class CostVolumeNIGHead(nn.Module):
     Cost: only V_δ is resized along disparity. Because the disparity resize is linear,
     Σ_k V_i,k p_k = Σ_d V_i,d q_d with q = Rᵀp (R the K×D resize matrix), so V_γ, V_α, V_β stay at the
     coarse D. Work is done in chunks of output rows holding at most ``chunk_elements`` values of the
-    resized V_δ (at most :data:`INFERENCE_CHUNK_ELEMENTS` in inference), so no dense 4×max_disp×H×W
-    buffer is ever allocated. Two equivalent evaluations (equal to the dense one up to float rounding):
+    resized V_δ, so no dense 4×max_disp×H×W buffer is ever allocated. Two equivalent evaluations
+    (equal to the dense one up to float rounding):
 
     * with autograd recording (training): gather-lerp resizes and einsum readouts, whose rounding the
       shipped default model's logged training curve was produced with;
     * otherwise (inference): per chunk, rows by a gather-lerp, columns by the 1-D linear kernel, then
       pixel-major GEMMs (R, then [k; Rᵀ] giving δ and q at once) around a softmax along contiguous
-      memory — 2–3× faster on CPU (57 ms against 170 ms per ELFNet stage head at 128×256).
+      memory — inside ELFNet at 128×256 on the project's CPU, 0.19 s for all its NIG heads against 0.31 s.
     """
 
     def __init__(
@@ -181,9 +175,8 @@ class CostVolumeNIGHead(nn.Module):
         gamma, alpha, beta = self.activation(logit[:, 0], logit[:, 1], logit[:, 2])
         return NIG(delta, gamma, alpha, beta)
 
-    def _rows_per_chunk(self, batch: int, out_w: int, limit: int | None = None) -> int:
-        elements = self.chunk_elements if limit is None else min(self.chunk_elements, limit)
-        return max(1, elements // max(1, batch * self.max_disp * out_w))
+    def _rows_per_chunk(self, batch: int, out_w: int) -> int:
+        return max(1, self.chunk_elements // max(1, batch * self.max_disp * out_w))
 
     def _regress_differentiable(self, volume: Tensor, out_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
         """(B, 4, D, h, w) → δ (B, H, W) and logits (B, 3, H, W), gather-lerp and einsum form."""
@@ -221,7 +214,7 @@ class CostVolumeNIGHead(nn.Module):
         resize = _resize_matrix(linear_resize_indices(depth, self.max_disp, device), depth, self.max_disp,
                                 volume.dtype)  # (K, D)
         readout = torch.cat((torch.arange(self.max_disp, dtype=volume.dtype, device=device)[None], resize.t()))
-        rows_per_chunk = self._rows_per_chunk(batch, out_w, INFERENCE_CHUNK_ELEMENTS)
+        rows_per_chunk = self._rows_per_chunk(batch, out_w)
         deltas, logits = [], []
         for start in range(0, out_h, rows_per_chunk):
             stop = min(out_h, start + rows_per_chunk)
