@@ -2,6 +2,7 @@
 
     python benchmarks/elfnet_speed.py --sizes 128x256,256x512 --threads 2
     python benchmarks/elfnet_speed.py --sizes 128x256 --train-step
+    python benchmarks/elfnet_speed.py --sizes 128x256 --train-step --checkpointing all   # lowest memory
     python benchmarks/elfnet_speed.py --sizes 256x512 --batch 4 --bf16
 
 Every configuration runs in a fresh subprocess, so its peak RSS is its own. Each prints one JSON line
@@ -10,11 +11,14 @@ Every configuration runs in a fresh subprocess, so its peak RSS is its own. Each
 * ``median_s``: median wall time of ``--repeats`` runs after ``--warmup`` runs; ``per_pair_s`` divides
   it by the batch; ``cpu_s``: the matching median process CPU time (user + system; on a shared machine
   it shows how much of the wall time the process really ran);
-* ``peak_rss_gb``: peak resident memory of the process; ``model_rss_gb``: after building the model
-  and inputs, before the first run;
-* ``gflop``: FLOPs of one run counted by ``torch.utils.flop_counter.FlopCounterMode`` (a multiply-add
+* ``peak_rss_gb``: peak resident memory of the process over the warm-up and timed runs;
+  ``model_rss_gb``: after building the model and inputs, before the first run;
+* ``gflop``: FLOPs of one run counted by ``torch.utils.flop_counter.FlopCounterMode`` in one extra run
+  after the timed ones and the memory reading (a multiply-add
   is 2 FLOPs; convolutions, matmuls and attention only); ``gflops``: gflop / median_s;
   ``sgemm_fraction``: gflops over this machine's sgemm rate, measured first with the same threads;
+* ``checkpointing``: which branches recompute activations in backward during a training step
+  (``default``: STTR only, the library default; ``all``: PCWNet too; ``none``);
 * ``evidential_share``: fraction of the forward spent in the evidential parts (NIG heads, ⊕, and for
   a training step the evidential losses), from timers around those modules and functions.
 """
@@ -113,6 +117,14 @@ def instrument_evidential_parts(model: nn.Module, loss: nn.Module | None) -> Sec
 # ----------------------------------------------------------------------------- one configuration
 
 
+# --checkpointing: which branches recompute activations in backward (training steps only).
+CHECKPOINTING: dict[str, dict[str, dict[str, bool]]] = {
+    "default": {},  # the library defaults: STTR recomputes (as the official STTR does), PCWNet does not
+    "all": {"pcwnet": {"gradient_checkpointing": True}},
+    "none": {"sttr": {"gradient_checkpointing": False}},
+}
+
+
 def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     """Build, warm up and time one configuration in this process; returns the measurement."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -123,7 +135,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     height, width = parse_size(args.size)
-    model = build_elfnet(reference_seed=0)
+    model = build_elfnet(reference_seed=0, **CHECKPOINTING[args.checkpointing])
     loss_fn = ELFNetLoss() if args.train_step else None
     inputs = make_inputs(height, width, args.batch)
     targets = inputs.targets()
@@ -143,10 +155,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
                 model(inputs.left, inputs.right)
 
     model_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    counter = FlopCounterMode(display=False)
-    with counter:
-        once()  # the first warm-up run also counts the FLOPs
-    for _ in range(args.warmup - 1):
+    for _ in range(args.warmup):
         once()
     walls, cpus, shares = [], [], []
     for _ in range(args.repeats):
@@ -156,6 +165,12 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
         walls.append(time.perf_counter() - wall)
         cpus.append(time.process_time() - cpu)
         shares.append({k: v / walls[-1] for k, v in timer.seconds.items()})
+    peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    # FLOPs last, in one more run: the counter's dispatch keeps tensors alive longer and would raise
+    # the peak RSS measured above (by 0.19 GB at 256×512 when it ran first).
+    counter = FlopCounterMode(display=False)
+    with counter:
+        once()
     median = statistics.median(walls)
     gflop = counter.get_total_flops() / 1e9
     share = {k: statistics.median(s.get(k, 0.0) for s in shares) for k in ("heads", "fusion", "losses")}
@@ -165,12 +180,13 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
         "size": args.size,
         "batch": args.batch,
         "dtype": "bf16-autocast" if args.bf16 else "fp32",
+        "checkpointing": args.checkpointing,
         "threads": args.threads,
         "median_s": round(median, 4),
         "per_pair_s": round(median / args.batch, 4),
         "times_s": [round(t, 4) for t in walls],
         "cpu_s": round(statistics.median(cpus), 4),
-        "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 3),
+        "peak_rss_gb": round(peak_rss, 3),
         "model_rss_gb": round(model_rss, 3),
         "gflop": round(gflop, 2),
         "gflops": round(gflop / median, 2),
@@ -186,7 +202,8 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
 def configurations(args: argparse.Namespace) -> list[list[str]]:
     """One worker command line per (size, dtype)."""
     dtypes = [False, True] if args.bf16 == "both" else [args.bf16 == "on"]
-    common = ["--threads", str(args.threads), "--repeats", str(args.repeats), "--warmup", str(args.warmup)]
+    common = ["--threads", str(args.threads), "--repeats", str(args.repeats), "--warmup", str(args.warmup),
+              "--checkpointing", args.checkpointing]
     out = []
     for size in args.sizes.split(","):
         for bf16 in dtypes:
@@ -209,8 +226,9 @@ def print_table(rows: list[dict[str, Any]], sgemm: float) -> None:
         if "error" in r:
             print(f"{r['command']}: {r['error']}")
             continue
+        mode = r["mode"] if r.get("checkpointing", "default") == "default" else f"{r['mode']}/{r['checkpointing']}"
         print(
-            f"{r['mode']:10s} {r['size']:>8s} {r['batch']:>2d} {r['dtype']:>13s} {r['median_s']:9.3f} "
+            f"{mode:10s} {r['size']:>8s} {r['batch']:>2d} {r['dtype']:>13s} {r['median_s']:9.3f} "
             f"{r['per_pair_s']:9.3f} {r['cpu_s']:7.2f} {r['peak_rss_gb']:8.3f} {r['gflop']:8.1f} "
             f"{r['gflops']:8.1f} {100 * r['sgemm_fraction']:8.1f} {100 * r['evidential_share_total']:7.2f}"
         )
@@ -224,6 +242,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--train-step", action="store_true", help="forward + loss + backward in train mode")
     parser.add_argument("--bf16", nargs="?", const="on", default="off",
                         help="bf16 autocast: --bf16 (on), --bf16 both (fp32 and bf16), default off")
+    parser.add_argument("--checkpointing", choices=sorted(CHECKPOINTING), default="default",
+                        help="gradient checkpointing for --train-step: default (STTR only), all, none")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)

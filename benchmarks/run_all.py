@@ -2,7 +2,8 @@
 
 1. eval forward, fp32 and bf16 autocast, at 128×256 and 256×512;
 2. the time/memory curve: eval forward fp32 at 384×768 and 544×960 (fewer repeats);
-3. a training step (forward, loss, backward) at 128×256, batch 1;
+3. a training step (forward, loss, backward) at 128×256, batch 1, with the default checkpointing (STTR
+   recomputes in backward) and with ``--checkpointing all`` (PCWNet too: the low-memory setting);
 4. batched inference, 4 pairs of 256×512 (per-pair time).
 
 Each group prints its JSON lines and table; ``--quick`` runs only group 1 at 128×256 (fp32).
@@ -28,6 +29,7 @@ def groups(threads: int, quick: bool) -> list[list[str]]:
         ["--sizes", "128x256,256x512", "--bf16", "both", *common],
         ["--sizes", "384x768,544x960", "--repeats", "2", *common],
         ["--sizes", "128x256", "--train-step", *common],
+        ["--sizes", "128x256", "--train-step", "--checkpointing", "all", *common],
         ["--sizes", "256x512", "--batch", "4", "--repeats", "2", *common],
     ]
 

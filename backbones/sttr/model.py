@@ -44,8 +44,9 @@ class STTRBranch(nn.Module):
         gradient_checkpointing: recompute the tokenizer, transformer layers and CAL in backward
             (training only; never active in eval or without autograd). On by default, as in the
             official STTR, whose attention layers always recompute: measured on the project's 2-core
-            CPU, an ELFNet training step at 128×256 peaks at 3.63 GB with it and 4.63 GB without, in the
-            same time within noise (18.9–20.4 s against 19.6–20.7 s).
+            CPU, an ELFNet training step at 128×256 peaks about 1 GB lower with it (3.15 against
+            4.08 GB in ``benchmarks/elfnet_speed.py --train-step``) and takes about 3 % longer on
+            average over three paired runs (19.0–20.8 s against 18.2–20.7 s).
 
     State-dict keys are the official ``sttr.*`` keys without the prefix.
     """
