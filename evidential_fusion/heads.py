@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -175,27 +177,29 @@ class CostVolumeNIGHead(nn.Module):
         gamma, alpha, beta = self.activation(logit[:, 0], logit[:, 1], logit[:, 2])
         return NIG(delta, gamma, alpha, beta)
 
-    def _rows_per_chunk(self, batch: int, out_w: int) -> int:
-        return max(1, self.chunk_elements // max(1, batch * self.max_disp * out_w))
+    def _row_chunks(self, volume: Tensor, out_h: int, out_w: int) -> Iterator[tuple[int, Tensor]]:
+        """Consecutive groups of output rows: (r, the volume resized to those r rows (B, C, D, r, w))."""
+        batch, height = volume.shape[0], volume.shape[3]
+        step = max(1, self.chunk_elements // max(1, batch * self.max_disp * out_w))
+        h_index = linear_resize_indices(height, out_h, volume.device) if out_h != height else None
+        for start in range(0, out_h, step):
+            stop = min(out_h, start + step)
+            if h_index is None:
+                yield stop - start, volume[:, :, :, start:stop]
+            else:
+                yield stop - start, _resize_axis(volume, 3, tuple(t[start:stop] for t in h_index))
 
     def _regress_differentiable(self, volume: Tensor, out_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
         """(B, 4, D, h, w) → δ (B, H, W) and logits (B, 3, H, W), gather-lerp and einsum form."""
-        batch, _, depth, height, width = volume.shape
+        depth, width = volume.shape[2], volume.shape[4]
         out_h, out_w = out_size
         device = volume.device
         d_index = linear_resize_indices(depth, self.max_disp, device)
-        h_index = linear_resize_indices(height, out_h, device)
         if out_w != width:
             volume = _resize_axis(volume, 4, linear_resize_indices(width, out_w, device))  # (B, 4, D, h, W)
         disparities = torch.arange(self.max_disp, dtype=volume.dtype, device=device)
-        rows_per_chunk = self._rows_per_chunk(batch, out_w)
         deltas, logits = [], []
-        for start in range(0, out_h, rows_per_chunk):
-            stop = min(out_h, start + rows_per_chunk)
-            if out_h != height:
-                chunk = _resize_axis(volume, 3, tuple(t[start:stop] for t in h_index))  # (B, 4, D, r, W)
-            else:
-                chunk = volume[:, :, :, start:stop]
+        for _, chunk in self._row_chunks(volume, out_h, out_w):  # (B, 4, D, r, W)
             cost = _resize_axis(chunk[:, 0], 1, d_index) if self.max_disp != depth else chunk[:, 0]
             prob = torch.softmax(cost, dim=1)  # (B, K, r, W)
             deltas.append(torch.einsum("bkhw,k->bhw", prob, disparities))
@@ -205,34 +209,27 @@ class CostVolumeNIGHead(nn.Module):
 
     def _regress_inference(self, volume: Tensor, out_size: tuple[int, int]) -> tuple[Tensor, Tensor]:
         """(B, 4, D, h, w) → δ (B, H, W) and logits (B, 3, H, W), GEMM form (no autograd)."""
-        batch, _, depth, height, width = volume.shape
+        batch, _, depth, _, width = volume.shape
         out_h, out_w = out_size
         device = volume.device
-        h_index = linear_resize_indices(height, out_h, device)
         # Along disparity everything is a matrix product: the resize is R (K×D), and δ and the
         # projection q = Rᵀp are the rows of one (1+D)×K matrix [k; Rᵀ] applied to p.
         resize = _resize_matrix(linear_resize_indices(depth, self.max_disp, device), depth, self.max_disp,
                                 volume.dtype)  # (K, D)
         readout = torch.cat((torch.arange(self.max_disp, dtype=volume.dtype, device=device)[None], resize.t()))
-        rows_per_chunk = self._rows_per_chunk(batch, out_w)
         deltas, logits = [], []
-        for start in range(0, out_h, rows_per_chunk):
-            stop = min(out_h, start + rows_per_chunk)
-            if out_h != height:
-                chunk = _resize_axis(volume, 3, tuple(t[start:stop] for t in h_index))  # (B, 4, D, r, w)
-            else:
-                chunk = volume[:, :, :, start:stop]
+        for rows, chunk in self._row_chunks(volume, out_h, out_w):  # (B, 4, D, r, w)
             if out_w != width:  # the fast 1-D kernel along the last axis
-                flat = chunk.reshape(batch * 4 * depth, stop - start, width)
+                flat = chunk.reshape(batch * 4 * depth, rows, width)
                 chunk = F.interpolate(flat, size=out_w, mode="linear", align_corners=True)
             chunk = chunk.reshape(batch, 4, depth, -1)  # (B, 4, D, r·W)
             cost = chunk[:, 0].transpose(1, 2)  # pixel-major (B, r·W, D): the softmax runs along memory
             cost = torch.matmul(cost, resize.t()) if self.max_disp != depth else cost
             prob = torch.softmax(cost, dim=-1)
             read = torch.matmul(readout, prob.transpose(1, 2))  # (B, 1 + D, r·W): δ, then q
-            deltas.append(read[:, 0].unflatten(-1, (stop - start, out_w)))
+            deltas.append(read[:, 0].unflatten(-1, (rows, out_w)))
             logit = (chunk[:, 1:] * read[:, None, 1:]).sum(2)  # (B, 3, r·W)
-            logits.append(logit.unflatten(-1, (stop - start, out_w)))
+            logits.append(logit.unflatten(-1, (rows, out_w)))
         return torch.cat(deltas, dim=1), torch.cat(logits, dim=2)
 
     def extra_repr(self) -> str:
