@@ -34,7 +34,7 @@ test-main: $(STAMP) weights
 weights: $(STAMP)
 	$(PY) -m backbones.psmnet
 
-# Retrain the shipped default model from scratch (ELFNet-lite on synthetic scenes, about 80 minutes
+# Retrain the shipped default model from scratch (ELFNet-lite on synthetic scenes, about 90 minutes
 # on 2 CPU cores) and export it to backbones/elfnet/default/. RUN is the run folder (resumable).
 RUN ?= runs/default
 default-model: weights

@@ -28,6 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from torch import nn
 
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.compose import EvidentialFusion
@@ -425,10 +426,27 @@ def run_train(args: argparse.Namespace) -> int:
         model = build_model(None, 0 if args.reference_seed is None else args.reference_seed)
     else:
         model = build_untrained_model(args.seed)
+    set_gradient_checkpointing(model, args.gradient_checkpointing)
     result = train(model, build_objective(args.loss), dataset, config, resume=args.resume, transform=augmentation)
     print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
           f"log: {Path(args.output_dir) / 'log.jsonl'}")
     return 0
+
+
+CHECKPOINTING_CHOICES = ("default", "all", "none")
+
+
+def set_gradient_checkpointing(model: nn.Module, choice: str) -> None:
+    """``--gradient-checkpointing``: ``default`` keeps each branch's setting (STTR recomputes in
+    backward, PCWNet does not); ``all``/``none`` switch every part that supports it on/off. ``all``
+    halves a training step's memory for about 20 % more time (benchmarks/README.md)."""
+    if choice not in CHECKPOINTING_CHOICES:
+        raise UsageError(f"--gradient-checkpointing must be one of {', '.join(CHECKPOINTING_CHOICES)}, got {choice!r}")
+    if choice == "default":
+        return
+    for module in model.modules():
+        if hasattr(module, "gradient_checkpointing"):
+            module.gradient_checkpointing = choice == "all"
 
 
 def build_untrained_model(seed: int) -> EvidentialFusion:
@@ -554,6 +572,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--model", choices=("elfnet", "lite"), default="elfnet",
                            help="elfnet: the official configuration; lite: the reduced ELFNet-lite "
                            "(backbones/elfnet/lite.py), its PCWNet trunk from PSMNet's KITTI 2015 weights")
+    train_cmd.add_argument("--gradient-checkpointing", choices=CHECKPOINTING_CHOICES, default="default",
+                           help="recompute activations in backward: default (STTR only, as the official "
+                           "code), all (lowest memory, slower), none (fastest, most memory)")
     train_cmd.add_argument("--psmnet-trunk", metavar="TAR",
                            help="--model lite: PSMNet checkpoint for the trunk (default: the fetch step's cache)")
     _add_model_options(train_cmd)

@@ -185,6 +185,23 @@ def test_train_runs_the_engine_and_writes_log_and_checkpoint(monkeypatch, tmp_pa
     assert "--root" in error_lines(capsys.readouterr().err, "train")[0]
 
 
+def test_gradient_checkpointing_option_switches_every_branch():
+    from backbones.elfnet.lite import build_elfnet_lite
+
+    model = build_elfnet_lite()
+    flags = lambda: {name: m.gradient_checkpointing for name, m in model.named_modules()  # noqa: E731
+                     if hasattr(m, "gradient_checkpointing")}
+    assert flags() == {"pcwnet": False, "sttr": True, "sttr.transformer": True}  # the defaults
+    cli.set_gradient_checkpointing(model, "default")
+    assert flags() == {"pcwnet": False, "sttr": True, "sttr.transformer": True}
+    cli.set_gradient_checkpointing(model, "all")
+    assert set(flags().values()) == {True}
+    cli.set_gradient_checkpointing(model, "none")
+    assert set(flags().values()) == {False}
+    with pytest.raises(cli.UsageError, match="one of default, all, none"):
+        cli.set_gradient_checkpointing(model, "some")
+
+
 def test_the_training_objective_is_the_elfnet_loss_on_batches():
     objective = cli.build_objective("paper")
     assert objective.loss.weight_reg == 0.5 and objective.keys == ("disp", "occ_mask", "occ_mask_right")
