@@ -46,6 +46,8 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
+from backbones.elfnet.cli import CHECKPOINTING_CHOICES, set_gradient_checkpointing  # noqa: E402
+
 # ----------------------------------------------------------------------------- sgemm rate
 
 
@@ -117,14 +119,6 @@ def instrument_evidential_parts(model: nn.Module, loss: nn.Module | None) -> Sec
 # ----------------------------------------------------------------------------- one configuration
 
 
-# --checkpointing: which branches recompute activations in backward (training steps only).
-CHECKPOINTING: dict[str, dict[str, dict[str, bool]]] = {
-    "default": {},  # the library defaults: STTR recomputes (as the official STTR does), PCWNet does not
-    "all": {"pcwnet": {"gradient_checkpointing": True}},
-    "none": {"sttr": {"gradient_checkpointing": False}},
-}
-
-
 def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     """Build, warm up and time one configuration in this process; returns the measurement."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -135,7 +129,8 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     height, width = parse_size(args.size)
-    model = build_elfnet(reference_seed=0, **CHECKPOINTING[args.checkpointing])
+    model = build_elfnet(reference_seed=0)
+    set_gradient_checkpointing(model, args.checkpointing)  # the same switch as `elfnet train`
     loss_fn = ELFNetLoss() if args.train_step else None
     inputs = make_inputs(height, width, args.batch)
     targets = inputs.targets()
@@ -167,7 +162,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
         shares.append({k: v / walls[-1] for k, v in timer.seconds.items()})
     peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     # FLOPs last, in one more run: the counter's dispatch keeps tensors alive longer and would raise
-    # the peak RSS measured above (by 0.19 GB at 256×512 when it ran first).
+    # the peak RSS measured above (by 0.09 GB at 256×512 when it ran first).
     counter = FlopCounterMode(display=False)
     with counter:
         once()
@@ -242,7 +237,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--train-step", action="store_true", help="forward + loss + backward in train mode")
     parser.add_argument("--bf16", nargs="?", const="on", default="off",
                         help="bf16 autocast: --bf16 (on), --bf16 both (fp32 and bf16), default off")
-    parser.add_argument("--checkpointing", choices=sorted(CHECKPOINTING), default="default",
+    parser.add_argument("--checkpointing", choices=CHECKPOINTING_CHOICES, default="default",
                         help="gradient checkpointing for --train-step: default (STTR only), all, none")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
