@@ -9,14 +9,41 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import torch
 from torch import Tensor, nn
 
 from .fusion import MoNIG
 from .nig import NIG
 from .registry import create_backbone
-from .validation import validate_stereo_pair
+from .validation import crop_spatial, pad_spatial, validate_stereo_pair
+
+if TYPE_CHECKING:
+    from .calibration import OutputCalibration
+
+
+class NonFiniteOutputError(RuntimeError):
+    """A branch (or the fusion) produced NaN or Inf; ``source`` names it."""
+
+    def __init__(self, source: str, counts: Mapping[str, int]) -> None:
+        self.source = source
+        fields = ", ".join(f"{name} {count}" for name, count in counts.items() if count)
+        super().__init__(
+            f"{source} produced non-finite values (NaN/Inf per field: {fields}); its weights or its input are "
+            "corrupt: check the checkpoint (e.g. retrain or re-download it) and the images"
+        )
+
+
+def check_finite(source: str, nig: NIG) -> None:
+    """Raise :class:`NonFiniteOutputError` naming ``source`` if a field of ``nig`` holds NaN/Inf (one
+    device pass per field, one host synchronisation in all)."""
+    fields = nig.as_tuple()
+    finite = torch.stack([torch.isfinite(field).all() for field in fields])
+    if not bool(finite.all()):
+        counts = {name: int((~torch.isfinite(field)).sum()) for name, field in zip(("delta", "gamma", "alpha", "beta"),
+                                                                                    fields)}
+        raise NonFiniteOutputError(source, counts)
 
 
 @dataclass
@@ -33,11 +60,15 @@ class FusionOutput:
     """The fused prediction and every branch's own output.
 
     ``fused`` is the ⊕ of the branches' NIGs in ``branches`` order; ``disparity``, ``aleatoric`` and
-    ``epistemic`` are its δ, β/(α−1) and β/(γ(α−1)), each (B, H, W).
+    ``epistemic`` are its δ, β/(α−1) and β/(γ(α−1)), each (B, H, W). When the model applied a
+    calibration (:mod:`evidential_fusion.calibration`), the NIGs here are the calibrated ones (same δ)
+    and ``raw`` is the uncalibrated output (whose ``fused`` is the ⊕ the calibrated fused NIG was
+    computed from); otherwise ``raw`` is None.
     """
 
     fused: NIG
     branches: dict[str, BranchOutput]
+    raw: FusionOutput | None = None
 
     @property
     def disparity(self) -> Tensor:
@@ -56,7 +87,7 @@ class FusionOutput:
 
 
 BranchSpec = nn.Module | str | Mapping[str, Any]
-_RESERVED = {"fusion", "branch_names"}
+_RESERVED = {"fusion", "branch_names", "calibration"}
 
 
 def _build_branch(name: str, spec: BranchSpec) -> nn.Module:
@@ -82,12 +113,38 @@ class EvidentialFusion(nn.Module):
             registered backbone, or a mapping ``{"backbone": registered_name, **config}``. Each branch
             becomes a submodule under its name, so state-dict keys are ``<name>.<branch key>``.
         fusion: the ⊕ operator to use (default :class:`MoNIG`).
+        calibration: an :class:`~evidential_fusion.calibration.OutputCalibration` applied to the
+            reported branch and fused NIGs after fusion (None: raw outputs). It is the submodule
+            ``calibration`` (state-dict keys ``calibration.*``; none when it is None), settable later
+            (``model.calibration = fit_calibration(model, data)``) and switched off by
+            ``model.calibration.enabled = False``. The fused NIG is always the ⊕ of the raw branches.
 
     ``forward(left, right, **kwargs)`` takes (B, 3, H, W) images and passes ``kwargs`` (e.g. ground
     truth some branches use) to every branch; it returns a :class:`FusionOutput`.
+
+    Small inputs: a pair smaller than :attr:`min_input_size` is padded right/bottom (edge replication;
+    tensor ``kwargs`` of the image size with zeros, i.e. invalid ground truth) and every output of the
+    padded size is cropped back, so any size runs; such results are unreliable near the padding.
+    Outputs: each branch's NIG and the fused one are checked for NaN/Inf (``check_outputs``); a
+    :class:`NonFiniteOutputError` names the branch that produced them.
+
+    Example:
+        >>> import torch
+        >>> from evidential_fusion import BranchOutput, NIGHead
+        >>> class Tiny(torch.nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.head = NIGHead(6, num_layers=0)
+        ...     def forward(self, left, right, **kwargs):
+        ...         return BranchOutput(self.head(torch.cat([left, right], 1)))
+        >>> model = EvidentialFusion({"a": Tiny(), "b": Tiny()})
+        >>> out = model(torch.rand(2, 3, 16, 24), torch.rand(2, 3, 16, 24))
+        >>> out.disparity.shape, out.aleatoric.shape
+        (torch.Size([2, 16, 24]), torch.Size([2, 16, 24]))
     """
 
-    def __init__(self, branches: Mapping[str, BranchSpec], fusion: MoNIG | None = None) -> None:
+    def __init__(self, branches: Mapping[str, BranchSpec], fusion: MoNIG | None = None,
+                 check_outputs: bool = True, *, calibration: OutputCalibration | None = None) -> None:
         super().__init__()
         if not branches:
             raise ValueError("EvidentialFusion needs at least one branch")
@@ -98,6 +155,8 @@ class EvidentialFusion(nn.Module):
             self.add_module(name, _build_branch(name, branches[name]))
         self.branch_names: tuple[str, ...] = tuple(names)
         self.fusion = fusion if fusion is not None else MoNIG()
+        self.register_module("calibration", calibration)
+        self.check_outputs = check_outputs
 
     def branch(self, name: str) -> nn.Module:
         if name not in self.branch_names:
@@ -111,10 +170,40 @@ class EvidentialFusion(nn.Module):
         return max(s[0] for s in sizes), max(s[1] for s in sizes)
 
     def forward(self, left: Tensor, right: Tensor, **kwargs: Any) -> FusionOutput:
-        validate_stereo_pair(left, right, min_size=self.min_input_size)
+        validate_stereo_pair(left, right)
+        size = (left.shape[-2], left.shape[-1])
+        padded = (max(size[0], self.min_input_size[0]), max(size[1], self.min_input_size[1]))
+        if padded != size:
+            left, right = pad_spatial(left, padded, "replicate"), pad_spatial(right, padded, "replicate")
+            kwargs = {k: pad_spatial(v, padded) if _has_size(v, size) else v for k, v in kwargs.items()}
         outputs = {name: self.branch(name)(left, right, **kwargs) for name in self.branch_names}
         for name, out in outputs.items():
             if not isinstance(out, BranchOutput):
                 raise TypeError(f"branch {name!r} returned {type(out).__name__}; branches must return BranchOutput")
+            if self.check_outputs:
+                check_finite(f"branch {name!r}", out.nig)
         fused = self.fusion([outputs[n].nig for n in self.branch_names])
-        return FusionOutput(fused=fused, branches=outputs)
+        if self.check_outputs:
+            check_finite("the fusion", fused)
+        if padded != size:
+            fused = fused.map(lambda f: crop_spatial(f, size))
+            outputs = {name: _crop_output(out, padded, size) for name, out in outputs.items()}
+        output = FusionOutput(fused=fused, branches=outputs)
+        calibration = self.calibration
+        if calibration is not None and getattr(calibration, "enabled", True):
+            output = calibration(output)
+        return output
+
+
+def _has_size(value: Any, size: tuple[int, int]) -> bool:
+    return isinstance(value, Tensor) and value.dim() >= 2 and tuple(value.shape[-2:]) == size
+
+
+def _crop_output(output: BranchOutput, padded: tuple[int, int], size: tuple[int, int]) -> BranchOutput:
+    """The branch output with its NIG and every extra of the padded size cropped back to ``size``."""
+    def crop(value: Any) -> Any:
+        if isinstance(value, NIG) and tuple(value.shape[-2:]) == padded:
+            return value.map(lambda f: crop_spatial(f, size))
+        return crop_spatial(value, size) if _has_size(value, padded) else value
+
+    return BranchOutput(crop(output.nig), {key: crop(value) for key, value in output.extras.items()})

@@ -17,10 +17,15 @@ Extensions (both off by default, where the formula above holds exactly):
 
 Underflow safety: when all γ are 0 at an element (softplus underflow in the official code gave 0/0 = NaN
 there), δ falls back to the unweighted mean of the present sources' δ; values and gradients stay finite.
+
+Precision: ⊕ computes in float32 whatever the sources' precision (float16 overflows at γ·δ > 65504,
+e.g. γ = 300, δ = 192), so float16/bfloat16 sources give a float32 result; float64 stays float64.
+Weights must be finite and ≥ 0 and masks boolean; anything else is refused with a ``ValueError``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -29,8 +34,29 @@ from torch import Tensor, nn
 from .nig import NIG
 
 
-def _as_weight(weight: float | Tensor, like: Tensor) -> Tensor:
-    return torch.as_tensor(weight, dtype=like.dtype, device=like.device)
+def _as_weight(index: int, weight: float | Tensor, like: Tensor) -> Tensor:
+    """Source ``index``'s weight as a tensor like ``like``, refused unless finite and ≥ 0 everywhere."""
+    value = torch.as_tensor(weight, dtype=like.dtype, device=like.device)
+    if not bool((torch.isfinite(value) & (value >= 0)).all()):
+        low = float(value.min()) if value.numel() else math.nan
+        raise ValueError(f"MoNIG weight of source {index} must be finite and >= 0 everywhere (min {low:g}); "
+                         "a weight scales that source's evidence: use 0 to remove it, 1 to keep it as it is")
+    return value
+
+
+def _as_mask(index: int, mask: Tensor | None) -> Tensor | None:
+    if mask is None:
+        return None
+    if not isinstance(mask, Tensor) or mask.dtype != torch.bool:
+        kind = mask.dtype if isinstance(mask, Tensor) else type(mask).__name__
+        raise ValueError(f"MoNIG mask of source {index} must be a boolean tensor (True = present), got {kind}; "
+                         "convert it, e.g. mask > 0.5")
+    return mask
+
+
+def _compute_precision(nig: NIG) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The fields in float32 (float64 kept), so that γ·δ and γ(δi−δ)² cannot overflow half precision."""
+    return tuple(f.float() if f.dtype in (torch.float16, torch.bfloat16) else f for f in nig.as_tuple())
 
 
 def moe_nig(
@@ -63,11 +89,13 @@ def moe_nig(
 
     sources: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]] = []
     for i, nig in enumerate(nigs):
-        delta, gamma, alpha, beta = nig.as_tuple()
+        if not isinstance(nig, NIG):
+            raise TypeError(f"MoNIG source {i} must be a NIG, got {type(nig).__name__}")
+        delta, gamma, alpha, beta = _compute_precision(nig)
         if weights is not None:
-            w = _as_weight(weights[i], gamma)
+            w = _as_weight(i, weights[i], gamma)
             gamma, alpha, beta = w * gamma, w * (alpha - 1) + 1, w * beta
-        mask = None if masks is None else masks[i]
+        mask = None if masks is None else _as_mask(i, masks[i])
         sources.append((delta, gamma, alpha, beta, mask))
 
     if masks is None and weights is None and len(nigs) == 2:
@@ -99,7 +127,7 @@ def moe_nig(
     if masks is not None:
         nobody = count == 0
         alpha = torch.where(nobody, torch.ones_like(alpha), alpha)
-    return NIG(delta, gamma_sum, alpha, beta)
+    return NIG(delta, gamma_sum, alpha, beta, validate_values=False)  # valid sources give a valid result
 
 
 def _fuse_pair(d1: Tensor, g1: Tensor, a1: Tensor, b1: Tensor, d2: Tensor, g2: Tensor, a2: Tensor, b2: Tensor) -> NIG:
@@ -108,7 +136,7 @@ def _fuse_pair(d1: Tensor, g1: Tensor, a1: Tensor, b1: Tensor, d2: Tensor, g2: T
     delta = _safe_ratio(g1 * d1 + d2 * g2, gamma, 0.5 * (d1 + d2))
     alpha = a1 + a2 + 0.5
     beta = b1 + b2 + 0.5 * (g1 * (d1 - delta) ** 2 + g2 * (d2 - delta) ** 2)
-    return NIG(delta, gamma, alpha, beta)
+    return NIG(delta, gamma, alpha, beta, validate_values=False)
 
 
 def _mean_delta(sources: Sequence[tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]]) -> Tensor:
@@ -140,6 +168,9 @@ class MoNIG(nn.Module):
     def __init__(self, weights: Sequence[float] | None = None) -> None:
         super().__init__()
         self.weights = None if weights is None else [float(w) for w in weights]
+        if self.weights is not None:
+            for i, w in enumerate(self.weights):
+                _as_weight(i, w, torch.zeros(()))
 
     def forward(
         self,

@@ -94,7 +94,7 @@ class NIGHead(nn.Module):
         elif delta is None:
             raise ValueError("NIGHead(predict_delta=False) needs the disparity: call head(features, delta)")
         gamma, alpha, beta = self.activation(logits[:, 0], logits[:, 1], logits[:, 2])
-        return NIG(delta, gamma, alpha, beta)
+        return NIG(delta, gamma, alpha, beta, validate_values=False)  # the activation keeps the domain
 
 
 def linear_resize_indices(
@@ -175,7 +175,7 @@ class CostVolumeNIGHead(nn.Module):
         else:
             delta, logit = self._regress_inference(volume, out_size)
         gamma, alpha, beta = self.activation(logit[:, 0], logit[:, 1], logit[:, 2])
-        return NIG(delta, gamma, alpha, beta)
+        return NIG(delta, gamma, alpha, beta, validate_values=False)  # the activation keeps the domain
 
     def _row_chunks(self, volume: Tensor, out_h: int, out_w: int) -> Iterator[tuple[int, Tensor]]:
         """Consecutive groups of output rows: (r, the volume resized to those r rows (B, C, D, r, w))."""
@@ -268,4 +268,4 @@ def dense_cost_volume_regression(
     delta = (prob * disparities).sum(1)
     logit = (full[:, 1:] * prob.unsqueeze(1)).sum(2)
     gamma, alpha, beta = NIGActivation(min_evidence)(logit[:, 0], logit[:, 1], logit[:, 2])
-    return NIG(delta, gamma, alpha, beta)
+    return NIG(delta, gamma, alpha, beta, validate_values=False)

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
@@ -35,29 +36,79 @@ class NIGValidationError(ValueError):
     """NIG parameters outside their domain (γ>0, α>1, β>0, finite) or of incompatible shapes."""
 
 
+_validate_values_by_default = True
+
+
+def set_nig_validation(enabled: bool) -> None:
+    """Switch the value checks that :class:`NIG` runs at construction on or off for the whole process
+    (the shape check always runs)."""
+    global _validate_values_by_default
+    _validate_values_by_default = bool(enabled)
+
+
+@contextmanager
+def nig_validation(enabled: bool) -> Iterator[None]:
+    """Run a block with the construction-time value checks of :class:`NIG` on or off, then restore."""
+    previous = _validate_values_by_default
+    set_nig_validation(enabled)
+    try:
+        yield
+    finally:
+        set_nig_validation(previous)
+
+
 @dataclass(frozen=True)
 class NIG:
     """Per-element NIG(δ, γ, α, β) parameters; all four tensors broadcast to one shape.
 
-    Construction does not validate (it sits on hot paths); call :meth:`validate` on untrusted values.
+    Construction always checks that the fields are floating tensors that broadcast to one shape (no
+    device work), and by default also their values (finite, γ>0, α>1, β>0: one pass and one host sync
+    per field). ``validate_values=False`` skips the value checks for values known to be valid, as the
+    heads and ⊕ of this package do on their hot paths; :func:`nig_validation` switches the default.
+
+    Example:
+        >>> nig = NIG(torch.tensor([3.0]), torch.tensor([2.0]), torch.tensor([5.0]), torch.tensor([8.0]))
+        >>> nig.aleatoric, nig.epistemic
+        (tensor([2.]), tensor([1.]))
+        >>> NIG(torch.tensor([3.0]), torch.tensor([2.0]), torch.tensor([0.5]), torch.tensor([8.0]))
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.nig.NIGValidationError: NIG field alpha must be > 1 everywhere; min is 0.5. ...
     """
 
     delta: Tensor
     gamma: Tensor
     alpha: Tensor
     beta: Tensor
+    validate_values: bool | None = field(default=None, repr=False, compare=False, kw_only=True)
+
+    def __post_init__(self) -> None:
+        self._check_shapes()
+        check = _validate_values_by_default if self.validate_values is None else self.validate_values
+        if check:
+            self._check_values()
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> NIG:
         """Raise :class:`NIGValidationError` naming the first problem; return ``self`` when valid."""
-        try:
-            torch.broadcast_shapes(*(f.shape for f in self.as_tuple()))
-        except RuntimeError as err:
-            shapes = ", ".join(f"{n}={tuple(f.shape)}" for n, f in zip(FIELDS, self.as_tuple()))
-            raise NIGValidationError(f"NIG fields do not broadcast to one shape ({shapes})") from err
+        self._check_shapes()
+        self._check_values()
+        return self
+
+    def _check_shapes(self) -> None:
         for name, value in zip(FIELDS, self.as_tuple()):
+            if not isinstance(value, Tensor):
+                raise NIGValidationError(f"NIG field {name} must be a torch.Tensor, got {type(value).__name__}")
             if not torch.is_floating_point(value):
                 raise NIGValidationError(f"NIG field {name} must be a floating tensor, got {value.dtype}")
+        try:
+            torch.broadcast_shapes(*(f.shape for f in self.as_tuple()))
+        except RuntimeError:
+            shapes = ", ".join(f"{n}={tuple(f.shape)}" for n, f in zip(FIELDS, self.as_tuple()))
+            raise NIGValidationError(f"NIG fields do not broadcast to one shape ({shapes})") from None
+
+    def _check_values(self) -> None:
+        for name, value in zip(FIELDS, self.as_tuple()):
             bad = ~torch.isfinite(value)
             if bad.any():
                 raise NIGValidationError(
@@ -67,10 +118,9 @@ class NIG:
         for name, value, low in (("gamma", self.gamma, 0.0), ("alpha", self.alpha, 1.0), ("beta", self.beta, 0.0)):
             if value.numel() and not bool((value > low).all()):
                 raise NIGValidationError(
-                    f"NIG field {name} must be > {low:g} everywhere; min is {float(value.min()):.4g}. "
+                    f"NIG field {name} must be > {low:g} everywhere; min is {float(value.detach().min()):.4g}. "
                     "Use NIGActivation (softplus + floor) to produce valid parameters"
                 )
-        return self
 
     # ----------------------------------------------------------------- moments
     @property
@@ -123,9 +173,10 @@ class NIG:
     def __iter__(self) -> Iterator[Tensor]:
         return iter(self.as_tuple())
 
-    def map(self, fn: Callable[[Tensor], Tensor]) -> NIG:
-        """Apply ``fn`` to each of the four fields (e.g. interpolation, cropping, casting)."""
-        return NIG(*(fn(f) for f in self.as_tuple()))
+    def map(self, fn: Callable[[Tensor], Tensor], validate_values: bool | None = False) -> NIG:
+        """Apply ``fn`` to each of the four fields (e.g. interpolation, cropping, casting). The result is
+        shape-checked; its values only when ``validate_values`` says so (a crop or cast keeps them valid)."""
+        return NIG(*(fn(f) for f in self.as_tuple()), validate_values=validate_values)
 
     def to(self, *args, **kwargs) -> NIG:
         """``Tensor.to`` on every field."""
@@ -148,23 +199,25 @@ class NIG:
         return torch.stack([f.expand(shape) for f in self.as_tuple()], dim=dim)
 
     @classmethod
-    def from_tensor(cls, tensor: Tensor, dim: int = 1) -> NIG:
+    def from_tensor(cls, tensor: Tensor, dim: int = 1, validate_values: bool | None = None) -> NIG:
         """Inverse of :meth:`to_tensor`: ``tensor`` has size 4 along ``dim`` in the order δ, γ, α, β."""
         if tensor.shape[dim] != 4:
             raise NIGValidationError(
                 f"expected 4 entries (delta, gamma, alpha, beta) along dim {dim}, got shape {tuple(tensor.shape)}"
             )
-        return cls(*tensor.unbind(dim))
+        return cls(*tensor.unbind(dim), validate_values=validate_values)
 
     @classmethod
     def stack(cls, nigs: Sequence[NIG], dim: int = 0) -> NIG:
         """Stack several NIGs field by field along a new dimension."""
-        return cls(*(torch.stack([n.as_tuple()[i].expand(n.shape) for n in nigs], dim) for i in range(4)))
+        return cls(*(torch.stack([n.as_tuple()[i].expand(n.shape) for n in nigs], dim) for i in range(4)),
+                   validate_values=False)
 
     @classmethod
     def cat(cls, nigs: Sequence[NIG], dim: int = 0) -> NIG:
         """Concatenate several NIGs field by field along an existing dimension."""
-        return cls(*(torch.cat([n.as_tuple()[i].expand(n.shape) for n in nigs], dim) for i in range(4)))
+        return cls(*(torch.cat([n.as_tuple()[i].expand(n.shape) for n in nigs], dim) for i in range(4)),
+                   validate_values=False)
 
 
 @dataclass(frozen=True)

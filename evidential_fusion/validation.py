@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -62,3 +63,21 @@ def validate_stereo_pair(
                 f"{name} image holds {int(bad.sum())} NaN/Inf value(s); replace them (e.g. torch.nan_to_num) "
                 "before running the model"
             )
+
+
+def pad_spatial(tensor: Tensor, size: tuple[int, int], mode: str = "constant") -> Tensor:
+    """``tensor`` (..., H, W) padded right/bottom to ``size`` = (H', W') ≥ (H, W): ``"replicate"``
+    repeats the last row/column (images, (B, C, H, W) floating), ``"constant"`` fills with zeros/False."""
+    pad_h, pad_w = size[0] - tensor.shape[-2], size[1] - tensor.shape[-1]
+    if pad_h < 0 or pad_w < 0:
+        raise ValueError(f"cannot pad {tuple(tensor.shape[-2:])} to the smaller size {size}")
+    if mode == "replicate":
+        return F.pad(tensor, (0, pad_w, 0, pad_h), mode="replicate")
+    out = tensor.new_zeros((*tensor.shape[:-2], *size))
+    out[..., : tensor.shape[-2], : tensor.shape[-1]] = tensor
+    return out
+
+
+def crop_spatial(tensor: Tensor, size: tuple[int, int]) -> Tensor:
+    """The top-left ``size`` = (H, W) window of ``tensor`` (..., H', W')."""
+    return tensor[..., : size[0], : size[1]]

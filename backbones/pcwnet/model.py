@@ -190,7 +190,7 @@ class PCWNetBranch(nn.Module):
         fused = fuse_stages(stage_nigs)
 
         residual = self._refinement_residual(fused.delta, left_features, right_features)
-        refined = NIG(fused.delta + residual, fused.gamma, fused.alpha, fused.beta)
+        refined = NIG(fused.delta + residual, fused.gamma, fused.alpha, fused.beta, validate_values=False)
         return BranchOutput(
             nig=refined[:, :height, :width],
             extras={"stage_nigs": stage_nigs, "fused_before_refine": fused},

@@ -92,4 +92,4 @@ def nig_at_pixels(
     sampled = grid.sample(logits.to(weights.dtype))  # (N, 3, D)
     logit = torch.einsum("ncd,nd->nc", sampled, weights)
     gamma, alpha, beta = activation(logit[:, 0], logit[:, 1], logit[:, 2])
-    return NIG(delta, gamma, alpha, beta)
+    return NIG(delta, gamma, alpha, beta, validate_values=False)

@@ -169,6 +169,6 @@ class STTRBranch(nn.Module):
             self.uncertainty_head_2.upsampled(features, size),
             self.uncertainty_head_3.upsampled(features, size),
         )
-        nig = NIG(regression.pop("disp_pred"), gamma, alpha, beta)
+        nig = NIG(regression.pop("disp_pred"), gamma, alpha, beta, validate_values=False)
         regression["attn_raw"] = raw
         return BranchOutput(nig=nig, extras=regression)

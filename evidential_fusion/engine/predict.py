@@ -259,15 +259,40 @@ def _current_umask() -> int:
     return mask
 
 
-def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
-    """Write every ``path → content`` to a temporary file beside it, then rename them all into place.
+def destination_problems(paths: Sequence[Path]) -> list[str]:
+    """One line per path that cannot receive a file: a folder of that name, or a parent that is a file."""
+    problems = []
+    for path in paths:
+        if path.is_dir():
+            problems.append(f"cannot write {path}: a folder of that name exists; move it or choose another "
+                            "output folder")
+            continue
+        parent = path.parent
+        while not parent.exists() and parent.parent != parent:
+            parent = parent.parent
+        if not parent.is_dir():
+            problems.append(f"cannot write {path}: {parent} is a file, not a folder")
+    return problems
 
-    If any write fails, every temporary file is removed and no target is touched.
+
+def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
+    """Write every ``path → content`` all or nothing: each destination is checked first, the folders are
+    created, every file goes to a temporary file beside its destination, then all are renamed into place.
+
+    Raises:
+        PredictionInputError: a destination is a folder or lies under a file; nothing was written.
+        OSError: a write failed; every temporary file is removed and no destination was touched.
     """
+    targets = [Path(p) for p in files]
+    problems = destination_problems(targets)
+    if problems:
+        raise PredictionInputError(problems)
+    for parent in dict.fromkeys(p.parent for p in targets):
+        parent.mkdir(parents=True, exist_ok=True)
     staged: list[tuple[str, Path]] = []
     mode = 0o666 & ~_current_umask()  # what open() would give; mkstemp alone makes files private (0600)
     try:
-        for path, content in files.items():
+        for path, content in zip(targets, files.values()):
             handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
             staged.append((temporary, path))
             os.chmod(temporary, mode)

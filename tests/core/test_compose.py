@@ -66,18 +66,45 @@ def test_rejects_bad_pairs_and_names():
         EvidentialFusion({"fusion": ToyBranch()})
 
 
-def test_min_input_size_is_enforced():
-    branch = ToyBranch()
-    branch.min_input_size = (16, 32)
-    model = EvidentialFusion({"x": branch})
-    with pytest.raises(StereoInputError, match="minimum of 16x32"):
-        model(torch.zeros(1, 3, 16, 31), torch.zeros(1, 3, 16, 31))
+def test_inputs_below_the_minimum_are_padded_and_cropped_back():
+    class SizeChecked(ToyBranch):
+        min_input_size = (16, 32)
+
+        def forward(self, left, right, **kwargs):
+            assert left.shape[-2:] == (16, 32), "the branch must only see padded inputs"
+            out = super().forward(left, right, **kwargs)
+            out.extras["full"] = left[:, 0]
+            return out
+
+    torch.manual_seed(0)
+    model = EvidentialFusion({"x": SizeChecked()})
+    left, right = torch.randn(2, 3, 10, 20), torch.randn(2, 3, 10, 20)
+    out = model(left, right, disp=torch.ones(2, 10, 20))
+    assert out.fused.shape == (2, 10, 20) and out["x"].nig.shape == (2, 10, 20)
+    assert out["x"].extras["full"].shape == (2, 10, 20)
+    # Edge replication right/bottom; ground truth of the image size padded with zeros (invalid).
+    seen = model.branch("x").seen_kwargs["disp"]
+    assert seen.shape == (2, 16, 32) and seen[:, 10:].abs().sum() == 0 and seen[:, :10, :20].eq(1).all()
+    expected = model.branch("x").head(torch.cat([torch.nn.functional.pad(t, (0, 12, 0, 6), mode="replicate")
+                                                 for t in (left, right)], 1))
+    torch.testing.assert_close(out.fused.delta, expected.delta[:, :10, :20])
+
+
+def test_non_finite_branch_output_names_the_branch():
+    from evidential_fusion.compose import NonFiniteOutputError
+
+    broken = ToyBranch()
+    with torch.no_grad():
+        broken.head.out.weight[1] = float("nan")
+    model = EvidentialFusion({"fine": ToyBranch(), "broken": broken})
+    with pytest.raises(NonFiniteOutputError, match="branch 'broken' produced non-finite values"):
+        model(torch.randn(1, 3, 8, 8), torch.randn(1, 3, 8, 8))
 
 
 def test_branch_must_return_branch_output():
     class Bad(nn.Module):
         def forward(self, left, right, **kwargs):
-            return NIG(left, left, left, left)
+            return NIG(left, left, left, left, validate_values=False)
 
     with pytest.raises(TypeError, match="must return BranchOutput"):
         EvidentialFusion({"bad": Bad()})(torch.zeros(1, 3, 4, 4), torch.zeros(1, 3, 4, 4))

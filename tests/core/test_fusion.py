@@ -1,10 +1,11 @@
 """MoNIG ⊕: algebraic properties, the paper's pairwise formula, masks, weights and underflow safety."""
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from evidential_fusion import NIG, MoNIG, moe_nig
+from evidential_fusion import NIG, MoNIG, NIGValidationError, moe_nig
 
 
 def paper_pair(a: NIG, b: NIG) -> NIG:
@@ -87,8 +88,9 @@ def test_weights_scale_evidence():
 def test_underflowed_gamma_gives_finite_values_and_gradients():
     deltas = torch.tensor([[5.0, 9.0]], requires_grad=True)
     zero = torch.zeros(1, 2, requires_grad=True)
-    a = NIG(deltas[:, 0], zero[:, 0], torch.tensor([2.0]), torch.tensor([1.0]))
-    b = NIG(deltas[:, 1], zero[:, 1], torch.tensor([2.0]), torch.tensor([1.0]))
+    # γ = 0 is outside the NIG domain: what a head's softplus gives on underflow, built unchecked here.
+    a = NIG(deltas[:, 0], zero[:, 0], torch.tensor([2.0]), torch.tensor([1.0]), validate_values=False)
+    b = NIG(deltas[:, 1], zero[:, 1], torch.tensor([2.0]), torch.tensor([1.0]), validate_values=False)
     for fused, expected in ((moe_nig([a, b]), 7.0), (moe_nig([a, b, a]), 19 / 3)):
         assert abs(fused.delta.item() - expected) < 1e-6  # the documented fallback: mean of the δ
         total = sum(f.sum() for f in fused.as_tuple()) + fused.aleatoric.sum()
@@ -107,3 +109,56 @@ def test_gradcheck_float64():
         return moe_nig([a, b, c]).as_tuple()
 
     assert torch.autograd.gradcheck(fn, params)
+
+
+@pytest.mark.parametrize("weight", [-1.0, float("nan"), float("inf")])
+def test_weights_must_be_finite_and_non_negative(weight):
+    a = NIG(torch.tensor([1.0]), torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([1.0]))
+    with pytest.raises(ValueError, match="weight of source 0 must be finite and >= 0"):
+        MoNIG(weights=[weight, 1.0])
+    with pytest.raises(ValueError, match="weight of source 1 must be finite and >= 0"):
+        moe_nig([a, a], weights=[1.0, torch.tensor([weight])])
+
+
+def test_masks_must_be_boolean():
+    a = NIG(torch.tensor([1.0]), torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([1.0]))
+    with pytest.raises(ValueError, match="mask of source 1 must be a boolean tensor"):
+        moe_nig([a, a], masks=[None, torch.tensor([0.5])])
+
+
+def test_half_precision_sources_fuse_in_float32():
+    # γ·δ = 300·192 = 57600 and the sum of two such products overflow float16 (max 65504).
+    fields = [(192.0, 300.0, 3.0, 2.0), (180.0, 250.0, 2.5, 1.5)]
+    for dtype in (torch.float16, torch.bfloat16):
+        low = [NIG(*(torch.tensor([v], dtype=dtype) for v in f)) for f in fields]
+        reference = moe_nig([nig.float() for nig in low])  # the same (rounded) inputs in float32
+        fused = moe_nig(low)
+        assert fused.dtype == torch.float32
+        for got, want in zip(fused.as_tuple(), reference.as_tuple()):
+            assert torch.isfinite(got).all()
+            torch.testing.assert_close(got, want, rtol=0, atol=0)
+        # and equal to the exact float32 fusion within the inputs' rounding
+        exact = moe_nig([NIG(*(torch.tensor([v]) for v in f)) for f in fields])
+        eps = torch.finfo(dtype).eps
+        for got, want in zip(fused.as_tuple(), exact.as_tuple()):
+            torch.testing.assert_close(got, want, rtol=4 * eps, atol=0)
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("beta", -1.0, "beta must be > 0"), ("alpha", 1.0, "alpha must be > 1"), ("gamma", 0.0, "gamma must be > 0"),
+    ("delta", float("nan"), "delta has 1 non-finite"),
+])
+def test_nig_checks_values_at_construction(field, value, message):
+    fields = {"delta": 3.0, "gamma": 2.0, "alpha": 3.0, "beta": 1.0, field: value}
+    with pytest.raises(NIGValidationError, match=message):
+        NIG(**{k: torch.tensor([v]) for k, v in fields.items()})
+    unchecked = NIG(**{k: torch.tensor([v]) for k, v in fields.items()}, validate_values=False)
+    with pytest.raises(NIGValidationError, match=message):
+        unchecked.validate()
+
+
+def test_nig_shapes_are_checked_always():
+    with pytest.raises(NIGValidationError, match="do not broadcast"):
+        NIG(torch.zeros(2, 3), torch.ones(2, 4), torch.full((2, 3), 2.0), torch.ones(2, 3), validate_values=False)
+    with pytest.raises(NIGValidationError, match="floating tensor"):
+        NIG(torch.zeros(2, dtype=torch.long), torch.ones(2), torch.full((2,), 2.0), torch.ones(2))

@@ -64,7 +64,8 @@ def test_cdf_matches_scipy():
 @pytest.mark.parametrize("level", [0.5, 0.9, 0.99])
 def test_central_intervals_match_scipy_ppf(level):
     dof_half = torch.tensor([1.0, 1.5, 3.0, 10.0, 200.0, 5000.0], dtype=torch.float64)  # 2α in [2, 1e4]
-    nig = NIG(torch.full_like(dof_half, 7.0), torch.full_like(dof_half, 0.7), dof_half, torch.full_like(dof_half, 2.0))
+    nig = NIG(torch.full_like(dof_half, 7.0), torch.full_like(dof_half, 0.7), dof_half, torch.full_like(dof_half, 2.0),
+              validate_values=False)  # α = 1 (dof 2) lies outside the NIG domain; its Student-t is defined
     lower, upper = nig.predictive().interval(level)
     dist = _scipy_t(nig)
     torch.testing.assert_close(lower, torch.from_numpy(dist.ppf((1 - level) / 2)), rtol=1e-4, atol=1e-6)
@@ -88,10 +89,10 @@ def test_validate_reports_each_problem():
 
 def test_tensor_plumbing_round_trips():
     fields = [torch.randn(2, 5, 6) for _ in range(4)]
-    nig = NIG(*fields)
+    nig = NIG(*fields, validate_values=False)  # plumbing only: random values, most outside the domain
     packed = nig.to_tensor(dim=1)
     assert packed.shape == (2, 4, 5, 6)
-    back = NIG.from_tensor(packed, dim=1)
+    back = NIG.from_tensor(packed, dim=1, validate_values=False)
     for a, b in zip(back.as_tuple(), fields):
         assert torch.equal(a, b)
     crop = nig[:, 1:3, 2:]
