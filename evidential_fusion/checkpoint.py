@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -20,6 +21,10 @@ from torch import Tensor, nn
 
 class CheckpointError(RuntimeError):
     """An unreadable, unsafe or mismatched checkpoint."""
+
+
+_GLOBAL_NEEDED = re.compile(r"GLOBAL (\S+) was not an allowed global")
+_ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
 
 
 def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
@@ -57,16 +62,23 @@ def load_safely(path: str | os.PathLike, map_location: str | torch.device = "cpu
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
+        needed = _GLOBAL_NEEDED.search(str(err))
+        if needed:
+            raise CheckpointError(
+                f"checkpoint {str(path)!r} stores a Python object of class {needed.group(1)}, which would run "
+                "code to load; this project loads only plain tensors and containers. Re-save its tensors "
+                "with the trusted code that wrote it, e.g. torch.save({'state_dict': model.state_dict()}, path)"
+            ) from None
         raise CheckpointError(
-            f"checkpoint {str(path)!r} holds pickled Python objects that need code to load; it is refused "
-            "for safety (weights_only=True). Re-save only tensors, e.g. torch.save({'state_dict': "
-            f"model.state_dict()}}, path), with trusted code. Detail: {str(err).splitlines()[0]}"
-        ) from err
-    except (RuntimeError, EOFError, OSError, ValueError) as err:
+            f"cannot read checkpoint {str(path)!r}: it is corrupt, truncated or not a PyTorch checkpoint "
+            "(re-download or re-save it)"
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError, AttributeError, IndexError) as err:
+        detail = " ".join(_ANSI_ESCAPE.sub("", str(err)).split())[:160]
         raise CheckpointError(
-            f"cannot read checkpoint {str(path)!r} ({type(err).__name__}: {err}); the file is truncated, "
-            "corrupt or not a PyTorch checkpoint"
-        ) from err
+            f"cannot read checkpoint {str(path)!r}: it is corrupt, truncated or not a PyTorch checkpoint "
+            f"(re-download or re-save it); {type(err).__name__}: {detail}"
+        ) from None
 
 
 def extract_state_dict(payload: Any, keys: tuple[str, ...] = ("state_dict", "model", "model_state_dict")) -> dict:

@@ -10,8 +10,9 @@ The same script runs under ``torchrun --nproc_per_node=N`` without change (DDP, 
 
 from .config import ParamGroupRule, TrainConfig, list_recipes, load_recipe
 from .distributed import DistributedContext, detect_launch, setup_distributed, teardown_distributed
-from .logging import JsonlLog, ProgressBar, read_jsonl
+from .logging import JsonlLog, read_jsonl
 from .optim import build_optimizer, build_param_groups, build_scheduler, clip_gradients
+from .progress import ProgressDisplay
 from .sampling import BatchPlan, EpochDataset, collate_samples, epoch_permutation
 from .state import Progress, load_training_state
 from .trainer import (
@@ -32,7 +33,7 @@ __all__ = [
     "JsonlLog",
     "ParamGroupRule",
     "Progress",
-    "ProgressBar",
+    "ProgressDisplay",
     "TrainConfig",
     "TrainResult",
     "Trainer",

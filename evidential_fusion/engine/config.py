@@ -78,7 +78,7 @@ class TrainConfig:
         keep_checkpoints: keep only the newest N step checkpoints (``None``: keep all).
         log_every: write a JSONL record every N steps (values averaged over those steps' micro-batches
             and processes at that step).
-        progress: draw a progress bar on stderr (only when it is a terminal).
+        progress: show progress on stderr (rank 0): a live bar on a terminal, plain periodic lines elsewhere.
         tensorboard: also write TensorBoard scalars (needs the ``tensorboard`` package).
         num_workers: DataLoader worker processes (0 = load in the training process).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``...; ``None`` picks CUDA when available.

@@ -1,10 +1,11 @@
-"""Run logging: one JSON object per line per logged step, optional TensorBoard, a quiet progress bar.
+"""Run logging: one JSON object per line per logged step and optional TensorBoard.
 
 * :class:`JsonlLog` appends ``{"step": ..., "epoch": ..., "lr/<group>": ..., "<metric>": ...}`` lines;
   non-finite numbers are written as the strings ``"nan"``, ``"inf"``, ``"-inf"`` (valid JSON).
 * :class:`TensorBoardLog` writes the same scalars when the ``tensorboard`` package is installed and
   warns once (never fails) when it is not.
-* :class:`ProgressBar` redraws one line on stderr, only when stderr is a terminal.
+
+What a person watching sees (a bar or plain lines) is :mod:`evidential_fusion.engine.progress`.
 
 Only rank 0 logs; the trainer creates these objects there alone.
 """
@@ -14,10 +15,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
-import time
 import warnings
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -112,65 +111,3 @@ class TensorBoardLog:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
-
-
-class ProgressBar:
-    """``step/total [####....] 42% loss=0.123 3.1 it/s eta 0:12`` redrawn in place on a terminal.
-
-    Silent when ``stream`` is not a TTY (files, pipes, CI logs) or when ``enabled`` is False.
-    """
-
-    def __init__(
-        self,
-        total: int,
-        initial: int = 0,
-        stream: TextIO | None = None,
-        enabled: bool = True,
-        width: int = 24,
-        keys: Iterable[str] = ("loss",),
-        min_interval_s: float = 0.1,
-    ) -> None:
-        self.stream = sys.stderr if stream is None else stream
-        isatty = getattr(self.stream, "isatty", None)
-        self.enabled = bool(enabled and callable(isatty) and isatty())
-        self.total = max(1, int(total))
-        self.start_step = int(initial)
-        self.width = width
-        self.keys = tuple(keys)
-        self.min_interval_s = min_interval_s
-        self._started = time.monotonic()
-        self._last_draw = -math.inf
-        self._drawn = False
-
-    def update(self, step: int, metrics: Mapping[str, Any] | None = None, force: bool = False) -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if not force and now - self._last_draw < self.min_interval_s and step < self.total:
-            return
-        self._last_draw = now
-        self.stream.write("\r" + self.render(step, metrics or {}, now - self._started))
-        self.stream.flush()
-        self._drawn = True
-
-    def render(self, step: int, metrics: Mapping[str, Any], elapsed_s: float) -> str:
-        """The bar's text for ``step`` after ``elapsed_s`` seconds (no carriage return)."""
-        fraction = min(1.0, step / self.total)
-        filled = round(fraction * self.width)
-        done = step - self.start_step
-        rate = done / elapsed_s if elapsed_s > 0 else 0.0
-        parts = [f"{step}/{self.total} [{'#' * filled}{'.' * (self.width - filled)}] {fraction:4.0%}"]
-        for key in self.keys:
-            value = plain_number(metrics.get(key))
-            if isinstance(value, int | float):
-                parts.append(f"{key}={value:.4g}")
-        if rate > 0:
-            remaining = (self.total - step) / rate
-            parts.append(f"{rate:.2f} it/s eta {int(remaining // 60)}:{int(remaining % 60):02d}")
-        return " ".join(parts)
-
-    def close(self) -> None:
-        if self.enabled and self._drawn:
-            self.stream.write("\n")
-            self.stream.flush()
-        self._drawn = False

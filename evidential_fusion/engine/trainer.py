@@ -39,8 +39,9 @@ from evidential_fusion.checkpoint import CheckpointError
 
 from . import distributed as dist_utils
 from .config import TrainConfig
-from .logging import JsonlLog, ProgressBar, TensorBoardLog, truncate_jsonl
+from .logging import JsonlLog, TensorBoardLog, truncate_jsonl
 from .optim import build_optimizer, build_scheduler, clip_gradients, group_learning_rates
+from .progress import ProgressDisplay
 from .sampling import BatchPlan, Collate, SampleTransform, derive_seed, epoch_loader
 from .state import (
     Progress,
@@ -295,14 +296,15 @@ class Trainer:
                 epoch = self.progress.epoch
                 batches = iter(self._epoch_loader())
                 while self.progress.step < self.total_steps and self.progress.epoch == epoch:
-                    record = self._train_one_step(batches)
-                    if record:
+                    logged = self._train_one_step(batches)
+                    if logged:
+                        record = logged
                         self.history.append(record)
                         if jsonl is not None:
                             jsonl.write(record)
                         if board is not None:
                             board.write(record["step"], record)
-                        bar.update(self.progress.step, record)
+                    bar.update(self.progress.step, record)
                     if self._checkpoint_due():
                         self.save_checkpoint()
         finally:
@@ -333,7 +335,7 @@ class Trainer:
         step = self.progress.step
         return step == self.total_steps or (every is not None and step % every == 0)
 
-    def _open_logs(self) -> tuple[JsonlLog | None, TensorBoardLog | None, ProgressBar]:
+    def _open_logs(self) -> tuple[JsonlLog | None, TensorBoardLog | None, ProgressDisplay]:
         main = self.context.is_main
         jsonl = board = None
         if main and self.output_dir is not None:
@@ -342,7 +344,8 @@ class Trainer:
             jsonl = JsonlLog(log_path)
             if self.config.tensorboard:
                 board = TensorBoardLog(self.output_dir / "tensorboard")
-        bar = ProgressBar(self.total_steps, initial=self.progress.step, enabled=main and self.config.progress)
+        bar = ProgressDisplay(self.total_steps, initial=self.progress.step, desc="train", unit="step",
+                              keys=("loss", "epe*"), enabled=main and self.config.progress)
         return jsonl, board, bar
 
     def _autocast(self) -> contextlib.AbstractContextManager:

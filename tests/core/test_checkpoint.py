@@ -47,8 +47,18 @@ def test_atomic_save_round_trip_and_no_partial_file_on_failure(tmp_path, monkeyp
 def test_pickled_objects_are_refused(tmp_path):
     path = tmp_path / "evil.pt"
     torch.save({"state_dict": {"w": torch.ones(1)}, "extra": NeedsCode()}, path)
-    with pytest.raises(CheckpointError, match="pickled Python objects"):
+    with pytest.raises(CheckpointError, match=r"object of class .*NeedsCode, which would run code") as caught:
         load_safely(path)
+    assert "weights_only=False" not in str(caught.value) and "\x1b" not in str(caught.value)
+
+
+def test_random_bytes_are_called_corrupt_not_unsafe(tmp_path):
+    path = tmp_path / "noise.pt"
+    path.write_bytes(bytes(range(256)) * 20)
+    with pytest.raises(CheckpointError, match="corrupt, truncated or not a PyTorch checkpoint") as caught:
+        load_safely(path)
+    message = str(caught.value)
+    assert "code" not in message and "weights_only" not in message and "\n" not in message
 
 
 def test_truncated_and_missing_files(tmp_path):
@@ -56,7 +66,7 @@ def test_truncated_and_missing_files(tmp_path):
     torch.save({"w": torch.ones(100)}, path)
     data = path.read_bytes()
     (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="truncated, corrupt"):
+    with pytest.raises(CheckpointError, match="corrupt, truncated"):
         load_safely(tmp_path / "cut.pt")
     with pytest.raises(CheckpointError, match="does not exist"):
         load_safely(tmp_path / "nope.pt")

@@ -10,7 +10,7 @@ import pytest
 import torch
 from engine_toys import ToyObjective, build_model, train_dataset
 
-from evidential_fusion.engine import JsonlLog, ProgressBar, TrainConfig, read_jsonl, train
+from evidential_fusion.engine import JsonlLog, ProgressDisplay, TrainConfig, read_jsonl, train
 from evidential_fusion.engine.logging import TensorBoardLog, truncate_jsonl
 
 
@@ -39,20 +39,26 @@ def test_truncate_drops_steps_after_the_resume_point_and_torn_lines(tmp_path):
     assert [r["step"] for r in read_jsonl(path)] == [1, 2, 3]
 
 
-def test_progress_bar_is_silent_off_a_terminal_and_draws_on_one():
+def test_progress_prints_plain_lines_off_a_terminal_and_a_bar_on_one():
     pipe = io.StringIO()
-    bar = ProgressBar(10, stream=pipe)
-    bar.update(5, {"loss": 1.0}, force=True)
-    bar.close()
-    assert pipe.getvalue() == ""
+    progress = ProgressDisplay(10, desc="train", keys=("loss", "epe*"), stream=pipe, line_every_s=3600)
+    for step in range(1, 11):
+        progress.update(step, {"loss": 1.0 / step, "epe": 2.0, "epe_fused": 1.5, "other": 9.0})
+    progress.close()
+    lines = pipe.getvalue().splitlines()
+    assert len(lines) == 10  # the first update, then each tenth of the work (the timer never fires)
+    assert lines[-1].startswith("train: 10/10 steps (100%), loss 0.1, epe 2, epe_fused 1.5, ")
+    assert lines[-1].endswith(" left") and "other" not in lines[-1]
 
     terminal = FakeTerminal()
-    bar = ProgressBar(10, stream=terminal, width=10)
-    bar.update(5, {"loss": 0.123456}, force=True)
-    bar.close()
+    progress = ProgressDisplay(10, desc="train", stream=terminal)
+    progress.update(5, {"loss": 0.123456})
+    progress.close()
     text = terminal.getvalue()
-    assert text.startswith("\r5/10 [#####.....]  50% loss=0.1235") and text.endswith("\n")
-    assert ProgressBar(10, stream=FakeTerminal(), enabled=False).enabled is False
+    assert "\r" in text and "5/10" in text and "loss=0.1235" in text and text.endswith("\n")
+    silent = io.StringIO()
+    ProgressDisplay(10, stream=silent, enabled=False).update(10, {"loss": 1.0})
+    assert silent.getvalue() == ""
 
 
 def test_training_writes_the_log_and_the_bar_follows_the_flag(tmp_path, capsys):
@@ -61,7 +67,8 @@ def test_training_writes_the_log_and_the_bar_follows_the_flag(tmp_path, capsys):
     records = read_jsonl(tmp_path / "log.jsonl")
     assert [r["step"] for r in records] == [2, 3]  # every 2nd step and the last one
     assert {"loss", "fused", "epe", "volume", "grad_norm", "lr/default", "epoch", "time_s"} <= set(records[0])
-    assert capsys.readouterr().err == ""  # pytest's stderr is not a terminal: no bar
+    lines = capsys.readouterr().err.splitlines()  # pytest's stderr is not a terminal: plain lines
+    assert lines[0].startswith("train: 1/3 steps") and lines[-1].startswith("train: 3/3 steps (100%), loss ")
 
 
 def test_tensorboard_is_optional(tmp_path, monkeypatch):

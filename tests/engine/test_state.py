@@ -78,7 +78,7 @@ def test_truncated_checkpoint_gives_a_clear_error(tmp_path):
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     trainer = Trainer(build_model(direct=False), ToyObjective(), train_dataset(4),
                       TrainConfig(epochs=1, batch_size=1, progress=False))
-    with pytest.raises(CheckpointError, match="truncated, corrupt or not a PyTorch checkpoint"):
+    with pytest.raises(CheckpointError, match="corrupt, truncated or not a PyTorch checkpoint"):
         trainer.fit(resume=path)
 
 
