@@ -60,8 +60,26 @@ def _add(name: str, builder: Builder, force: bool) -> Builder:
             f"a backbone named {name!r} is already registered ({existing.__module__}.{existing.__qualname__}); "
             "pick another name or pass force=True to replace it"
         )
+    if existing is None and not force:
+        _refuse_shadowing(name, builder)
     _registry[name] = builder
     return builder
+
+
+def _refuse_shadowing(name: str, builder: Builder) -> None:
+    """Refuse a name that an installed entry point advertises, unless ``builder`` comes from that entry
+    point's own module (the entry point registering itself on import)."""
+    ep = _entry_points().get(name)
+    if ep is None:
+        return
+    home = ep.value.split(":")[0].strip()
+    module = getattr(builder, "__module__", "") or ""
+    if module == home or module.startswith(home + "."):
+        return
+    raise BackboneRegistryError(
+        f"the backbone name {name!r} belongs to the entry point {ep.value!r} of {_distribution_name(ep)} (not "
+        "imported yet); pick another name or pass force=True to replace it"
+    )
 
 
 @overload

@@ -5,12 +5,14 @@
     elfnet demo                               # the bundled Motorcycle pair, one picture and a table
     elfnet train --dataset synthetic --output-dir runs/try --max-steps 10
 
-Without ``--checkpoint`` the model carries the deterministic reference weights of seed 0: they
-reproduce the official code numerically but are **not trained**, and every command says so. Give an
-official ELFNet checkpoint (``elfnet_pretrain.tar``) or one written by ``elfnet train`` for real results.
+Without ``--checkpoint`` the commands run the project's default model (ELFNet-lite trained on
+synthetic scenes, ``backbones/elfnet/default/``); ``--reference-seed 0`` gives the deterministic,
+untrained reference weights; ``--checkpoint`` takes an official ELFNet checkpoint
+(``elfnet_pretrain.tar``), a model file of this project or one written by ``elfnet train``.
 
 Errors in what the user gave (missing or unreadable files, mismatched pairs, folders that cannot be
-written, bad options) print one line each, prefixed ``elfnet <command>: error:``, and exit with 2.
+written, bad options, runs that would not fit in memory, models that produce NaN) print one line each,
+prefixed ``elfnet <command>: error:``, and exit with 2; Ctrl-C exits with 130 after one line.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -31,7 +34,7 @@ import torch
 from torch import nn
 
 from evidential_fusion.checkpoint import CheckpointError
-from evidential_fusion.compose import EvidentialFusion
+from evidential_fusion.compose import EvidentialFusion, NonFiniteOutputError
 from evidential_fusion.data.errors import DataFormatError
 from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.data.sample import StereoSample
@@ -40,20 +43,26 @@ from evidential_fusion.engine.evaluate import (
     TABLE_COLUMNS,
     EvaluationConfig,
     Evaluator,
+    NoGroundTruthError,
     Prediction,
     evaluate,
     predictions_from_output,
 )
+from evidential_fusion.engine.memory import MemoryBudgetError, check_inference_memory
 from evidential_fusion.engine.predict import (
     UNCERTAINTY_KINDS,
     Log,
     PredictionInputError,
     check_output_dir,
+    destination_problems,
     encode_png,
     predict_files,
     resolve_device,
+    small_input_note,
     write_files_atomically,
 )
+from evidential_fusion.registry import BackboneRegistryError
+from evidential_fusion.validation import StereoInputError
 
 from .preprocess import normalize_images
 
@@ -77,6 +86,36 @@ REFERENCE_WEIGHTS_NOTICE = (
 
 class UsageError(ValueError):
     """A problem with what the user asked for; printed as one line, exit status 2."""
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (problem, then where to read more), exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
+def _number(kind: type, low: float, inclusive: bool) -> Callable[[str], Any]:
+    """An argparse type: a ``kind`` number ≥ ``low`` (or > ``low``), named in the error."""
+    bound = f"{'>=' if inclusive else '>'} {low:g}"
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {'whole ' if kind is int else ''}number {bound}, "
+                                             f"got {text!r}") from None
+        if not (math.isfinite(value) and (value >= low if inclusive else value > low)):
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
+positive_int = _number(int, 1, True)
+non_negative_int = _number(int, 0, True)
+positive_float = _number(float, 0, False)
+non_negative_float = _number(float, 0, True)
 
 
 # ----------------------------------------------------------------------------- model and preprocessing
@@ -277,7 +316,7 @@ def run_predict(args: argparse.Namespace) -> int:
     predict_files(lambda: build_model(args.checkpoint, args.reference_seed), args.left, args.right, args.output,
                   batch_size=args.batch_size, device=args.device, preprocess=elfnet_preprocess,
                   max_uncertainty=args.max_uncertainty, uncertainty_kind=args.uncertainty,
-                  max_disparity=args.max_disparity_color)
+                  max_disparity=args.max_disparity_color, scale=args.scale, memory_check=not args.no_memory_check)
     return 0
 
 
@@ -297,7 +336,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     scale = args.scale
     references = {"sgbm": lambda s: sgbm_disparity(s.left, s.right, MAX_DISPARITY * scale)} if args.sgbm else None
     result = evaluate(model, dataset, _evaluation_config(args), preprocess=elfnet_preprocess, device=device,
-                      labels=LABELS, dataset_name=_dataset_name(args), extra_outputs=references)
+                      labels=LABELS, dataset_name=_dataset_name(args), extra_outputs=references,
+                      memory_check=not args.no_memory_check)
     files = result.write(args.output, plots=not args.no_plots, backend=args.plot_backend)
     print(result.table())
     print("wrote " + ", ".join(str(p) for p in files.values()))
@@ -330,12 +370,22 @@ def run_demo(args: argparse.Namespace) -> int:
     if picture_path.suffix.lower() != ".png":
         raise UsageError(f"the demo writes a PNG picture; --output must end in .png, got {args.output}")
     check_output_dir(picture_path.parent)
+    problems = destination_problems([picture_path])
+    if problems:
+        raise UsageError(problems[0])
+    height, width = max(1, round(500 * args.scale)), max(1, round(741 * args.scale))
+    model = build_model(args.checkpoint, args.reference_seed).to(device).eval()
+    if not args.no_memory_check:
+        check_inference_memory(model, height, width, device=device, what=f"the demo pair at --scale {args.scale:g}",
+                               current_scale=args.scale)
     sample = demo_sample(args.scale, args.crop)
     resized = f" (--scale {args.scale:g}" + (f", --crop {args.crop[0]}x{args.crop[1]}" if args.crop else "") + ")" \
         if args.scale != 1.0 or args.crop else ""
     print(f"ELFNet demo on Middlebury 2014 Motorcycle (500x741, bundled with scikit-image), run at "
           f"{sample.height}x{sample.width}{resized}")
-    model = build_model(args.checkpoint, args.reference_seed).to(device).eval()
+    note = small_input_note(model, sample.height, sample.width)
+    if note:
+        print(note)
     run = evaluate_demo(model, sample, device, sgbm_max_disparity=MAX_DISPARITY * args.scale)
     write_files_atomically({picture_path: encode_png(demo_picture(sample, run.output))})
     print(run.result.table(DEMO_COLUMNS))
@@ -414,6 +464,10 @@ def run_train(args: argparse.Namespace) -> int:
         raise UsageError(str(err)) from None
     if args.resume not in (None, "latest") and not Path(args.resume).is_file():
         raise UsageError(f"training checkpoint to resume from not found: {args.resume}")
+    output_dir = Path(args.output_dir)
+    if output_dir.exists() and not output_dir.is_dir():
+        raise UsageError(f"--output-dir {output_dir} exists and is not a folder; name a folder (created if missing)")
+    check_output_dir(output_dir)
     dataset, augmentation = _train_dataset(args)
     if args.model == "lite":
         if args.checkpoint or args.from_reference:
@@ -427,10 +481,28 @@ def run_train(args: argparse.Namespace) -> int:
     else:
         model = build_untrained_model(args.seed)
     set_gradient_checkpointing(model, args.gradient_checkpointing)
+    augmentation = _pad_small_training_samples(args, model, augmentation)
     result = train(model, build_objective(args.loss), dataset, config, resume=args.resume, transform=augmentation)
-    print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
-          f"log: {Path(args.output_dir) / 'log.jsonl'}")
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
+              f"log: {Path(args.output_dir) / 'log.jsonl'}")
     return 0
+
+
+def _pad_small_training_samples(args: argparse.Namespace, model: nn.Module, augmentation: Callable | None) -> Callable:
+    """The augmentation followed by padding to the model's minimum input (padding is invalid ground
+    truth, so the loss ignores it); says so when the configured scenes or crops are that small."""
+    from evidential_fusion.data.transforms import Compose, PadTo
+
+    min_h, min_w = model.min_input_size
+    sizes = [tuple(args.train_crop)] if args.train_crop else []
+    if args.dataset == "synthetic":
+        sizes.append(tuple(args.synthetic_size))
+    small = [size for size in sizes if size[0] < min_h or size[1] < min_w]
+    if small and int(os.environ.get("RANK", "0")) == 0:
+        print(f"note: training samples of {small[0][0]}x{small[0][1]} are smaller than the model's minimum input "
+              f"{min_h}x{min_w}; they are padded and the padding is left out of the loss")
+    return Compose([*([augmentation] if augmentation is not None else []), PadTo(min_h, min_w)])
 
 
 CHECKPOINTING_CHOICES = ("default", "all", "none")
@@ -487,6 +559,8 @@ def _add_model_options(parser: argparse.ArgumentParser) -> None:
                        help="instead of the default model: the deterministic (untrained) reference weights "
                        "of this seed")
     group.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
+    group.add_argument("--no-memory-check", action="store_true",
+                       help="run even when the estimated peak memory exceeds the free memory")
 
 
 def _add_dataset_options(parser: argparse.ArgumentParser, default: str | None) -> None:
@@ -496,7 +570,7 @@ def _add_dataset_options(parser: argparse.ArgumentParser, default: str | None) -
     group.add_argument("--split", help="dataset split (default: test for sceneflow, train/training otherwise)")
     group.add_argument("--sceneflow-pass", default="final", choices=("clean", "final"))
     group.add_argument("--resolution", default="Q", choices=("Q", "H", "F"), help="Middlebury 2014 resolution")
-    group.add_argument("--num-samples", type=int, default=8, help="synthetic: number of scenes")
+    group.add_argument("--num-samples", type=positive_int, default=8, help="synthetic: number of scenes")
     group.add_argument("--synthetic-size", type=parse_size, default=(256, 512), metavar="HxW")
     group.add_argument("--synthetic-disparity", type=float, nargs=2, default=(1.0, 64.0), metavar=("LOW", "HIGH"),
                        help="synthetic: range of the scenes' disparities in pixels")
@@ -504,19 +578,23 @@ def _add_dataset_options(parser: argparse.ArgumentParser, default: str | None) -
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="elfnet", description="ELFNet stereo matching with trustworthy "
+    parser = OneLineArgumentParser(prog="elfnet", description="ELFNet stereo matching with trustworthy "
                                      "uncertainty: predict, evaluate, demo and train.",
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      epilog="examples:\n" + "\n".join(__doc__.splitlines()[2:7]) + "\n\n"
-                                     "Without --checkpoint the weights are the untrained reference weights.")
+                                     "Without --checkpoint the commands run the project's default model "
+                                     "(ELFNet-lite trained on synthetic scenes); --reference-seed 0 gives the "
+                                     "untrained reference weights.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="{predict,evaluate,demo,train}")
 
     predict = commands.add_parser("predict", help="disparity and uncertainty maps of stereo pairs")
     predict.add_argument("left", help="left image, folder of left images, or quoted glob pattern")
     predict.add_argument("right", help="right image, folder or pattern (folders pair files by name)")
     predict.add_argument("-o", "--output", required=True, help="output folder (created if missing)")
-    predict.add_argument("--batch-size", type=int, default=1, help="pairs of one size per forward pass")
-    predict.add_argument("--max-uncertainty", type=float, default=None, metavar="PX2",
+    predict.add_argument("--batch-size", type=positive_int, default=1, help="pairs of one size per forward pass")
+    predict.add_argument("--scale", type=positive_float, default=1.0,
+                         help="run the model on each pair resized by this factor (outputs at the input size)")
+    predict.add_argument("--max-uncertainty", type=non_negative_float, default=None, metavar="PX2",
                          help="confidence filter: pixels whose uncertainty is above this are marked invalid")
     predict.add_argument("--uncertainty", choices=UNCERTAINTY_KINDS, default="variance",
                          help="uncertainty the filter uses (variance = aleatoric + epistemic)")
@@ -527,11 +605,11 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate_cmd = commands.add_parser("evaluate", help="metrics table, JSON, Markdown and plots on a dataset")
     _add_dataset_options(evaluate_cmd, default="motorcycle")
     evaluate_cmd.add_argument("-o", "--output", default="elfnet_eval", help="output folder")
-    evaluate_cmd.add_argument("--limit", type=int, default=None, help="only the first N samples")
-    evaluate_cmd.add_argument("--scale", type=float, default=1.0, help="resize every sample by this factor")
+    evaluate_cmd.add_argument("--limit", type=positive_int, default=None, help="only the first N samples")
+    evaluate_cmd.add_argument("--scale", type=positive_float, default=1.0, help="resize every sample by this factor")
     evaluate_cmd.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop")
-    evaluate_cmd.add_argument("--batch-size", type=int, default=1)
-    evaluate_cmd.add_argument("--max-disp", type=float, default=MAX_DISPARITY, help="score only d < this")
+    evaluate_cmd.add_argument("--batch-size", type=positive_int, default=1)
+    evaluate_cmd.add_argument("--max-disp", type=positive_float, default=MAX_DISPARITY, help="score only d < this")
     evaluate_cmd.add_argument("--exclude-occluded", action="store_true", help="do not score occluded pixels")
     evaluate_cmd.add_argument("--ground-truth-to-model", action="store_true",
                               help="pass the ground truth to the model, as the official evaluation does")
@@ -544,7 +622,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = commands.add_parser("demo", help="run on the bundled Motorcycle pair: one picture and a table")
     demo.add_argument("-o", "--output", default="out/demo.png", help="picture to write (.png)")
-    demo.add_argument("--scale", type=float, default=DEMO_SCALE,
+    demo.add_argument("--scale", type=positive_float, default=DEMO_SCALE,
                       help=f"resize the 500x741 pair by this factor first (default {DEMO_SCALE}: 250x370, the "
                       "scale the default model was trained for)")
     demo.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop after scaling")
@@ -556,16 +634,16 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--recipe", default="elfnet", help="training recipe (evidential_fusion/engine/recipes)")
     train_cmd.add_argument("--loss", default="official_pretrain", choices=("official", "official_pretrain", "paper"),
                            help="loss preset (official_pretrain: the official terms with weight_reg 0.5)")
-    train_cmd.add_argument("--epochs", type=int)
-    train_cmd.add_argument("--max-steps", type=int)
-    train_cmd.add_argument("--batch-size", type=int)
-    train_cmd.add_argument("--grad-accum-steps", type=int)
-    train_cmd.add_argument("--checkpoint-every", type=int)
-    train_cmd.add_argument("--log-every", type=int)
-    train_cmd.add_argument("--train-crop", type=int, nargs=2, metavar=("H", "W"),
+    train_cmd.add_argument("--epochs", type=positive_int)
+    train_cmd.add_argument("--max-steps", type=positive_int)
+    train_cmd.add_argument("--batch-size", type=positive_int)
+    train_cmd.add_argument("--grad-accum-steps", type=positive_int)
+    train_cmd.add_argument("--checkpoint-every", type=positive_int)
+    train_cmd.add_argument("--log-every", type=positive_int)
+    train_cmd.add_argument("--train-crop", type=positive_int, nargs=2, metavar=("H", "W"),
                            help="random crop of the augmentation (default 360 640; KITTI 256 512; synthetic: none)")
     train_cmd.add_argument("--bf16", action="store_true", help="bf16 autocast")
-    train_cmd.add_argument("--num-workers", type=int, default=0)
+    train_cmd.add_argument("--num-workers", type=non_negative_int, default=0)
     train_cmd.add_argument("--resume", help="a training checkpoint, or 'latest' in --output-dir")
     train_cmd.add_argument("--from-reference", action="store_true",
                            help="start from the reference weights instead of the branches' initialisation")
@@ -583,7 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 _COMMANDS = {"predict": run_predict, "evaluate": run_evaluate, "demo": run_demo, "train": run_train}
 _USER_ERRORS = (UsageError, CheckpointError, FileNotFoundError, DataFormatError, MissingOptionalDependencyError,
-                NotADirectoryError, PermissionError)
+                NotADirectoryError, PermissionError, MemoryBudgetError, NonFiniteOutputError, NoGroundTruthError,
+                StereoInputError, BackboneRegistryError)
 
 
 def _report(command: str, lines: Sequence[str]) -> None:
@@ -600,7 +679,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         _report(args.command, err.problems)
     except _USER_ERRORS as err:
         _report(args.command, [str(err)])
+    except KeyboardInterrupt:
+        print(f"elfnet {args.command}: interrupted{_interrupted_detail(args)}", file=sys.stderr)
+        return 130
     return 2
+
+
+def _interrupted_detail(args: argparse.Namespace) -> str:
+    """What an interrupted command left: for ``train``, the checkpoint to resume from."""
+    if args.command != "train":
+        return "; files already written are complete, nothing else was written"
+    from evidential_fusion.engine import latest_checkpoint
+
+    last = latest_checkpoint(args.output_dir) if Path(args.output_dir).is_dir() else None
+    if last is None:
+        return "; no checkpoint was written yet"
+    return f"; last checkpoint written: {last} (continue with --resume latest)"
 
 
 if __name__ == "__main__":

@@ -70,6 +70,8 @@ class PCWNetBranch(nn.Module):
     """
 
     min_input_size = (1, 1)
+    # fp32 inference activations per input pixel, the largest measured by benchmarks/memory_per_pixel.py
+    inference_bytes_per_pixel = 6500
 
     def __init__(
         self,

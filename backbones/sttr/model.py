@@ -52,6 +52,8 @@ class STTRBranch(nn.Module):
     """
 
     min_input_size = (MIN_INPUT_SIZE, MIN_INPUT_SIZE)
+    # fp32 inference activations per input pixel, the largest measured by benchmarks/memory_per_pixel.py
+    inference_bytes_per_pixel = 4400
 
     def __init__(
         self,

@@ -71,9 +71,13 @@ class Middlebury2014Dataset(StereoFileDataset):
                  transform: Transform | None = None, seed: int | None = None) -> None:
         scenes = discover_middlebury_scenes(root, split=split, resolution=resolution)
         required = [s / name for s in scenes for name in ("im0.png", "im1.png")]
-        if split == "training":
-            required += [s / "disp0GT.pfm" if (s / "disp0GT.pfm").exists() else s / "disp0.pfm" for s in scenes]
         _require_files(required, f"Middlebury 2014 ({root}, {split}{resolution})")
+        if split == "training":
+            no_truth = [s for s in scenes if not ((s / "disp0GT.pfm").is_file() or (s / "disp0.pfm").is_file())]
+            if no_truth:
+                raise FileNotFoundError(
+                    f"Middlebury 2014 ({root}, {split}{resolution}): {len(no_truth)} scene(s) have no ground truth, "
+                    f"e.g. {no_truth[0]}: expected disp0GT.pfm (MiddEval3) or disp0.pfm (full-size 2014 release)")
         super().__init__(scenes, partial(load_middlebury_scene, with_ground_truth=split == "training"),
                          transform, seed)
 

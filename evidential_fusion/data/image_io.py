@@ -78,3 +78,31 @@ def write_rgb(path: str | Path, image: np.ndarray) -> None:
     if not ok:
         raise OSError(f"OpenCV could not encode an image for {path}")
     encoded.tofile(str(path))
+
+
+def image_header(path: str | Path) -> tuple[int, int, bool]:
+    """(height, width, colour) of an image file from its header alone, without decoding the pixels
+    (Pillow reads only the header); formats Pillow cannot identify are decoded with OpenCV instead.
+
+    ``colour`` is False for grey files (with or without alpha, 8 or 16 bits), True otherwise.
+
+    Raises:
+        FileNotFoundError: no such file.
+        DataFormatError: neither library can read it as an image.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"image file not found: {path}")
+    limit = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = None  # the size is what we want to know; the caller decides what is too big
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+            return height, width, image.mode not in ("1", "L", "LA", "I", "I;16", "I;16B", "I;16L", "F")
+    except (UnidentifiedImageError, OSError, ValueError):
+        decoded = _decode(path, cv2.IMREAD_UNCHANGED)
+        return decoded.shape[0], decoded.shape[1], decoded.ndim == 3 and decoded.shape[2] >= 3
+    finally:
+        Image.MAX_IMAGE_PIXELS = limit

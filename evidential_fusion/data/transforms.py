@@ -102,6 +102,18 @@ def pad_to(sample: StereoSample, height: int, width: int) -> StereoSample:
     return sample.replace(**{name: _pad(getattr(sample, name), height, width) for name in fields})
 
 
+@dataclass
+class PadTo:
+    """Transform form of :func:`pad_to`: pad samples smaller than ``height × width`` (invalid padding), e.g.
+    to a model's minimum input size; larger samples pass unchanged."""
+
+    height: int
+    width: int
+
+    def __call__(self, sample: StereoSample, rng: Seed = None) -> StereoSample:
+        return pad_to(sample, self.height, self.width)
+
+
 def _mark_out_of_view(sample: StereoSample) -> StereoSample:
     """Add pixels whose match left the image (after a crop) to the known occlusion masks."""
     changes = {}

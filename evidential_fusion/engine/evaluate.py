@@ -61,7 +61,21 @@ from evidential_fusion.metrics import (
 )
 from evidential_fusion.nig import NIG
 
-from .predict import ImagePreprocess, Log, imagenet_preprocess, resolve_device, write_files_atomically
+from .memory import check_inference_memory
+from .predict import (
+    ImagePreprocess,
+    Log,
+    imagenet_preprocess,
+    resolve_device,
+    small_input_note,
+    write_files_atomically,
+)
+from .progress import ProgressDisplay
+
+
+class NoGroundTruthError(ValueError):
+    """An evaluation in which no pixel of any sample has valid ground truth."""
+
 
 FUSED = "fused"
 UNCERTAINTIES = ("aleatoric", "epistemic")
@@ -421,6 +435,8 @@ def evaluate(
     dataset_name: str | None = None,
     extra_outputs: Mapping[str, Callable[[StereoSample], np.ndarray]] | None = None,
     log: Log | None = print,
+    progress: bool = True,
+    memory_check: bool = True,
 ) -> EvaluationResult:
     """Run ``model`` on every sample of ``dataset`` and score each branch and the fused output.
 
@@ -433,7 +449,13 @@ def evaluate(
         labels: display names of the outputs.
         extra_outputs: reference methods without uncertainty, name → ``fn(sample) -> (H, W) disparity``
             (e.g. OpenCV SGBM), scored on the same pixels.
-        log: one line per image (None: silent).
+        log: notices and, off a terminal, one line per image (None: silent).
+        progress: a live bar on a terminal (stderr).
+        memory_check: refuse a sample whose estimated peak memory exceeds the free memory
+            (:class:`~.memory.MemoryBudgetError`).
+
+    Raises:
+        NoGroundTruthError: no sample has a single valid ground-truth pixel.
     """
     config = config or EvaluationConfig()
     torch_device = resolve_device(device)
@@ -441,11 +463,22 @@ def evaluate(
     evaluator = Evaluator(config, labels)
     seen: set[str] = set()
     total = len(dataset)
-    done = 0
+    done = scored_pixels = 0
+    noted: set[tuple[int, int]] = set()
+    bar = ProgressDisplay(total, desc="evaluate", unit="image", keys=("fused EPE",), enabled=progress,
+                          plain_lines=False)
     for batch in _batches(dataset, config.batch_size):
         samples = [sample for _, sample in batch]
         names = [_unique_name(str(s.meta.get("name", f"{i:05d}")), i, seen) for i, s in batch]
+        size = (samples[0].height, samples[0].width)
+        if memory_check:
+            check_inference_memory(model, *size, batch=len(samples), device=torch_device, what=f"sample {names[0]!r}")
+        note = small_input_note(model, *size)
+        if note and size not in noted and log is not None:
+            noted.add(size)
+            log(note)
         truth = evaluator.ground_truth(samples, names)
+        scored_pixels += int(truth.scored.sum())
         left = preprocess(_as_uint8(np.stack([s.left for s in samples]))).to(torch_device)
         right = preprocess(_as_uint8(np.stack([s.right for s in samples]))).to(torch_device)
         kwargs: dict[str, Tensor] = {}
@@ -472,10 +505,15 @@ def evaluate(
             }
             evaluator.update(truth, references)
         done += len(batch)
-        if log is not None:
-            fused = evaluator.images[-1]["outputs"].get(FUSED, {})
-            log(f"[{done}/{total}] {names[-1]}: model {seconds / len(batch):.2f} s/image, "
-                f"fused EPE {fused.get('epe', math.nan):.3f} px")
+        fused_epe = evaluator.images[-1]["outputs"].get(FUSED, {}).get("epe", math.nan)
+        bar.update(done, {"fused EPE": fused_epe})
+        if log is not None and bar.mode != "bar":
+            log(f"[{done}/{total}] {names[-1]}: model {seconds / len(batch):.2f} s/image, fused EPE {fused_epe:.3f} px")
+    bar.close()
+    if scored_pixels == 0:
+        raise NoGroundTruthError(f"no sample of {dataset_name or 'the dataset'} has a valid ground-truth pixel "
+                                 "(all NaN, Inf, non-positive or above the maximum disparity); check the "
+                                 "ground-truth files and --max-disp")
     if dataset_name is None:
         dataset_name = type(dataset).__name__
     return evaluator.compute(dataset_name)

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import glob
 import io
+import math
 import os
 import tempfile
 import time
@@ -46,12 +47,17 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from evidential_fusion.compose import check_finite
 from evidential_fusion.data.errors import DataFormatError
-from evidential_fusion.data.image_io import read_rgb
+from evidential_fusion.data.image_io import image_header, read_rgb
 from evidential_fusion.data.kitti_png import KITTI_DISPARITY_SCALE, encode_kitti_disparity
 from evidential_fusion.data.normalize import normalize_images
 from evidential_fusion.data.pfm import encode_pfm
+from evidential_fusion.validation import pad_spatial
 from evidential_fusion.viz import colorize_disparity, colorize_uncertainty
+
+from .memory import check_inference_memory
+from .progress import ProgressDisplay
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 UNCERTAINTY_KINDS = ("aleatoric", "epistemic", "variance")
@@ -182,7 +188,8 @@ def _one_line(error: BaseException) -> str:
 
 
 def check_pairs(pairs: Sequence[StereoPairFiles]) -> dict[str, tuple[int, int]]:
-    """Decode every image once and check that the two images of each pair have one size.
+    """Read every image's header (no pixel decoding) and check that the two images of each pair have
+    one size and one colour mode.
 
     Returns:
         name → (H, W) of each pair.
@@ -193,17 +200,21 @@ def check_pairs(pairs: Sequence[StereoPairFiles]) -> dict[str, tuple[int, int]]:
     problems: list[str] = []
     sizes: dict[str, tuple[int, int]] = {}
     for pair in pairs:
-        shapes = []
+        headers = []
         for path in (pair.left, pair.right):
             try:
-                shapes.append(read_rgb(path).shape[:2])
+                headers.append(image_header(path))
             except (OSError, DataFormatError) as err:
                 problems.append(_one_line(err))
-        if len(shapes) == 2:
-            (lh, lw), (rh, rw) = shapes
+        if len(headers) == 2:
+            (lh, lw, left_colour), (rh, rw, right_colour) = headers
             if (lh, lw) != (rh, rw):
                 problems.append(f"pair {pair.name!r}: left {pair.left} is {lh}x{lw} (HxW) but right {pair.right} "
                                 f"is {rh}x{rw}; the images of a rectified pair must have the same size")
+            elif left_colour != right_colour:
+                grey, colour = (pair.left, pair.right) if right_colour else (pair.right, pair.left)
+                problems.append(f"pair {pair.name!r}: {grey} is greyscale but {colour} is colour; give both "
+                                "images in the same mode (convert both to grey or both to RGB)")
             else:
                 sizes[pair.name] = (lh, lw)
     if problems:
@@ -370,43 +381,64 @@ def encode_prediction(prediction: PairPrediction, name: str, max_disparity: floa
 
 
 # ----------------------------------------------------------------------------- running the model
-def _pad_to(images: np.ndarray, min_size: tuple[int, int]) -> np.ndarray:
-    """(B, H, W, 3) padded right/bottom by edge replication to at least ``min_size``."""
-    height, width = images.shape[1:3]
-    pad_h, pad_w = max(0, min_size[0] - height), max(0, min_size[1] - width)
-    if not (pad_h or pad_w):
-        return images
-    return np.pad(images, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)), mode="edge")
-
-
 def _synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
+def _resize_images(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(B, H, W, 3) uint8 resized to ``size`` = (H', W') by area averaging."""
+    return np.stack([cv2.resize(image, (size[1], size[0]), interpolation=cv2.INTER_AREA) for image in images])
+
+
+def _resize_maps(maps: np.ndarray, size: tuple[int, int], factor: float) -> np.ndarray:
+    """(B, h, w) float32 maps resized bilinearly to ``size`` = (H, W) and multiplied by ``factor``."""
+    return np.stack([cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_LINEAR) * np.float32(factor)
+                     for m in maps]).astype(np.float32)
+
+
+def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
+    """The (H, W) a ``scale`` gives (at least 1×1)."""
+    return max(1, round(height * scale)), max(1, round(width * scale))
+
+
 @torch.inference_mode()
 def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: torch.device,
-              preprocess: ImagePreprocess = imagenet_preprocess) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+              preprocess: ImagePreprocess = imagenet_preprocess,
+              scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Fused δ, aleatoric and epistemic maps of a batch of pairs.
 
     Args:
         model: an evidential model whose output has ``.fused`` (a NIG with (B, H, W) fields), e.g.
             :class:`~evidential_fusion.compose.EvidentialFusion`; it should be in eval mode.
         left, right: (B, H, W, 3) uint8 RGB.
+        scale: run the model on the pair resized by this factor; the maps come back at (H, W), the
+            disparity divided by ``scale`` and the variances by ``scale²``.
     Returns:
         (disparity, aleatoric, epistemic) float32 (B, H, W) NumPy arrays and the model time in seconds.
+
+    Raises:
+        NonFiniteOutputError: the model produced NaN/Inf (naming the branch, for a composition).
     """
     height, width = left.shape[1:3]
+    run_size = scaled_size(height, width, scale)
+    if run_size != (height, width):
+        left, right = _resize_images(left, run_size), _resize_images(right, run_size)
     min_size = tuple(getattr(model, "min_input_size", (1, 1)))
-    inputs = [preprocess(_pad_to(images, min_size)).to(device) for images in (left, right)]
+    padded = (max(run_size[0], min_size[0]), max(run_size[1], min_size[1]))
+    inputs = [pad_spatial(preprocess(images), padded, "replicate").to(device) for images in (left, right)]
     _synchronize(device)
     started = time.perf_counter()
     output = model(*inputs)
     _synchronize(device)
     elapsed = time.perf_counter() - started
     fused = output.fused.float()
-    maps = [value[:, :height, :width].detach().cpu().numpy().astype(np.float32)
+    check_finite("the model's fused output", fused)
+    maps = [value[:, : run_size[0], : run_size[1]].detach().cpu().numpy().astype(np.float32)
             for value in (fused.delta, fused.aleatoric, fused.epistemic)]
+    if run_size != (height, width):
+        factor = width / run_size[1]
+        maps = [_resize_maps(m, (height, width), f) for m, f in zip(maps, (factor, factor**2, factor**2))]
     return maps[0], maps[1], maps[2], elapsed
 
 
@@ -430,8 +462,9 @@ def validate_prediction_inputs(
     device: str | torch.device | None = "auto",
     max_uncertainty: float | None = None,
     uncertainty_kind: str = "variance",
+    scale: float = 1.0,
 ) -> tuple[list[StereoPairFiles], dict[str, tuple[int, int]], torch.device]:
-    """Check every input of :func:`predict_files` and write nothing.
+    """Check every input of :func:`predict_files` (images by their headers only) and write nothing.
 
     Returns:
         (pairs, name → (H, W), device).
@@ -447,6 +480,8 @@ def validate_prediction_inputs(
         problems.append(f"the uncertainty threshold must be a number >= 0, got {max_uncertainty}")
     if batch_size < 1:
         problems.append(f"batch size must be >= 1, got {batch_size}")
+    if not (math.isfinite(scale) and scale > 0):
+        problems.append(f"the scale must be a number > 0, got {scale}")
     torch_device = torch.device("cpu")
     try:
         torch_device = resolve_device(device)
@@ -464,9 +499,30 @@ def validate_prediction_inputs(
         check_output_dir(output_dir)
     except PredictionInputError as err:
         problems += err.problems
+    else:
+        out = Path(output_dir)
+        problems += destination_problems([out / name for pair in pairs for name in output_names(pair.name).values()])
     if problems:
         raise PredictionInputError(problems)
     return pairs, sizes, torch_device
+
+
+def small_input_note(model: nn.Module, height: int, width: int) -> str | None:
+    """The notice for a (height, width) input below the model's ``min_input_size`` (None otherwise):
+    such inputs are padded (edge replication) and the outputs cropped back."""
+    min_h, min_w = getattr(model, "min_input_size", (1, 1))
+    if height >= min_h and width >= min_w:
+        return None
+    return (f"note: {height}x{width} is smaller than the model's minimum input {min_h}x{min_w}; the images are "
+            "padded (edge replication) and the outputs cropped back, so expect unreliable disparities")
+
+
+def _note_small_inputs(model: nn.Module, sizes: Mapping[str, tuple[int, int]], scale: float, log: Log | None) -> None:
+    """Say once which pairs are below the model's minimum input size."""
+    notes = {name: small_input_note(model, *scaled_size(*size, scale)) for name, size in sizes.items()}
+    small = [name for name, note in notes.items() if note]
+    if small and log is not None:
+        log(f"{notes[small[0]]} (pair {small[0]!r}{f' and {len(small) - 1} more' if len(small) > 1 else ''})")
 
 
 @dataclass
@@ -496,7 +552,10 @@ def predict_files(
     max_uncertainty: float | None = None,
     uncertainty_kind: str = "variance",
     max_disparity: float | None = None,
+    scale: float = 1.0,
+    memory_check: bool = True,
     log: Log | None = print,
+    progress: bool = True,
 ) -> PredictionReport:
     """Predict every pair that ``left``/``right`` name and write its outputs to ``output_dir``.
 
@@ -511,28 +570,41 @@ def predict_files(
         preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input.
         max_uncertainty: confidence filter threshold (px²) on ``uncertainty_kind``; None = no filter.
         max_disparity: top of the disparity colour scale (default: each map's largest value).
-        log: where progress and timing lines go (None: silent).
+        scale: run the model on each pair resized by this factor (outputs at the input size).
+        memory_check: refuse (:class:`~.memory.MemoryBudgetError`) a batch whose estimated peak memory
+            exceeds the free memory, before any image is decoded.
+        log: where notices and the closing line go (None: silent).
+        progress: one line per pair, or a live bar on a terminal (stderr).
 
     Raises:
         PredictionInputError: any bad input (all reported together); nothing has been written then.
+        MemoryBudgetError: the largest batch would not fit; nothing has been written then.
+        NonFiniteOutputError: the model produced NaN/Inf for a pair; nothing is written for it.
     """
     started = time.perf_counter()
     pairs, sizes, torch_device = validate_prediction_inputs(
         left, right, output_dir, batch_size=batch_size, device=device, max_uncertainty=max_uncertainty,
-        uncertainty_kind=uncertainty_kind)
+        uncertainty_kind=uncertainty_kind, scale=scale)
     if not isinstance(model, nn.Module):
         model = model()
 
     out = Path(output_dir)
-    out.mkdir(parents=True, exist_ok=True)
     model = model.to(torch_device).eval()
     report = PredictionReport(output_dir=out, device=str(torch_device))
     batches = plan_batches(pairs, sizes, batch_size)
+    if memory_check:
+        largest = max(batches, key=lambda b: len(b) * sizes[b[0].name][0] * sizes[b[0].name][1])
+        height, width = scaled_size(*sizes[largest[0].name], scale)
+        check_inference_memory(model, height, width, batch=len(largest), device=torch_device,
+                               what=f"pair {largest[0].name!r}" + (f" at scale {scale:g}" if scale != 1 else ""),
+                               current_scale=scale)
+    _note_small_inputs(model, sizes, scale, log)
+    bar = ProgressDisplay(len(pairs), desc="predict", unit="pair", keys=(), enabled=progress, plain_lines=False)
     done = 0
     for batch in batches:
         lefts = np.stack([read_rgb(p.left) for p in batch])
         rights = np.stack([read_rgb(p.right) for p in batch])
-        disparity, aleatoric, epistemic, seconds = run_model(model, lefts, rights, torch_device, preprocess)
+        disparity, aleatoric, epistemic, seconds = run_model(model, lefts, rights, torch_device, preprocess, scale)
         for index, pair in enumerate(batch):
             keep = confidence_mask(aleatoric[index], epistemic[index], max_uncertainty, uncertainty_kind)
             prediction = PairPrediction(disparity[index], aleatoric[index], epistemic[index], keep)
@@ -540,11 +612,12 @@ def predict_files(
             report.files[pair.name] = write_files_atomically({out / n: c for n, c in contents.items()})
             report.model_seconds[pair.name] = seconds / len(batch)
             done += 1
-            if log is not None:
+            bar.update(done)
+            if log is not None and bar.mode != "bar":
                 height, width = sizes[pair.name]
                 kept = f", {100 * keep.mean():.1f}% kept" if max_uncertainty is not None else ""
-                log(f"[{done}/{len(pairs)}] {pair.name}: {height}x{width}, model {seconds / len(batch):.2f} s"
-                    f"{kept}")
+                log(f"[{done}/{len(pairs)}] {pair.name}: {height}x{width}, model {seconds / len(batch):.2f} s{kept}")
+    bar.close()
     report.total_seconds = time.perf_counter() - started
     if log is not None:
         model_total = sum(report.model_seconds.values())

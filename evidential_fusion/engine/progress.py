@@ -64,17 +64,19 @@ class ProgressDisplay:
         stream: where to write (default stderr); a stream whose ``isatty()`` is true gets the bar.
         enabled: False makes every call a no-op (e.g. ranks other than 0).
         line_every_s: off a terminal, the shortest time between two plain lines.
+        plain_lines: False leaves the plain lines to the caller (e.g. one line per item of its own):
+            then only a terminal gets anything.
     """
 
     def __init__(self, total: int, *, initial: int = 0, desc: str = "", unit: str = "step",
                  keys: tuple[str, ...] = ("loss", "epe"), stream: TextIO | None = None, enabled: bool = True,
-                 line_every_s: float = 30.0) -> None:
+                 line_every_s: float = 30.0, plain_lines: bool = True) -> None:
         self.stream = sys.stderr if stream is None else stream
         self.total, self.initial, self.done = max(1, int(total)), int(initial), int(initial)
         self.desc, self.unit, self.keys, self.line_every_s = desc, unit, tuple(keys), line_every_s
         isatty = getattr(self.stream, "isatty", None)
         terminal = bool(callable(isatty) and isatty())
-        self.mode = "off" if not enabled else ("bar" if terminal else "lines")
+        self.mode = "off" if not enabled else ("bar" if terminal else ("lines" if plain_lines else "off"))
         self._started = time.monotonic()
         self._last_line = -math.inf
         self._last_tenth = self.initial * 10 // self.total

@@ -265,6 +265,18 @@ class Trainer:
             return latest_checkpoint(self.output_dir)
         return Path(resume)
 
+    def _previous_checkpoint_hint(self, broken: Path) -> str:
+        """Where to resume from instead of the unreadable newest checkpoint ``broken``."""
+        for candidate in reversed(list_checkpoints(self.output_dir)):
+            if candidate == broken:
+                continue
+            try:
+                load_training_state(candidate)
+            except CheckpointError:
+                continue
+            return f"the newest intact checkpoint is {candidate}: resume from it with --resume {candidate}"
+        return "no earlier intact checkpoint exists: delete the broken one to start afresh"
+
     def _prune_checkpoints(self) -> None:
         keep = self.config.keep_checkpoints
         if keep is None or self.output_dir is None:
@@ -288,7 +300,12 @@ class Trainer:
         ``output_dir``, or a fresh start when there is none)."""
         resume_path = self._resolve_resume(resume)
         if resume_path is not None:
-            self.load_checkpoint(resume_path)
+            try:
+                self.load_checkpoint(resume_path)
+            except CheckpointError as err:
+                if str(resume) != "latest":
+                    raise
+                raise CheckpointError(f"{err}; {self._previous_checkpoint_hint(resume_path)}") from None
         jsonl, board, bar = self._open_logs()
         record: dict[str, Any] = {}
         try:

@@ -98,3 +98,25 @@ def test_entry_point_discovery_is_lazy_and_reports_broken_ones(tmp_path, monkeyp
 
 def test_project_backbones_are_advertised():
     assert {"pcwnet", "sttr"} <= set(list_backbones())
+
+
+def test_an_entry_point_name_cannot_be_shadowed_before_its_import(monkeypatch):
+    from importlib import metadata
+
+    from evidential_fusion import registry
+
+    advertised = metadata.EntryPoint("far_net", "far_package.adapter:build", registry.ENTRY_POINT_GROUP)
+    monkeypatch.setattr(registry, "_entry_points", lambda: {"far_net": advertised})
+
+    def build(**cfg):
+        return nn.Identity()
+
+    with pytest.raises(registry.BackboneRegistryError, match=r"belongs to the entry point 'far_package\.adapter"):
+        registry.register_backbone("far_net", build)
+    assert "far_net" not in registry._registry
+    build.__module__ = "far_package.adapter"  # the entry point's own module registering itself is fine
+    registry.register_backbone("far_net", build)
+    registry.unregister_backbone("far_net")
+    other = lambda **cfg: nn.Identity()  # noqa: E731
+    registry.register_backbone("far_net", other, force=True)  # an explicit replacement is allowed
+    registry.unregister_backbone("far_net")

@@ -1,0 +1,246 @@
+"""Bad input to the ``elfnet`` tool: each case gives one line naming the problem and the fix, exit 2 (130
+for Ctrl-C), no traceback and nothing written; small inputs run with a notice. The README's "Bad
+inputs" table is rendered from these cases and their real answers:
+
+    python tests/backbones/test_bad_inputs.py --write-readme     # after changing a message
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+README = ROOT / "README.md"
+START, END = "<!-- bad-inputs:start -->", "<!-- bad-inputs:end -->"
+
+
+def write_constant_png(path: Path, height: int, width: int, value: int = 128) -> None:
+    """A real constant-colour RGB PNG of any size, streamed row by row (no full image in memory)."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    row = b"\x00" + bytes([value]) * (3 * width)
+    compressor = zlib.compressobj(1)
+    body = b"".join([compressor.compress(row) for _ in range(height)] + [compressor.flush()])
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", body) + chunk(b"IEND", b""))
+
+
+def _write(path: Path, image: np.ndarray) -> None:
+    cv2.imwrite(str(path), image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+
+
+def make_workspace(root: Path) -> Path:
+    """Every file the cases use, in ``root``."""
+    from backbones.elfnet.pretrained import DEFAULT_MODEL, export_model, read_model_file
+    from evidential_fusion.data import load_sample
+    from evidential_fusion.data.pfm import write_pfm
+
+    motorcycle = load_sample("motorcycle")
+    left = cv2.resize(motorcycle.left, (185, 125), interpolation=cv2.INTER_AREA)
+    right = cv2.resize(motorcycle.right, (185, 125), interpolation=cv2.INTER_AREA)
+    _write(root / "left.png", left)
+    _write(root / "right.png", right)
+    _write(root / "grey.png", cv2.cvtColor(right, cv2.COLOR_RGB2GRAY))
+    _write(root / "thin_left.png", left[:, :1])
+    _write(root / "thin_right.png", right[:, :1])
+    write_constant_png(root / "big_left.png", 20000, 20000)
+    write_constant_png(root / "big_right.png", 20000, 20000)
+    payload = read_model_file(DEFAULT_MODEL)
+    broken = {k: torch.full_like(v, float("nan")) if k.startswith("sttr.") and v.is_floating_point() else v
+              for k, v in payload["state_dict"].items()}
+    export_model(broken, payload["config"], root / "nan_sttr.pt")
+    (root / "noise.pt").write_bytes(bytes(range(256)) * 40)
+    torch.save({"state_dict": {}, "args": Opaque()}, root / "needs_code.pt")
+    (root / "a_file").write_text("not a folder")
+    (root / "picture.png").mkdir()
+    (root / "taken" / "left_disp.png").mkdir(parents=True)
+    for name, truth in (("no_truth", None), ("nan_truth", np.full((125, 185), np.nan, np.float32))):
+        scene = root / name / "trainingQ" / "Scene"
+        scene.mkdir(parents=True)
+        _write(scene / "im0.png", left)
+        _write(scene / "im1.png", right)
+        if truth is not None:
+            write_pfm(scene / "disp0GT.pfm", truth)
+    return root
+
+
+class Opaque:
+    """Pickled into a checkpoint: loading it would need this class's code."""
+
+
+@dataclass(frozen=True)
+class Case:
+    """One row of the table: what was tried (the command line) and what must come back."""
+
+    tried: str
+    argv: str
+    status: int
+    fragment: str
+    creates: str | None = None  # a path the run must not create (nothing half-written)
+
+    def args(self) -> list[str]:
+        return self.argv.split()
+
+
+CASES = (
+    Case("a 20000×20000 pair (1.2 MB PNGs)", "predict big_left.png big_right.png -o out_big", 2,
+         "would need about", creates="out_big"),
+    Case("a checkpoint whose STTR weights are NaN", "predict left.png right.png -o out_nan --checkpoint nan_sttr.pt",
+         2, "branch 'sttr' produced non-finite values", creates="out_nan"),
+    Case("an output name taken by a folder", "predict left.png right.png -o taken", 2,
+         "a folder of that name exists", creates="taken/left_disp.pfm"),
+    Case("a grey left image and a colour right one", "predict grey.png right.png -o out_grey", 2,
+         "is greyscale but", creates="out_grey"),
+    Case("a checkpoint of random bytes", "predict left.png right.png -o out_noise --checkpoint noise.pt", 2,
+         "corrupt, truncated or not a PyTorch checkpoint", creates="out_noise"),
+    Case("a checkpoint that needs code to unpickle",
+         "predict left.png right.png -o out_code --checkpoint needs_code.pt", 2, "which would run code",
+         creates="out_code"),
+    Case("a negative sample limit", "evaluate --limit -1 -o out_eval", 2, "must be >= 1"),
+    Case("a zero scale", "evaluate --scale 0 -o out_eval", 2, "must be > 0"),
+    Case("a zero demo scale", "demo --scale 0", 2, "must be > 0"),
+    Case("a demo picture whose name is a folder", "demo -o picture.png", 2, "a folder of that name exists"),
+    Case("a training folder that is a file", "train --dataset synthetic --output-dir a_file", 2,
+         "is not a folder"),
+    Case("a MiddEval3 tree without ground truth", "evaluate --dataset middlebury --root no_truth -o out_mb", 2,
+         "expected disp0GT.pfm"),
+    Case("ground truth that is all NaN", "evaluate --dataset middlebury --root nan_truth -o out_nan_gt --no-plots",
+         2, "has a valid ground-truth pixel", creates="out_nan_gt/metrics.json"),
+    Case("a 20×20 crop (below STTR's 121×121)", "evaluate --crop 20x20 -o out_crop --no-plots", 0,
+         "padded (edge replication) and the outputs cropped back"),
+    Case("a 1-pixel-wide pair", "predict thin_left.png thin_right.png -o out_thin", 0,
+         "padded (edge replication) and the outputs cropped back"),
+)
+
+
+def answer_line(stdout: str, stderr: str, case: Case) -> str:
+    """The line that answers the case: the error line, or the notice of a run that succeeds."""
+    lines = [line for line in (stderr + stdout).splitlines() if case.fragment in line]
+    return lines[0] if lines else ""
+
+
+def normalise(line: str) -> str:
+    """The answer without what changes from machine to machine (free memory, the scale that fits)."""
+    line = re.sub(r"[0-9.]+ GB is free", "N GB is free", line)
+    line = re.sub(r"class [\w.]*\.Opaque", "class Opaque", line)  # __main__ or the test module
+    return re.sub(r"--scale [0-9.e-]+ or less", "--scale S or less", line)
+
+
+def run_tool(argv: list[str]) -> int:
+    """``elfnet ARGV`` in this process; its exit status (argparse's errors exit through SystemExit)."""
+    from backbones.elfnet.cli import main
+
+    try:
+        return main(argv)
+    except SystemExit as stop:
+        return int(stop.code or 0)
+
+
+def run_case(case: Case, workspace: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> str:
+    monkeypatch.chdir(workspace)
+    status = run_tool(case.args())
+    captured = capsys.readouterr()
+    line = answer_line(captured.out, captured.err, case)
+    assert status == case.status, (case.tried, status, captured.err)
+    assert line, (case.tried, captured.out, captured.err)
+    if case.status:
+        errors = captured.err.splitlines()
+        assert len(errors) == 1 and errors[0].startswith("elfnet ") and "Traceback" not in captured.err, errors
+    if case.creates:
+        assert not (workspace / case.creates).exists(), f"{case.tried}: {case.creates} was written"
+    return normalise(line)
+
+
+def render_table(answers: dict[str, str]) -> str:
+    rows = ["| what was tried | command | what the tool answers |", "|---|---|---|"]
+    for case in CASES:
+        answer = answers[case.tried].replace("|", "\\|")
+        rows.append(f"| {case.tried} | `elfnet {case.argv}` | {answer} (exit {case.status}) |")
+    return "\n".join(rows)
+
+
+def readme_table() -> str:
+    text = README.read_text()
+    return text[text.index(START) + len(START):text.index(END)].strip()
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_workspace(tmp_path_factory.mktemp("bad_inputs"))
+
+
+def test_each_bad_input_is_answered_in_one_line_and_the_readme_table_is_true(workspace, capsys, monkeypatch):
+    answers = {case.tried: run_case(case, workspace, capsys, monkeypatch) for case in CASES}
+    assert readme_table() == render_table(answers), "README's bad-inputs table is stale: python " \
+        "tests/backbones/test_bad_inputs.py --write-readme"
+
+
+def test_the_huge_pair_is_refused_fast_and_small(workspace):
+    """In a fresh process: refused within 10 s with a peak RSS under 2 GB, nothing written."""
+    script = ("import resource; from backbones.elfnet.cli import main; "
+              "code = main(['predict', 'big_left.png', 'big_right.png', '-o', 'out_big_fresh']); "
+              "print(code, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)")
+    started = time.perf_counter()
+    done = subprocess.run([sys.executable, "-c", script], cwd=workspace, capture_output=True, text=True, timeout=60)
+    seconds = time.perf_counter() - started  # the whole process: start-up, model, headers, estimate
+    code, peak = done.stdout.splitlines()[-1].split()
+    assert int(code) == 2 and "would need about" in done.stderr
+    assert seconds < 10 and int(peak) < 2 * 2**30, (seconds, peak)
+    assert not (workspace / "out_big_fresh").exists()
+
+
+@pytest.mark.parametrize("command", ["predict", "train"])
+def test_ctrl_c_exits_130_with_one_line(workspace, capsys, monkeypatch, command):
+    from backbones.elfnet import cli
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.chdir(workspace)
+    monkeypatch.setattr(cli, "predict_files", interrupted)
+    monkeypatch.setattr(cli, "_train_dataset", interrupted)
+    argv = {"predict": ["predict", "left.png", "right.png", "-o", "out_ctrl_c"],
+            "train": ["train", "--dataset", "synthetic", "--output-dir", "run_ctrl_c"]}[command]
+    assert cli.main(argv) == 130
+    errors = capsys.readouterr().err.splitlines()
+    assert len(errors) == 1 and errors[0].startswith(f"elfnet {command}: interrupted")
+    if command == "train":
+        assert "no checkpoint was written yet" in errors[0]
+
+
+def _write_readme(workspace_root: Path) -> None:
+    import contextlib
+    import io
+    import os
+
+    workspace = make_workspace(workspace_root)
+    answers = {}
+    os.chdir(workspace)
+    for case in CASES:
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            run_tool(case.args())
+        answers[case.tried] = normalise(answer_line(out.getvalue(), err.getvalue(), case))
+    text = README.read_text()
+    head, tail = text.split(START)[0], text.split(END)[1]
+    README.write_text(f"{head}{START}\n{render_table(answers)}\n{END}{tail}")
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--write-readme"]:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        _write_readme(Path(folder))
