@@ -244,3 +244,10 @@ if __name__ == "__main__" and sys.argv[1:] == ["--write-readme"]:
 
     with tempfile.TemporaryDirectory() as folder:
         _write_readme(Path(folder))
+
+
+def test_help_says_which_weights_run_without_a_checkpoint(capsys):
+    assert run_tool(["--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "Without --checkpoint the commands run the project's default model" in text
+    assert "untrained reference weights" in text and "Without --checkpoint the weights are the untrained" not in text

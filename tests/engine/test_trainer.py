@@ -159,6 +159,17 @@ def test_resume_latest_continues_and_finished_run_is_a_no_op(tmp_path):
     _assert_same_tensors(parameter_snapshot(first.model), parameter_snapshot(again.model), "model")
 
 
+def test_a_corrupt_latest_checkpoint_names_the_newest_intact_one(tmp_path):
+    config = TrainConfig(epochs=1, max_steps=4, batch_size=2, lr=1e-3, checkpoint_every=2, output_dir=str(tmp_path),
+                         progress=False)
+    Trainer(build_model(), ToyObjective(), train_dataset(8), config).fit()
+    older, newest = list_checkpoints(tmp_path)
+    newest.write_bytes(newest.read_bytes()[:100])  # truncated, as by a full disk
+    again = Trainer(build_model(), ToyObjective(), train_dataset(8), config)
+    with pytest.raises(CheckpointError, match=f"newest intact checkpoint is {older}: resume from it"):
+        again.fit(resume="latest")
+
+
 def test_resume_rejects_a_checkpoint_of_another_model(tmp_path):
     config = TrainConfig(epochs=1, max_steps=2, batch_size=2, output_dir=str(tmp_path), progress=False)
     Trainer(build_model(direct=False), ToyObjective(), train_dataset(8), config).fit()
