@@ -115,7 +115,6 @@ def _number(kind: type, low: float, inclusive: bool) -> Callable[[str], Any]:
 positive_int = _number(int, 1, True)
 non_negative_int = _number(int, 0, True)
 positive_float = _number(float, 0, False)
-non_negative_float = _number(float, 0, True)
 
 
 # ----------------------------------------------------------------------------- model and preprocessing
@@ -594,7 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     predict.add_argument("--batch-size", type=positive_int, default=1, help="pairs of one size per forward pass")
     predict.add_argument("--scale", type=positive_float, default=1.0,
                          help="run the model on each pair resized by this factor (outputs at the input size)")
-    predict.add_argument("--max-uncertainty", type=non_negative_float, default=None, metavar="PX2",
+    predict.add_argument("--max-uncertainty", type=float, default=None, metavar="PX2",  # checked with the inputs
                          help="confidence filter: pixels whose uncertainty is above this are marked invalid")
     predict.add_argument("--uncertainty", choices=UNCERTAINTY_KINDS, default="variance",
                          help="uncertainty the filter uses (variance = aleatoric + epistemic)")
