@@ -8,7 +8,17 @@ from .compose import BranchOutput, EvidentialFusion, FusionOutput
 from .fusion import MoNIG, moe_nig
 from .heads import CostVolumeNIGHead, NIGActivation, NIGHead
 from .losses import EvidentialLoss, evidence_regularizer, nig_nll
-from .nig import NIG, NIGValidationError, StudentT
+from .nig import (
+    NIG,
+    NIGValidationError,
+    StudentT,
+    StudentTPredictive,
+    Uncertainty,
+    UncertaintyDecomposition,
+    nig_validation,
+    set_nig_validation,
+    uncertainty_decomposition,
+)
 from .registry import (
     BackboneRegistryError,
     create_backbone,
@@ -35,13 +45,19 @@ __all__ = [
     "NIGValidationError",
     "StereoInputError",
     "StudentT",
+    "StudentTPredictive",
+    "Uncertainty",
+    "UncertaintyDecomposition",
     "create_backbone",
     "evidence_regularizer",
     "get_backbone_builder",
     "list_backbones",
     "moe_nig",
     "nig_nll",
+    "nig_validation",
     "register_backbone",
+    "set_nig_validation",
+    "uncertainty_decomposition",
     "unregister_backbone",
     "validate_stereo_pair",
 ]

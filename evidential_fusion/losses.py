@@ -7,34 +7,20 @@ the target holds there (e.g. +inf for invalid ground truth).
 
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
-from .nig import NIG
+from .nig import NIG, log_gamma_ratio
+
+__all__ = ["EvidentialLoss", "evidence_regularizer", "log_gamma_ratio", "masked_reduce", "nig_nll"]
 
 Reduction = Literal["mean", "sum", "none"]
-_ASYMPTOTIC_FROM = 8.0
 
 
 def _loss_dtype(x: Tensor) -> torch.dtype:
     return torch.float64 if x.dtype == torch.float64 else torch.float32
-
-
-def log_gamma_ratio(alpha: Tensor) -> Tensor:
-    """log Γ(α) − log Γ(α+½), accurate for all α > 0 (no cancellation of two large lgamma values).
-
-    Uses lgamma below α = 8 and the asymptotic series −½log α + 1/(8α) − 1/(192α³) + 1/(640α⁵) −
-    17/(14336α⁷) above (relative error < 2e-11 there).
-    """
-    small = torch.lgamma(alpha.clamp_max(_ASYMPTOTIC_FROM)) - torch.lgamma(alpha.clamp_max(_ASYMPTOTIC_FROM) + 0.5)
-    x = alpha.clamp_min(_ASYMPTOTIC_FROM)
-    inv = 1 / x
-    inv2 = inv * inv
-    series = -0.5 * torch.log(x) + inv * (1 / 8 + inv2 * (-1 / 192 + inv2 * (1 / 640 - inv2 * 17 / 14336)))
-    return torch.where(alpha < _ASYMPTOTIC_FROM, small, series)
 
 
 def _prepare(nig: NIG, target: Tensor, valid_mask: Tensor | None) -> tuple[NIG, Tensor, Tensor | None]:
@@ -49,25 +35,25 @@ def _prepare(nig: NIG, target: Tensor, valid_mask: Tensor | None) -> tuple[NIG, 
 
 
 def nig_nll(nig: NIG, target: Tensor) -> Tensor:
-    """Per-element negative log model evidence (ELFNet eq. 3, Amini et al.), shape = broadcast shape.
+    r"""Per-element negative log model evidence (ELFNet eq. 3, Amini et al.): ``-nig.log_prob(target)``.
 
-    L^N = ½log(π/γ) − α log Ω + (α+½) log((y−δ)²γ + Ω) + log Γ(α) − log Γ(α+½),  Ω = 2β(1+γ),
+    .. math::
+        L^N = \tfrac12\log\frac{\pi}{\gamma} - \alpha\log\Omega + (\alpha+\tfrac12)\log\big((y-\delta)^2\gamma
+        + \Omega\big) + \log\Gamma(\alpha) - \log\Gamma(\alpha+\tfrac12),\qquad \Omega = 2\beta(1+\gamma),
 
-    evaluated in the algebraically equal, cancellation-free form
-    ½log(π/γ) + ½log(Ω + γe²) + α·log1p(γe²/Ω) + log Γ(α) − log Γ(α+½),  e = y − δ.
-    It equals −log St(y; δ, β(1+γ)/(γα), 2α).
+    i.e. −log St(y; δ, β(1+γ)/(γα), 2α), evaluated by :meth:`NIG.log_prob` in a cancellation-free form,
+    in float32 for half/bfloat16 fields (float64 stays float64). Like ``log_prob`` it checks ``target``
+    (no NaN) when the NIG was built with validation on; use :class:`EvidentialLoss` for masked targets.
+
+    Shape:
+        nig: fields broadcastable to S; target: broadcastable with S; output: the broadcast shape.
+
+    Example:
+        >>> nig = NIG(torch.tensor([3.0]), torch.tensor([2.0]), torch.tensor([5.0]), torch.tensor([8.0]))
+        >>> nig_nll(nig, torch.tensor([4.0]))
+        tensor([1.6062])
     """
-    dtype = _loss_dtype(nig.delta)
-    delta, gamma, alpha, beta = (f.to(dtype) for f in nig.as_tuple())
-    target = target.to(dtype)
-    omega = 2 * beta * (1 + gamma)
-    weighted_sq_error = gamma * (target - delta) ** 2
-    return (
-        0.5 * (math.log(math.pi) - torch.log(gamma))
-        + 0.5 * torch.log(omega + weighted_sq_error)
-        + alpha * torch.log1p(weighted_sq_error / omega)
-        + log_gamma_ratio(alpha)
-    )
+    return -nig.log_prob(target)
 
 
 def evidence_regularizer(nig: NIG, target: Tensor, detach_error: bool = False) -> Tensor:
