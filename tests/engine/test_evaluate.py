@@ -45,7 +45,7 @@ class ImageBranch(nn.Module):
         brightness = left.mean(1)
         difference = (left - right).abs().mean(1)
         nig = NIG(self.base + self.gain * brightness, 0.2 + torch.sigmoid(brightness), 1.2 + difference,
-                  0.3 + difference * self.gain)
+                  0.3 + difference * abs(self.gain))
         extras = {"occ_pred": torch.sigmoid(4 * difference - 2)} if self.occlusion else {}
         return BranchOutput(nig, extras)
 
@@ -235,7 +235,7 @@ def test_repeated_names_stay_apart_and_infinite_uncertainty_is_refused(synthetic
     evaluator = Evaluator()
     truth = evaluator.ground_truth([sample], ["x"])
     shape = (1, *sample.disparity.shape)
-    flat = NIG(torch.ones(shape), torch.ones(shape), torch.ones(shape), torch.ones(shape))  # alpha = 1
+    flat = NIG(torch.ones(shape), torch.ones(shape), torch.ones(shape), torch.ones(shape), validate_values=False)
     with pytest.raises(ValueError, match="non-finite aleatoric uncertainty"):
         evaluator.update(truth, {"broken": Prediction(flat.delta, flat)})
 
