@@ -104,8 +104,8 @@ def test_bad_inputs_get_clear_errors(elfnet):
     good = torch.zeros(1, 3, 128, 160)
     with pytest.raises(StereoInputError, match="differ in shape"):
         elfnet(good, torch.zeros(1, 3, 128, 176))
-    with pytest.raises(StereoInputError, match="smaller than this model's minimum"):
-        elfnet(torch.zeros(1, 3, 64, 64), torch.zeros(1, 3, 64, 64))
+    small = elfnet(torch.zeros(1, 3, 64, 64), torch.zeros(1, 3, 64, 64))  # below STTR's minimum: padded, cropped
+    assert small.disparity.shape == (1, 64, 64) and torch.isfinite(small.fused.beta).all()
     with pytest.raises(StereoInputError, match="NaN/Inf"):
         elfnet(good, torch.full_like(good, float("inf")))
 

@@ -81,7 +81,7 @@ def test_full_release_naming_disp0_pfm(tmp_path, middlebury_tree):
 def test_missing_ground_truth_fails_at_construction(middlebury_tree):
     root, _ = middlebury_tree
     (root / "trainingQ" / "Motorcycle" / "disp0GT.pfm").unlink()
-    with pytest.raises(FileNotFoundError, match=r"Motorcycle/disp0(GT)?\.pfm"):
+    with pytest.raises(FileNotFoundError, match=r"Motorcycle: expected disp0GT\.pfm \(MiddEval3\) or disp0\.pfm"):
         Middlebury2014Dataset(root, resolution="Q")
 
 

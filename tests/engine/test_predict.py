@@ -217,9 +217,19 @@ def test_find_pairs_rejects_mismatched_globs_mixed_kinds_and_name_clashes(tmp_pa
 
 
 def test_atomic_writes_leave_no_partial_file(tmp_path):
-    with pytest.raises(FileNotFoundError):
-        write_files_atomically({tmp_path / "first.bin": b"1", tmp_path / "missing" / "second.bin": b"2"})
-    assert list(tmp_path.iterdir()) == []  # neither the first target nor its temporary file
+    (tmp_path / "blocker").write_text("a file where a folder should be")
+    (tmp_path / "taken.bin").mkdir()
+    for bad in (tmp_path / "blocker" / "second.bin", tmp_path / "taken.bin"):
+        with pytest.raises(PredictionInputError, match=r"is a file, not a folder|a folder of that name exists"):
+            write_files_atomically({tmp_path / "first.bin": b"1", bad: b"2"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker", "taken.bin"]  # nothing else, no temporary
+    (tmp_path / "taken.bin").rmdir()
+    (tmp_path / "blocker").unlink()
+    written = write_files_atomically({tmp_path / "new" / "deeper" / "file.bin": b"1"})  # folders are created
+    assert written[0].read_bytes() == b"1"
+    (tmp_path / "new" / "deeper" / "file.bin").unlink()
+    (tmp_path / "new" / "deeper").rmdir()
+    (tmp_path / "new").rmdir()
     target = tmp_path / "kept.bin"
     target.write_bytes(b"old")
     write_files_atomically({target: b"new"})
