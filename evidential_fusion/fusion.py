@@ -79,6 +79,19 @@ def moe_nig(
         The fused NIG. At an element where no source is present: δ = unweighted mean of all δi,
         γ = 0, α = 1, β = 0 — an explicitly "no evidence" result (not a valid NIG; callers that mask every
         source should check ``gamma > 0``).
+
+    Shape:
+        each source's fields broadcastable to S; masks and tensor weights broadcastable to S; output: S.
+        Half/bfloat16 sources give a float32 result.
+
+    Example:
+        >>> a = NIG(torch.tensor([10.0]), torch.tensor([3.0]), torch.tensor([2.0]), torch.tensor([1.0]))
+        >>> b = NIG(torch.tensor([14.0]), torch.tensor([1.0]), torch.tensor([3.0]), torch.tensor([2.0]))
+        >>> fused = moe_nig([a, b])  # γ = 3+1, δ = (3·10 + 1·14)/4, α = 2+3+½, β = 1+2+½(3·1² + 1·3²)
+        >>> fused.delta, fused.gamma, fused.alpha, fused.beta
+        (tensor([11.]), tensor([4.]), tensor([5.5000]), tensor([9.]))
+        >>> moe_nig([a, b], masks=[None, torch.tensor([False])]).delta  # b left out: a alone
+        tensor([10.])
     """
     if len(nigs) == 0:
         raise ValueError("moe_nig needs at least one NIG")
@@ -163,6 +176,18 @@ class MoNIG(nn.Module):
     """``nn.Module`` form of :func:`moe_nig`: ``MoNIG()([nig_a, nig_b, nig_c], masks=..., weights=...)``.
 
     ``weights`` given to the constructor are used when a call passes none (e.g. fixed source trust).
+
+    Shape:
+        as :func:`moe_nig`: sources broadcastable to S → NIG of S.
+
+    Example:
+        >>> sources = [NIG(torch.full((2, 3), d), torch.ones(2, 3), torch.full((2, 3), 2.0), torch.ones(2, 3))
+        ...            for d in (4.0, 6.0, 8.0)]
+        >>> fused = MoNIG()(sources)  # M = 3: α = Σαi + (M−1)/2
+        >>> fused.shape, fused.delta[0, 0], fused.alpha[0, 0]
+        (torch.Size([2, 3]), tensor(6.), tensor(7.))
+        >>> MoNIG(weights=[1.0, 0.0, 0.0])(sources).delta[0, 0]  # zero weight: no evidence from 6 and 8
+        tensor(4.)
     """
 
     def __init__(self, weights: Sequence[float] | None = None) -> None:

@@ -33,7 +33,13 @@ class NIGActivation(nn.Module):
     with ε = ``min_evidence`` added *after* the activation, so γ, β > 0 and α > 1 even where softplus
     underflows (float32 softplus(x) is exactly 0 for x < −104). Half/bf16 logits are upcast to float32.
 
-    Shapes: each logit (*S) → each parameter (*S).
+    Shape:
+        each logit (*S) → each parameter (*S).
+
+    Example:
+        >>> gamma, alpha, beta = NIGActivation()(torch.tensor([-200.0, 0.0]), torch.zeros(2), torch.zeros(2))
+        >>> bool((gamma > 0).all()), alpha
+        (True, tensor([1.6931, 1.6931]))
     """
 
     def __init__(self, min_evidence: float = DEFAULT_MIN_EVIDENCE) -> None:
@@ -61,6 +67,18 @@ class NIGHead(nn.Module):
     1×1 projection), then a 1×1 conv to 4 logits (δ, γ, α, β), or to 3 logits (γ, α, β) when
     ``predict_delta=False``: then ``forward`` takes the disparity δ (B, H, W) from elsewhere (e.g. an
     optimal-transport regression), as STTR's uncertainty head does.
+
+    Shape:
+        features (B, C, H, W) [, delta (B, H, W)] → NIG with fields (B, H, W).
+
+    Example:
+        >>> head = NIGHead(in_channels=16)
+        >>> nig = head(torch.randn(2, 16, 8, 12))
+        >>> nig.shape, bool((nig.alpha > 1).all())
+        (torch.Size([2, 8, 12]), True)
+        >>> given = NIGHead(in_channels=16, predict_delta=False)(torch.randn(2, 16, 8, 12), torch.zeros(2, 8, 12))
+        >>> bool((given.delta == 0).all())
+        True
     """
 
     def __init__(
@@ -143,6 +161,20 @@ class CostVolumeNIGHead(nn.Module):
     * otherwise (inference): per chunk, rows by a gather-lerp, columns by the 1-D linear kernel, then
       pixel-major GEMMs (R, then [k; Rᵀ] giving δ and q at once) around a softmax along contiguous
       memory — inside ELFNet at 128×256 on the project's CPU, 0.19 s for all its NIG heads against 0.31 s.
+
+    Shape:
+        volume (B, 4, D, h, w), output_size (H, W) (default (h, w)) → NIG with fields (B, H, W);
+        δ ∈ [0, max_disp − 1].
+
+    Example:
+        >>> head = CostVolumeNIGHead(max_disp=48)
+        >>> nig = head(torch.randn(1, 4, 12, 8, 10), output_size=(32, 40))
+        >>> nig.shape, bool(((nig.delta >= 0) & (nig.delta <= 47)).all())
+        (torch.Size([1, 32, 40]), True)
+        >>> volume = torch.randn(1, 4, 12, 8, 10)
+        >>> dense = dense_cost_volume_regression(volume, 48, (32, 40))  # the paper's memory-hungry form
+        >>> torch.allclose(head(volume, (32, 40)).delta, dense.delta, atol=1e-4)
+        True
     """
 
     def __init__(

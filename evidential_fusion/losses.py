@@ -61,6 +61,14 @@ def evidence_regularizer(nig: NIG, target: Tensor, detach_error: bool = False) -
 
     With ``detach_error=True`` the error |y − δ| is a constant, so the term only lowers the evidence
     where the prediction is wrong and never pulls δ (a common variant).
+
+    Shape:
+        nig: fields broadcastable to S; target: broadcastable with S; output: the broadcast shape.
+
+    Example:
+        >>> nig = NIG(torch.tensor([2.0]), torch.tensor([1.5]), torch.tensor([3.0]), torch.tensor([1.0]))
+        >>> evidence_regularizer(nig, torch.tensor([5.0]))  # |5 − 2|·(2·1.5 + 3)
+        tensor([18.])
     """
     dtype = _loss_dtype(nig.delta)
     error = (target.to(dtype) - nig.delta.to(dtype)).abs()
@@ -74,6 +82,10 @@ def masked_reduce(values: Tensor, valid_mask: Tensor | None, reduction: Reductio
 
     ``mean`` divides by the number of valid elements; with none valid it returns 0 with a zero
     gradient. ``none`` returns the per-element values with masked elements set to 0.
+
+    Example:
+        >>> masked_reduce(torch.tensor([1.0, 5.0, 3.0]), torch.tensor([True, False, True]), "mean")
+        tensor(2.)
     """
     if valid_mask is not None:
         values = torch.where(valid_mask, values, torch.zeros((), dtype=values.dtype, device=values.device))
@@ -96,8 +108,25 @@ class EvidentialLoss(nn.Module):
         reduction: 'mean' (over valid elements), 'sum' or 'none'.
         detach_error: stop the regulariser's gradient through |y − δ|.
 
-    Call: ``loss(nig, target, valid_mask=None)`` with fields, target and mask broadcastable to one
-    shape (e.g. (B, H, W)); returns a float32 scalar (or per-element map for 'none').
+    L^U = (1/|V|)·Σ_{i∈V} [−log p(y_i | NIG_i) + τ·|y_i − δ_i|·(2γ_i + α_i)],
+
+    V the valid elements, −log p the NIG's ``-log_prob`` (:func:`nig_nll`).
+
+    Shape:
+        ``loss(nig, target, valid_mask=None)`` with fields, target and mask broadcastable to one shape S
+        (e.g. (B, H, W)); returns a float32 scalar (float64 for float64 fields), or S for 'none'.
+        Targets at masked elements may hold anything (inf, NaN): they affect neither value nor gradient.
+
+    Example:
+        >>> nig = NIG(torch.zeros(1, 2, 2), torch.ones(1, 2, 2), torch.full((1, 2, 2), 2.0), torch.ones(1, 2, 2))
+        >>> target = torch.tensor([[[0.5, float("inf")], [-1.0, 2.0]]])
+        >>> loss = EvidentialLoss(tau=0.5)(nig, target, valid_mask=torch.isfinite(target))
+        >>> bool(torch.isfinite(loss)), loss.dtype
+        (True, torch.float32)
+        >>> valid = torch.isfinite(target)
+        >>> manual = nig_nll(nig, target)[valid] + 0.5 * evidence_regularizer(nig, target)[valid]
+        >>> torch.isclose(loss, manual.mean())
+        tensor(True)
     """
 
     def __init__(self, tau: float = 0.5, reduction: Reduction = "mean", detach_error: bool = False) -> None:

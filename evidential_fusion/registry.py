@@ -97,6 +97,21 @@ def register_backbone(name=None, builder=None, *, force=False):
     or ``register_backbone("name", builder)``. Without a name the function's name is used, minus a
     leading ``build_``. Registering a name twice is an error unless ``force=True`` (re-registering the
     same function, e.g. on a module reload, is allowed).
+
+    Example:
+        >>> from torch import nn
+        >>> @register_backbone("doctest_identity")
+        ... def build_identity(**cfg):
+        ...     return nn.Identity()
+        >>> list_backbones("doctest_*")
+        ['doctest_identity']
+        >>> create_backbone("doctest_identity")
+        Identity()
+        >>> register_backbone("doctest_identity", lambda **cfg: nn.ReLU())
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.registry.BackboneRegistryError: a backbone named 'doctest_identity' is already registered ...
+        >>> unregister_backbone("doctest_identity")
     """
     if callable(name) and builder is None:
         fn = name
