@@ -60,15 +60,21 @@ class FusionOutput:
     """The fused prediction and every branch's own output.
 
     ``fused`` is the ⊕ of the branches' NIGs in ``branches`` order; ``disparity``, ``aleatoric`` and
-    ``epistemic`` are its δ, β/(α−1) and β/(γ(α−1)), each (B, H, W). When the model applied a
-    calibration (:mod:`evidential_fusion.calibration`), the NIGs here are the calibrated ones (same δ)
-    and ``raw`` is the uncalibrated output (whose ``fused`` is the ⊕ the calibrated fused NIG was
-    computed from); otherwise ``raw`` is None.
+    ``epistemic`` are its δ, β/(α−1) and β/(γ(α−1)), each (B, H, W). ``calibration`` is the model's
+    :class:`~evidential_fusion.calibration.OutputCalibration` when it applied one (None otherwise): the
+    NIGs stay the raw ones, and :meth:`predictive` gives each output's recalibrated predictive.
     """
 
     fused: NIG
     branches: dict[str, BranchOutput]
-    raw: FusionOutput | None = None
+    calibration: OutputCalibration | None = None
+
+    def predictive(self, name: str = "fused") -> Any:
+        """The predictive distribution of output ``name`` (a branch or ``"fused"``): the NIG's Student-t,
+        recalibrated when ``calibration`` has a map for that output (``cdf``, ``icdf``, ``log_prob``,
+        ``interval``)."""
+        nig = self.fused if name == "fused" else self.branches[name].nig
+        return nig.predictive() if self.calibration is None else self.calibration.predictive(name, nig)
 
     @property
     def disparity(self) -> Tensor:
@@ -113,11 +119,12 @@ class EvidentialFusion(nn.Module):
             registered backbone, or a mapping ``{"backbone": registered_name, **config}``. Each branch
             becomes a submodule under its name, so state-dict keys are ``<name>.<branch key>``.
         fusion: the ⊕ operator to use (default :class:`MoNIG`).
-        calibration: an :class:`~evidential_fusion.calibration.OutputCalibration` applied to the
-            reported branch and fused NIGs after fusion (None: raw outputs). It is the submodule
-            ``calibration`` (state-dict keys ``calibration.*``; none when it is None), settable later
-            (``model.calibration = fit_calibration(model, data)``) and switched off by
-            ``model.calibration.enabled = False``. The fused NIG is always the ⊕ of the raw branches.
+        calibration: an :class:`~evidential_fusion.calibration.OutputCalibration` (the recalibration
+            of each output's predictive), attached to every output as ``FusionOutput.calibration``
+            (None: raw predictives). It is the submodule ``calibration`` (state-dict keys
+            ``calibration.*``; none when it is None), settable later (``model.calibration =
+            fit_calibration(model, data)``) and switched off by ``model.calibration.enabled = False``.
+            It never changes a NIG: δ, the uncertainty maps and the ⊕ are the raw model's.
 
     ``forward(left, right, **kwargs)`` takes (B, 3, H, W) images and passes ``kwargs`` (e.g. ground
     truth some branches use) to every branch; it returns a :class:`FusionOutput`.

@@ -20,6 +20,14 @@ What is scored (the conventions of :mod:`evidential_fusion.metrics`; rates are p
 * **Uncertainty** (outputs with a NIG), for the aleatoric β/(α−1) and epistemic β/(γ(α−1)) maps
   against the error |δ − d|: AUSE, AURG (20 removal fractions, px), Pearson and Spearman correlation;
   and of the Student-t predictive: NLL and the coverage of its central 50/90/95 % intervals.
+* **Calibration** (:mod:`evidential_fusion.metrics.calibration`): coverage of the central intervals at
+  10, 20, …, 90, 95 %, their mean absolute coverage error (``coverage_error``, a fraction; printed in
+  percentage points) and mean width (``width_<p>``, px). When the model carries a calibration
+  (``FusionOutput.calibration``, :mod:`evidential_fusion.calibration`), NLL, coverage and width are
+  those of the recalibrated predictive, and the same numbers of the raw Student-t are reported under
+  ``raw/…`` (``raw/nll``, ``raw/coverage_error``, ``raw/coverage_<p>``, ``raw/width_<p>``); the pooled
+  reliability curves of both are ``summary[output]["reliability"]``. Calibration never changes the
+  NIG, so every other metric (EPE, AUSE, correlations…) is the raw model's.
 * **Reductions.** ``pooled``: all scored pixels of all images together (pooled AUSE needs every
   pixel in memory; turn it off with ``pooled_sparsification=False``); ``per_image_mean``: the mean of
   the per-image values. ``image_level`` correlations: across images, of each image's mean
@@ -47,11 +55,15 @@ from torch import Tensor, nn
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.metrics import (
     DEFAULT_COVERAGE_LEVELS,
+    DEFAULT_INTERVAL_LEVELS,
     DEFAULT_NUM_BINS,
     DisparityMetrics,
+    IntervalCalibration,
     OcclusionIoU,
     UncertaintyMetrics,
     bad_pixel_rate,
+    central_coverage,
+    coverage_error,
     d1_error,
     end_point_error,
     occlusion_iou,
@@ -91,6 +103,7 @@ class EvaluationConfig:
         exclude_occluded: also leave out pixels the sample marks occluded.
         num_bins: sparsification removal fractions.
         coverage_levels: central predictive interval levels whose coverage is reported.
+        interval_levels: the levels of the calibration metrics and the reliability diagram.
         occlusion_threshold: ``occ_pred`` above it counts as occluded.
         pooled_sparsification: compute the pooled AUSE/AURG (keeps every scored pixel on the CPU).
         ground_truth_to_model: pass ``disp``/``occ_mask``/``occ_mask_right`` to the model, as the
@@ -102,6 +115,7 @@ class EvaluationConfig:
     exclude_occluded: bool = False
     num_bins: int = DEFAULT_NUM_BINS
     coverage_levels: tuple[float, ...] = DEFAULT_COVERAGE_LEVELS
+    interval_levels: tuple[float, ...] = DEFAULT_INTERVAL_LEVELS
     occlusion_threshold: float = 0.5
     pooled_sparsification: bool = True
     ground_truth_to_model: bool = False
@@ -109,6 +123,7 @@ class EvaluationConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "coverage_levels", tuple(float(c) for c in self.coverage_levels))
+        object.__setattr__(self, "interval_levels", tuple(float(c) for c in self.interval_levels))
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.max_disparity is not None and not self.max_disparity > 0:
@@ -118,22 +133,30 @@ class EvaluationConfig:
 # ----------------------------------------------------------------------------- inputs of the evaluator
 @dataclass(frozen=True)
 class Prediction:
-    """One output to score for a batch: disparity (B, H, W), optionally its NIG (fields (B, H, W)) and
-    an occlusion probability (B, H, W)."""
+    """One output to score for a batch: disparity (B, H, W), optionally its NIG (fields (B, H, W)), an
+    occlusion probability (B, H, W) and the PIT map that recalibrates its predictive
+    (``recalibration``, e.g. a :class:`~evidential_fusion.calibration.QuantileRecalibration`)."""
 
     disparity: Tensor
     nig: NIG | None = None
     occlusion: Tensor | None = None
+    recalibration: Any = None
 
 
 def predictions_from_output(output: Any, fused_name: str = FUSED) -> dict[str, Prediction]:
     """Every branch of a :class:`~evidential_fusion.compose.FusionOutput` (with its ``occ_pred`` extra
-    when present) and the fused NIG, as :class:`Prediction` s named by branch and ``fused_name``."""
+    when present) and the fused NIG, as :class:`Prediction` s named by branch and ``fused_name``; when
+    the output carries a calibration each gets its PIT map."""
+    calibration = getattr(output, "calibration", None)
+
+    def recalibration(name: str) -> Any:
+        return calibration.map_for(name) if calibration is not None else None
+
     predictions: dict[str, Prediction] = {}
     for name, branch in output.branches.items():
         occlusion = branch.extras.get("occ_pred") if isinstance(branch.extras, Mapping) else None
-        predictions[name] = Prediction(branch.nig.delta, branch.nig, occlusion)
-    predictions[fused_name] = Prediction(output.fused.delta, output.fused)
+        predictions[name] = Prediction(branch.nig.delta, branch.nig, occlusion, recalibration(name))
+    predictions[fused_name] = Prediction(output.fused.delta, output.fused, recalibration=recalibration("fused"))
     return predictions
 
 
@@ -243,8 +266,11 @@ class SourceMetrics:
                                               keep_pixels=config.pooled_sparsification,
                                               coverage_levels=config.coverage_levels)
         self.pixel_correlation = CorrelationMatrix(len(CORRELATION_VARIABLES))
+        self.intervals = IntervalCalibration(config.interval_levels)
+        self.raw_intervals = IntervalCalibration(config.interval_levels)
         self.image_means: list[tuple[float, float, float]] = []
         self.has_uncertainty = False
+        self.has_raw = False
         self.has_occlusion = False
 
     def update(self, prediction: Prediction, truth: GroundTruth) -> list[dict[str, float]]:
@@ -273,11 +299,28 @@ class SourceMetrics:
                     raise ValueError(f"output {self.name!r} has a non-finite {kind} uncertainty at {bad} scored "
                                      f"pixel(s) of {truth.names}; its NIG needs alpha > 1 and gamma > 0 (a head "
                                      "with min_evidence > 0 guarantees it)")
-            self.uncertainty.update(nig, target, scored)
+            recalibration = prediction.recalibration
+            self.uncertainty.update(nig, target, scored, recalibration)
+            self.intervals.update(nig, target, scored, recalibration)
+            if recalibration is not None:
+                self.has_raw = True
+                self.raw_intervals.update(nig, target, scored)
             for b, record in enumerate(records):
                 self._uncertainty_record(record, nig[b], error[b], {k: v[b] for k, v in maps.items()},
-                                         target[b], scored[b])
+                                         target[b], scored[b], recalibration)
+                self._calibration_record(record, "", nig[b], target[b], scored[b], recalibration)
+                if recalibration is not None:
+                    self._calibration_record(record, "raw/", nig[b], target[b], scored[b], None)
         return records
+
+    def _calibration_record(self, record: dict[str, float], prefix: str, nig: NIG, target: Tensor,
+                            scored: Tensor, recalibration: Any) -> None:
+        levels = self.config.interval_levels
+        record[f"{prefix}coverage_error"] = (
+            coverage_error(central_coverage(nig, target, scored, levels, recalibration), levels)
+            if bool(scored.any()) else math.nan)
+        if prefix:
+            record[f"{prefix}nll"] = predictive_nll(nig, target, scored, recalibration)
 
     def _disparity_record(self, pred: Tensor, target: Tensor, scored: Tensor) -> dict[str, float]:
         return {
@@ -289,7 +332,7 @@ class SourceMetrics:
         }
 
     def _uncertainty_record(self, record: dict[str, float], nig: NIG, error: Tensor, maps: Mapping[str, Tensor],
-                            target: Tensor, scored: Tensor) -> None:
+                            target: Tensor, scored: Tensor, recalibration: Any = None) -> None:
         count = int(scored.sum())
         means = [float(error[scored].mean()) if count else math.nan]
         for kind in UNCERTAINTIES:
@@ -302,7 +345,7 @@ class SourceMetrics:
             record[f"{kind}/pearson"] = pearson_correlation(values, error, scored)
             record[f"mean_{kind}"] = float(values[scored].mean()) if count else math.nan
             means.append(record[f"mean_{kind}"])
-        record["nll"] = predictive_nll(nig, target, scored)
+        record["nll"] = predictive_nll(nig, target, scored, recalibration)
         if count:
             self.image_means.append((means[0], means[1], means[2]))
             stacked = torch.stack([error[scored], maps["aleatoric"][scored], maps["epistemic"][scored]], dim=1)
@@ -333,7 +376,34 @@ class SourceMetrics:
                 curves[kind] = self._curves(values, kind)
             for key in ("nll", "calibration_error", *(f"coverage_{c:g}" for c in self.config.coverage_levels)):
                 pooled[key], per_image[key] = values[f"{key}_pooled"], values[f"{key}_per_image"]
-        return {"pooled": pooled, "per_image_mean": per_image, "image_level": image_level, "sparsification": curves}
+            reliability = self._calibration_summary(pooled, per_image)
+        else:
+            reliability = {}
+        return {"pooled": pooled, "per_image_mean": per_image, "image_level": image_level, "sparsification": curves,
+                "reliability": reliability}
+
+    def _calibration_summary(self, pooled: dict[str, Any], per_image: dict[str, Any]) -> dict[str, Any]:
+        """Add the calibration metrics (and their ``raw/`` twins) to the flat dicts; return the pooled
+        reliability curves."""
+        levels = self.config.interval_levels
+        reliability: dict[str, Any] = {"levels": list(levels)}
+        sources = [("", self.intervals)] + ([("raw/", self.raw_intervals)] if self.has_raw else [])
+        for prefix, metric in sources:
+            values = metric.compute()
+            pooled[f"{prefix}coverage_error"] = values["coverage_error_pooled"]
+            per_image[f"{prefix}coverage_error"] = values["coverage_error_per_image"]
+            for j, level in enumerate(levels):
+                pooled[f"{prefix}width_{level:g}"] = values["width_pooled"][j]
+                per_image[f"{prefix}width_{level:g}"] = values["width_per_image"][j]
+                if prefix:
+                    pooled[f"{prefix}coverage_{level:g}"] = values["coverage_pooled"][j]
+                    per_image[f"{prefix}coverage_{level:g}"] = values["coverage_per_image"][j]
+            if prefix:
+                pooled[f"{prefix}nll"], per_image[f"{prefix}nll"] = values["nll_pooled"], values["nll_per_image"]
+            suffix = "_raw" if prefix else ""
+            reliability[f"coverage{suffix}"] = values["coverage_pooled"]
+            reliability[f"width{suffix}"] = values["width_pooled"]
+        return reliability
 
     def _curves(self, values: Mapping[str, Any], kind: str) -> dict[str, Any]:
         reduction = "pooled" if f"{kind}/curve_pooled" in values else "per_image"
@@ -544,8 +614,18 @@ TABLE_COLUMNS = (
     Column("epistemic/pearson", "Pearson ep."),
     Column("nll", "NLL"),
     Column("coverage_0.9", "Cov. 90 (%)", 100, "{:.1f}"),
+    Column("coverage_error", "Cov. err (pts)", 100, "{:.1f}"),
+    Column("width_0.9", "Width 90 (px)", 1, "{:.2f}"),
 )
-PER_IMAGE_COLUMNS = tuple(c for c in TABLE_COLUMNS if c.key not in ("coverage_0.9",))
+PER_IMAGE_COLUMNS = tuple(c for c in TABLE_COLUMNS if c.key not in ("coverage_0.9", "width_0.9"))
+CALIBRATION_COLUMNS = (
+    Column("nll", "NLL"),
+    Column("coverage_error", "Cov. err (pts)", 100, "{:.1f}"),
+    Column("coverage_0.5", "Cov. 50 (%)", 100, "{:.1f}"),
+    Column("coverage_0.9", "Cov. 90 (%)", 100, "{:.1f}"),
+    Column("coverage_0.95", "Cov. 95 (%)", 100, "{:.1f}"),
+    Column("width_0.9", "Width 90 (px)", 1, "{:.2f}"),
+)
 
 
 def _cell(value: Any, column: Column) -> str:
@@ -633,13 +713,21 @@ class EvaluationResult:
                     for label, values in image_level]
             parts += ["", "## Image-level Pearson correlation (mean uncertainty vs EPE across images)", "",
                       markdown_table(["output", *UNCERTAINTIES], rows)]
+        calibrated = [n for n in self.outputs if any(k.startswith("raw/") for k in self.summary[n]["pooled"])]
+        if calibrated:
+            rows = [[self.labels[n], state, *(_cell(self.summary[n]["pooled"].get(prefix + c.key), c)
+                                              for c in CALIBRATION_COLUMNS)]
+                    for n in calibrated for state, prefix in (("raw", "raw/"), ("calibrated", ""))]
+            parts += ["", "## Calibration of the central intervals (pooled; raw = without the model's calibration)",
+                      "", markdown_table(["output", "NIG", *(c.header for c in CALIBRATION_COLUMNS)], rows)]
         parts += ["", "## Per image", "", self.per_image_table(), ""]
         return "\n".join(parts)
 
     def write(self, output_dir: str | os.PathLike, plots: bool = True, backend: str = "auto",
               log: Log | None = print) -> dict[str, Path]:
-        """Write ``metrics.json``, ``metrics.md`` and (``plots``) the sparsification curves and the
-        correlation heat maps into ``output_dir`` (created if needed); returns kind → path."""
+        """Write ``metrics.json``, ``metrics.md`` and (``plots``) the sparsification curves, the
+        correlation heat maps and the reliability diagram into ``output_dir`` (created if needed);
+        returns kind → path."""
         out = Path(output_dir)
         out.mkdir(parents=True, exist_ok=True)
         files = {"json": out / "metrics.json", "markdown": out / "metrics.md"}

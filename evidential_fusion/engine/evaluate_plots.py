@@ -1,5 +1,6 @@
-"""Plots of an :class:`~.evaluate.EvaluationResult`: sparsification curves and the correlation heat map of
-(EPE, aleatoric, epistemic) like the ELFNet paper's Figure 3c/d.
+"""Plots of an :class:`~.evaluate.EvaluationResult`: sparsification curves, the correlation heat map of
+(EPE, aleatoric, epistemic) like the ELFNet paper's Figure 3c/d, and the reliability diagram of the
+central predictive intervals (nominal vs observed coverage, before and after calibration).
 
 With matplotlib installed (extra ``plots``) the figures are matplotlib's (the sparsification one via
 :func:`evidential_fusion.viz.plot_sparsification`); without it, ``backend="auto"`` says so once and draws
@@ -65,7 +66,65 @@ def write_plots(result: EvaluationResult, output_dir: str | os.PathLike, backend
         path = out / f"correlation_{name}.png"
         plot_correlation_heatmap(correlations, path, title=result.labels[name], backend=chosen)
         files[f"correlation_{name}"] = path
+    reliability = {result.labels[n]: result.summary[n]["reliability"] for n in result.outputs
+                   if result.summary[n].get("reliability")}
+    if reliability:
+        path = out / "reliability.png"
+        plot_reliability_diagram(reliability, path, title=f"Reliability of the central intervals ({result.dataset})",
+                                 backend=chosen)
+        files["reliability"] = path
     return files
+
+
+def reliability_lines(series: Mapping[str, Mapping[str, Any]]) -> list[tuple[str, list[float], list[float], bool]]:
+    """(label, nominal levels, observed coverages, raw?) per curve: the calibrated one of every output
+    and, when present, its uncalibrated one (``coverage_raw``); levels and coverages are fractions."""
+    lines = []
+    for name, s in series.items():
+        levels = [float(level) for level in s["levels"]]
+        has_raw = s.get("coverage_raw") is not None
+        if has_raw:
+            lines.append((f"{name} (raw)", levels, [_finite(v) for v in s["coverage_raw"]], True))
+        lines.append((f"{name} (calibrated)" if has_raw else name, levels, [_finite(v) for v in s["coverage"]],
+                      False))
+    return lines
+
+
+def _finite(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def plot_reliability_diagram(series: Mapping[str, Mapping[str, Any]], path: str | os.PathLike,
+                             title: str = "Reliability of the central intervals", backend: str = "auto") -> Path:
+    """Reliability diagram: nominal probability of the central predictive interval (x) against the
+    observed fraction of pixels inside it (y), one colour per output; solid after calibration (or the
+    only curve), dashed before; the grey diagonal is perfect calibration. ``series``: output name →
+    ``{"levels", "coverage", "coverage_raw" (optional)}`` (the ``reliability`` entry of a summary)."""
+    path = Path(path)
+    colours = {name: _PALETTE[i % len(_PALETTE)] for i, name in enumerate(series)}
+    lines = reliability_lines(series)
+    owner = [name for name, s in series.items() for _ in range(2 if s.get("coverage_raw") is not None else 1)]
+    xlabel, ylabel = "nominal coverage of the central interval", "observed coverage"
+    if _plot_backend(backend, None) == "matplotlib":
+        figure_module = import_optional("matplotlib.figure", extra="plots", feature="the reliability diagram")
+        figure = figure_module.Figure(figsize=(6.4, 5.2), dpi=120)
+        axes = figure.add_subplot(1, 1, 1)
+        axes.plot([0, 1], [0, 1], color="0.6", linewidth=1, label="ideal")
+        for (label, xs, ys, raw), name in zip(lines, owner):
+            colour = tuple(c / 255 for c in colours[name])
+            axes.plot(xs, ys, "--" if raw else "-", marker="o", markersize=3, color=colour, label=label)
+        axes.set(xlim=(0, 1), ylim=(0, 1), xlabel=xlabel, ylabel=ylabel)
+        axes.set_aspect("equal")
+        axes.grid(alpha=0.3)
+        axes.legend(fontsize=7, loc="upper left")
+        axes.set_title(title, fontsize=9)
+        figure.tight_layout()
+        _save_figure(figure, path)
+        return path
+    drawn = [("ideal", [0.0, 1.0], [0.0, 1.0], (150, 150, 150), True)]
+    drawn += [(label, xs, ys, colours[name], raw) for (label, xs, ys, raw), name in zip(lines, owner)]
+    write_files_atomically({path: encode_png(draw_line_plot(drawn, title, xlabel, ylabel))})
+    return path
 
 
 def plot_sparsification_curves(series: Mapping[str, Mapping[str, Any]], path: str | os.PathLike,

@@ -3,6 +3,14 @@
 Each module's docstring states its conventions (masks, strict thresholds, pooled vs per-image).
 """
 
+from evidential_fusion.metrics.calibration import (
+    DEFAULT_INTERVAL_LEVELS,
+    IntervalCalibration,
+    central_coverage,
+    coverage_error,
+    interval_width,
+    standard_t_quantile,
+)
 from evidential_fusion.metrics.disparity import (
     BadPixelRate,
     D1Error,
@@ -39,11 +47,13 @@ from evidential_fusion.metrics.uncertainty import (
 __all__ = [
     "DEFAULT_CALIBRATION_LEVELS",
     "DEFAULT_COVERAGE_LEVELS",
+    "DEFAULT_INTERVAL_LEVELS",
     "DEFAULT_NUM_BINS",
     "BadPixelRate",
     "D1Error",
     "DisparityMetrics",
     "EndPointError",
+    "IntervalCalibration",
     "OcclusionIoU",
     "PredictiveMetrics",
     "RateResult",
@@ -55,9 +65,12 @@ __all__ = [
     "bad_pixel_rate",
     "calibration_curve",
     "calibration_error",
+    "central_coverage",
+    "coverage_error",
     "d1_error",
     "end_point_error",
     "interval_coverage",
+    "interval_width",
     "occlusion_iou",
     "pearson_correlation",
     "predictive_nll",
@@ -65,4 +78,5 @@ __all__ = [
     "removal_fractions",
     "sparsification",
     "spearman_correlation",
+    "standard_t_quantile",
 ]

@@ -21,6 +21,9 @@ Conventions:
   whose target lies in the central interval of probability p (⇔ |2u − 1| ≤ p); **calibration
   error** = mean over the levels p_j (default 0.05, 0.10, …, 0.95) of |fraction(u ≤ p_j) − p_j|
   (the mean absolute miscalibration of the predicted quantiles, after Kuleshov et al. 2018).
+  With a ``recalibration`` R (a monotone map of PIT values, e.g.
+  :class:`~evidential_fusion.calibration.QuantileRecalibration`) the predictive is R∘F: u becomes
+  R(F(y)) and the NLL −log p(y) − log R'(F(y)).
 * Accumulators report ``*_pooled`` (all pixels of all images together) and ``*_per_image`` (mean
   over images of the per-image value; images with no scored pixel, or where the value is undefined,
   are left out). Masks are ANDed with a finite target.
@@ -31,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -186,10 +190,18 @@ def _select(nig: NIGLike, target: ArrayLike, mask: ArrayLike | None,
     return nig.map(lambda f: f[keep]), target_t[keep], image_index, target_t.shape[0]
 
 
-def predictive_nll(nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None) -> float:
-    """Mean negative log-likelihood of ``target`` under the NIG's Student-t predictive (pooled)."""
+def predictive_nll(nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None,
+                   recalibration: Any = None) -> float:
+    """Mean negative log-likelihood of ``target`` under the NIG's Student-t predictive (pooled),
+    recalibrated by ``recalibration`` when given."""
     selected, y, _, _ = _select(nig, target, mask, batched=False)
-    return float(-selected.predictive().log_prob(y).mean()) if y.numel() else math.nan
+    if y.numel() == 0:
+        return math.nan
+    predictive = selected.predictive()
+    log_density = predictive.log_prob(y)
+    if recalibration is not None:
+        log_density = log_density + recalibration.log_slope(predictive.cdf(y))
+    return float(-log_density.mean())
 
 
 def probability_integral_transform(nig: NIGLike, target: ArrayLike) -> Tensor:
@@ -341,8 +353,9 @@ class SparsificationMetrics:
 class PredictiveMetrics:
     """Streaming NLL, interval coverage and calibration error of a NIG's Student-t predictive.
 
-    ``update(nig, target, mask)``: ``nig`` a :class:`~evidential_fusion.nig.NIG` (or a (δ, γ, α, β)
-    tuple) with (H, W)/(B, H, W) fields. ``compute()`` returns ``nll_pooled``, ``nll_per_image``,
+    ``update(nig, target, mask, recalibration=None)``: ``nig`` a :class:`~evidential_fusion.nig.NIG`
+    (or a (δ, γ, α, β) tuple) with (H, W)/(B, H, W) fields; ``recalibration`` an optional PIT map (see
+    the module docstring). ``compute()`` returns ``nll_pooled``, ``nll_per_image``,
     ``coverage_<p>_pooled``/``_per_image`` for each coverage level, ``calibration_error_pooled``
     (from the pooled quantile frequencies), ``calibration_error_per_image``,
     ``calibration_curve_pooled`` (observed frequencies, list), ``calibration_levels``, ``num_pixels``,
@@ -361,12 +374,17 @@ class PredictiveMetrics:
         self._covered: list[Tensor] = []  # (B, L)
         self._below: list[Tensor] = []  # (B, J)
 
-    def update(self, nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None) -> None:
+    def update(self, nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None,
+               recalibration: Any = None) -> None:
         selected, y, image_index, batch = _select(nig, target, mask)
         image_index = image_index.cpu()
         predictive = selected.predictive()
-        nll = -predictive.log_prob(y).cpu()
-        u = predictive.cdf(y).cpu()
+        nll = -predictive.log_prob(y)
+        u = predictive.cdf(y)
+        if recalibration is not None:
+            nll = nll - recalibration.log_slope(u)
+            u = recalibration(u)
+        nll, u = nll.cpu(), u.cpu()
         coverage = torch.tensor(self.coverage_levels, dtype=torch.float64)
         calibration = torch.tensor(self.calibration_levels, dtype=torch.float64)
         covered = ((2 * u - 1).abs()[:, None] <= coverage[None, :]).double()
@@ -443,13 +461,16 @@ class UncertaintyMetrics:
             metric.reset()
         self.predictive.reset()
 
-    def update(self, nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None) -> None:
+    def update(self, nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None,
+               recalibration: Any = None) -> None:
+        """Score a batch; ``recalibration`` (optional) recalibrates the predictive metrics only (the
+        sparsification and correlations depend on the NIG alone)."""
         nig = _as_nig(nig)
         target_t = torch.as_tensor(target)
         error = (nig.delta - target_t.to(nig.delta.device).double()).abs()
         for name, metric in self.sparsification.items():
             metric.update(error, getattr(nig, name), mask)
-        self.predictive.update(nig, target_t, mask)
+        self.predictive.update(nig, target_t, mask, recalibration)
 
     def compute(self) -> dict[str, object]:
         out: dict[str, object] = {}
