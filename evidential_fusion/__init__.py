@@ -2,6 +2,7 @@
 
     from evidential_fusion import NIG, MoNIG, NIGHead, CostVolumeNIGHead, EvidentialLoss
     from evidential_fusion import register_backbone, create_backbone, list_backbones, EvidentialFusion
+    from evidential_fusion import create_model, list_models      # the zoo: named models and weight tags
 """
 
 from .compose import BranchOutput, EvidentialFusion, FusionOutput
@@ -28,6 +29,7 @@ from .registry import (
     unregister_backbone,
 )
 from .validation import StereoInputError, validate_stereo_pair
+from .zoo import ModelZooError, WeightSet, create_model, list_models, register_model, register_weights
 
 __version__ = "0.1.0"
 
@@ -40,6 +42,7 @@ __all__ = [
     "EvidentialLoss",
     "FusionOutput",
     "MoNIG",
+    "ModelZooError",
     "NIGActivation",
     "NIGHead",
     "NIGValidationError",
@@ -48,14 +51,19 @@ __all__ = [
     "StudentTPredictive",
     "Uncertainty",
     "UncertaintyDecomposition",
+    "WeightSet",
     "create_backbone",
+    "create_model",
     "evidence_regularizer",
     "get_backbone_builder",
     "list_backbones",
+    "list_models",
     "moe_nig",
     "nig_nll",
     "nig_validation",
     "register_backbone",
+    "register_model",
+    "register_weights",
     "set_nig_validation",
     "uncertainty_decomposition",
     "unregister_backbone",

@@ -1,0 +1,113 @@
+"""One saved-model format for any model of the zoo: its name, configuration and weights in one file.
+
+A model file is a ``torch.save`` of plain data, read back with ``weights_only=True``::
+
+    {"format": "evidential_fusion.model", "version": 1,
+     "model": name in the zoo, "config": the builder's keyword configuration (JSON-safe),
+     "state_dict": {key: tensor}, "metadata": {...}}
+
+:func:`save_model` writes one atomically (floating tensors in ``dtype``, float16 by default: half the
+size, and the rounding is the file's, the same for everyone who loads it); :func:`load_model_file`
+rebuilds the model with :func:`~evidential_fusion.zoo.create_model` and loads the weights in float32.
+
+Example:
+    >>> import tempfile, torch
+    >>> from evidential_fusion.zoo import register_model, unregister_model
+    >>> _ = register_model("doc_conv", lambda channels=3: torch.nn.Conv2d(channels, 2, 1))
+    >>> from evidential_fusion.zoo import create_model
+    >>> model = create_model("doc_conv", channels=4)
+    >>> with tempfile.TemporaryDirectory() as folder:
+    ...     path = save_model(model, f"{folder}/conv.pt", metadata={"note": "example"}, dtype=torch.float32)
+    ...     again, metadata = load_model_file(path)
+    >>> again.in_channels, metadata["note"], torch.equal(again.weight, model.weight)
+    (4, 'example', True)
+    >>> unregister_model("doc_conv")
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .checkpoint import CheckpointError, extract_state_dict, load_matching_state_dict, load_safely, save_atomic
+
+MODEL_FILE_FORMAT = "evidential_fusion.model"
+MODEL_FILE_VERSION = 1
+
+
+def _json_safe(value: Any, what: str) -> Any:
+    try:
+        return json.loads(json.dumps(value))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"the {what} of a model file must be JSON data (numbers, strings, lists, dicts): "
+                         f"{err}") from err
+
+
+def save_model(model: nn.Module, path: str | os.PathLike, *, name: str | None = None,
+               config: Mapping[str, Any] | None = None, metadata: Mapping[str, Any] | None = None,
+               dtype: torch.dtype = torch.float16) -> Path:
+    """Write ``model`` as a model file. ``name``/``config`` default to what
+    :func:`~evidential_fusion.zoo.create_model` recorded on the model (``model_name``, ``model_config``)."""
+    name = name or getattr(model, "model_name", None)
+    if name is None:
+        raise ValueError("save_model needs the zoo name of the model: build it with create_model or pass name=")
+    config = dict(getattr(model, "model_config", {}) if config is None else config)
+    state = {key: value.detach().to("cpu", dtype) if value.is_floating_point() else value.detach().cpu()
+             for key, value in model.state_dict().items()}
+    payload = {"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": name,
+               "config": _json_safe(config, "configuration"), "state_dict": state,
+               "metadata": _json_safe(dict(metadata or {}), "metadata")}
+    return save_atomic(payload, path)
+
+
+def is_model_file_payload(payload: Any) -> bool:
+    """Whether a loaded payload is a model file of this format (any version)."""
+    return isinstance(payload, Mapping) and payload.get("format") == MODEL_FILE_FORMAT
+
+
+def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
+    """The payload, checked (format, version, entries), or :class:`CheckpointError` naming the problem."""
+    if not is_model_file_payload(payload):
+        raise CheckpointError(f"{str(path)!r} is not a model file ({MODEL_FILE_FORMAT})")
+    if payload.get("version") != MODEL_FILE_VERSION:
+        raise CheckpointError(f"{str(path)!r} is model-file version {payload.get('version')!r}; this version of "
+                              f"evidential-fusion reads version {MODEL_FILE_VERSION}")
+    for key, kind in (("model", str), ("config", dict), ("state_dict", dict)):
+        if not isinstance(payload.get(key), kind):
+            raise CheckpointError(f"model file {str(path)!r} has no valid {key!r} entry; the file is incomplete")
+    return dict(payload)
+
+
+def float_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """The state dict with its floating tensors in float32."""
+    return {key: value.float() if value.is_floating_point() else value for key, value in state.items()}
+
+
+def load_model_file(path: str | os.PathLike, payload: Any = None) -> tuple[nn.Module, dict[str, Any]]:
+    """Rebuild the model a model file describes (eval mode, float32). Returns (model, metadata).
+
+    ``payload``: the file's content when the caller has read it already (files are read once)."""
+    from .zoo import create_model
+
+    payload = check_model_file_payload(load_safely(path) if payload is None else payload, path)
+    model = create_model(payload["model"], **payload["config"])
+    load_matching_state_dict(model, float_state(payload["state_dict"]), what=f"model file {path}")
+    return model.eval(), dict(payload.get("metadata", {}))
+
+
+def load_weights_file(model: nn.Module, path: str | os.PathLike) -> nn.Module:
+    """Load a model file's weights, or a plain state dict (``{"state_dict": ...}`` or the tensors
+    themselves, ``module.`` prefixes removed), into ``model`` strictly."""
+    payload = load_safely(path)
+    if is_model_file_payload(payload):
+        state = check_model_file_payload(payload, path)["state_dict"]
+    else:
+        state = {key.removeprefix("module."): value for key, value in extract_state_dict(payload).items()}
+    load_matching_state_dict(model, float_state(state), what=f"checkpoint {path}")
+    return model

@@ -1,0 +1,47 @@
+"""The shipped weight sets in the zoo: listed with source and licence, and each one loads exactly the
+weights the older entry points load."""
+
+from __future__ import annotations
+
+import torch
+
+from backbones.elfnet import cli
+from backbones.elfnet.model import build_elfnet
+from backbones.elfnet.pretrained import DEFAULT_MODEL, load_model
+from evidential_fusion import create_model, list_models
+from evidential_fusion.zoo import describe_weights
+
+
+def _same_state(a: torch.nn.Module, b: torch.nn.Module) -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa.keys() == sb.keys()
+    for key in sa:
+        assert torch.equal(sa[key], sb[key]), key
+
+
+def test_weight_sets_are_listed_with_source_and_licence():
+    names = list_models(pretrained=True)
+    assert {"elfnet_lite.synthetic", "psmnet.kitti2015", "elfnet.reference_seed0"} <= set(names)
+    rows = {row["name"]: row for row in describe_weights()}
+    assert rows["psmnet.kitti2015"]["kind"] == "download" and "sha256" in rows["psmnet.kitti2015"]["source"]
+    assert rows["elfnet_lite.synthetic"]["kind"] == "file"
+    assert all(row["licence"] and row["trained_on"] and row["source"] for row in rows.values())
+    assert {"elfnet", "elfnet_lite", "psmnet", "pcwnet", "sttr"} <= set(list_models())
+
+
+def test_the_default_by_name_reproduces_the_demo_exactly():
+    by_name = create_model("elfnet_lite.synthetic").eval()
+    shipped, _ = load_model(DEFAULT_MODEL)
+    _same_state(by_name, shipped)
+    sample = cli.demo_sample(cli.DEMO_SCALE, None)
+    runs = [cli.evaluate_demo(m, sample, torch.device("cpu"), cli.MAX_DISPARITY * cli.DEMO_SCALE)
+            for m in (by_name, shipped)]
+    for name in ("pcwnet", "sttr", "fused", "sgbm"):
+        assert runs[0].result.summary[name]["pooled"] == runs[1].result.summary[name]["pooled"], name
+
+
+def test_reference_weights_and_psmnet_by_name():
+    _same_state(create_model("elfnet.reference_seed0"), build_elfnet(reference_seed=0))
+    from backbones.psmnet import build_psmnet
+
+    _same_state(create_model("psmnet.kitti2015"), build_psmnet(pretrained=True))
