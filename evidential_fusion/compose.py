@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from .fusion import MoNIG
 from .nig import NIG
 from .registry import create_backbone
-from .validation import crop_spatial, pad_spatial, validate_stereo_pair
+from .validation import crop_spatial, pad_spatial, pair_values_checked, validate_stereo_pair
 
 if TYPE_CHECKING:
     from .calibration import OutputCalibration
@@ -183,7 +183,8 @@ class EvidentialFusion(nn.Module):
         if padded != size:
             left, right = pad_spatial(left, padded, "replicate"), pad_spatial(right, padded, "replicate")
             kwargs = {k: pad_spatial(v, padded) if _has_size(v, size) else v for k, v in kwargs.items()}
-        outputs = {name: self.branch(name)(left, right, **kwargs) for name in self.branch_names}
+        with pair_values_checked():  # checked once above, not again by every branch
+            outputs = {name: self.branch(name)(left, right, **kwargs) for name in self.branch_names}
         for name, out in outputs.items():
             if not isinstance(out, BranchOutput):
                 raise TypeError(f"branch {name!r} returned {type(out).__name__}; branches must return BranchOutput")

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -9,6 +13,20 @@ from torch import Tensor
 
 class StereoInputError(ValueError):
     """A stereo pair that a network cannot take as it is."""
+
+
+_values_checked: ContextVar[bool] = ContextVar("stereo_pair_values_checked", default=False)
+
+
+@contextmanager
+def pair_values_checked() -> Iterator[None]:
+    """Inside this block :func:`validate_stereo_pair` skips its pass over the pixel values (a caller,
+    e.g. a composition running its branches, has checked them once already); shapes are still checked."""
+    token = _values_checked.set(True)
+    try:
+        yield
+    finally:
+        _values_checked.reset(token)
 
 
 def validate_stereo_pair(
@@ -20,7 +38,8 @@ def validate_stereo_pair(
     """Raise :class:`StereoInputError` unless ``left`` and ``right`` are a usable (B, C, H, W) pair.
 
     Checks: tensors, 4 dimensions, ``channels`` channels, floating dtype, identical shapes, devices and
-    dtypes, H ≥ min_size[0] and W ≥ min_size[1], all values finite.
+    dtypes, H ≥ min_size[0] and W ≥ min_size[1], all values finite (skipped inside
+    :func:`pair_values_checked`).
     """
     for name, image in (("left", left), ("right", right)):
         if not isinstance(image, Tensor):
@@ -56,6 +75,8 @@ def validate_stereo_pair(
             f"stereo pair of {height}x{width} is smaller than this model's minimum of "
             f"{min_size[0]}x{min_size[1]} (HxW); upsample or pad the images to at least that size"
         )
+    if _values_checked.get():
+        return
     for name, image in (("left", left), ("right", right)):
         bad = ~torch.isfinite(image)
         if bad.any():

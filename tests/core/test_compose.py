@@ -108,3 +108,25 @@ def test_branch_must_return_branch_output():
 
     with pytest.raises(TypeError, match="must return BranchOutput"):
         EvidentialFusion({"bad": Bad()})(torch.zeros(1, 3, 4, 4), torch.zeros(1, 3, 4, 4))
+
+
+def test_pixel_values_are_checked_once_per_forward(monkeypatch):
+    from evidential_fusion import validation
+
+    nan_pair = torch.full((1, 3, 8, 8), float("nan")), torch.zeros(1, 3, 8, 8)
+    with validation.pair_values_checked():
+        validation.validate_stereo_pair(*nan_pair)  # the caller has checked: only shapes here
+    with pytest.raises(StereoInputError, match="NaN/Inf"):
+        validation.validate_stereo_pair(*nan_pair)
+
+    class Checking(ToyBranch):
+        def forward(self, left, right, **kwargs):
+            validation.validate_stereo_pair(left, right)  # as PCWNet and STTR do
+            return super().forward(left, right, **kwargs)
+
+    passes = []
+    real = torch.isfinite
+    monkeypatch.setattr(validation.torch, "isfinite", lambda t: passes.append(t.shape) or real(t))
+    EvidentialFusion({"a": Checking(), "b": Checking()})(torch.zeros(1, 3, 8, 8), torch.zeros(1, 3, 8, 8))
+    images = [shape for shape in passes if len(shape) == 4]  # the rest are the output checks (B, H, W)
+    assert images == [(1, 3, 8, 8), (1, 3, 8, 8)]  # left and right, once, by the composition
