@@ -46,7 +46,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
-from backbones.elfnet.cli import CHECKPOINTING_CHOICES, set_gradient_checkpointing  # noqa: E402
+from evidential_fusion.compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing  # noqa: E402
 
 # ----------------------------------------------------------------------------- sgemm rate
 

@@ -215,3 +215,27 @@ def _crop_output(output: BranchOutput, padded: tuple[int, int], size: tuple[int,
         return crop_spatial(value, size) if _has_size(value, padded) else value
 
     return BranchOutput(crop(output.nig), {key: crop(value) for key, value in output.extras.items()})
+
+
+CHECKPOINTING_CHOICES = ("default", "all", "none")
+
+
+def set_gradient_checkpointing(model: nn.Module, choice: str) -> None:
+    """Switch activation recomputation in backward for every part of ``model`` that offers it (a
+    ``gradient_checkpointing`` attribute): ``"all"`` on, ``"none"`` off, ``"default"`` leaves each part's
+    own setting. It trades memory for time (benchmarks/README.md has the measured trade).
+
+    Example:
+        >>> layer = nn.Linear(2, 2)
+        >>> layer.gradient_checkpointing = False
+        >>> set_gradient_checkpointing(nn.Sequential(layer), "all")
+        >>> layer.gradient_checkpointing
+        True
+    """
+    if choice not in CHECKPOINTING_CHOICES:
+        raise ValueError(f"gradient checkpointing must be one of {', '.join(CHECKPOINTING_CHOICES)}, got {choice!r}")
+    if choice == "default":
+        return
+    for module in model.modules():
+        if hasattr(module, "gradient_checkpointing"):
+            module.gradient_checkpointing = choice == "all"

@@ -48,7 +48,7 @@ def build_psmnet_kitti2015(**config: Any) -> EvidentialPSMNet:
 
 def sgbm_reference(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     """OpenCV SGBM, the project's classical reference (same parameters as the ELFNet CLI)."""
-    from backbones.elfnet.cli import sgbm_disparity
+    from evidential_fusion.baselines import sgbm_disparity
 
     return sgbm_disparity(left, right)
 
@@ -87,7 +87,7 @@ def build_model(args: argparse.Namespace) -> tuple[EvidentialFusion, dict]:
 def evaluate_on_motorcycle(model: EvidentialFusion, device: torch.device, scale: float = 1.0) -> dict[str, Any]:
     """5. One forward pass; every output scored with the project's evaluator, plus the uncertainty
     summary this example reports (Pearson r of the predictive std, AUSE vs random and oracle)."""
-    from backbones.elfnet.cli import rescale_sample
+    from evidential_fusion.data.resize import rescale_sample
 
     sample = rescale_sample(load_sample("motorcycle"), scale)
     view = sample.to_tensors()

@@ -33,10 +33,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from evidential_fusion.baselines import sgbm_disparity
 from evidential_fusion.checkpoint import CheckpointError
-from evidential_fusion.compose import EvidentialFusion, NonFiniteOutputError
+from evidential_fusion.compose import (
+    CHECKPOINTING_CHOICES,
+    EvidentialFusion,
+    NonFiniteOutputError,
+    set_gradient_checkpointing,
+)
 from evidential_fusion.data.errors import DataFormatError
 from evidential_fusion.data.optional import MissingOptionalDependencyError
+from evidential_fusion.data.resize import centre_crop, rescale_sample
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.engine.evaluate import (
     FUSED,
@@ -157,7 +164,6 @@ def build_model(checkpoint: str | None, reference_seed: int | None = None, log: 
     return model
 
 
-# ----------------------------------------------------------------------------- sample resizing
 def parse_size(text: str) -> tuple[int, int]:
     """``"HxW"`` → (H, W)."""
     try:
@@ -167,40 +173,6 @@ def parse_size(text: str) -> tuple[int, int]:
     if height < 1 or width < 1:
         raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
     return height, width
-
-
-def rescale_sample(sample: StereoSample, scale: float) -> StereoSample:
-    """Images resized by ``scale`` (area averaging); disparity maps by nearest neighbour, times ``scale``;
-    masks by nearest neighbour. Right-view ground truth is dropped."""
-    if scale == 1.0:
-        return sample
-    height, width = max(1, round(sample.height * scale)), max(1, round(sample.width * scale))
-
-    def resize(array: np.ndarray | None, interpolation: int) -> np.ndarray | None:
-        if array is None:
-            return None
-        resized = cv2.resize(array.astype(np.uint8) if array.dtype == bool else array, (width, height),
-                             interpolation=interpolation)
-        return resized.astype(bool) if array.dtype == bool else np.ascontiguousarray(resized)
-
-    disparity = resize(sample.disparity, cv2.INTER_NEAREST)
-    return StereoSample(
-        left=resize(sample.left, cv2.INTER_AREA), right=resize(sample.right, cv2.INTER_AREA),
-        disparity=None if disparity is None else (disparity * np.float32(scale)).astype(np.float32),
-        valid=resize(sample.valid, cv2.INTER_NEAREST), occlusion=resize(sample.occlusion, cv2.INTER_NEAREST),
-        meta={**sample.meta, "scale": scale},
-    )
-
-
-def centre_crop(sample: StereoSample, size: tuple[int, int]) -> StereoSample:
-    """The central ``size`` = (H, W) window (the whole sample where it is smaller)."""
-    height, width = min(size[0], sample.height), min(size[1], sample.width)
-    top, left = (sample.height - height) // 2, (sample.width - width) // 2
-    window = (slice(top, top + height), slice(left, left + width))
-    fields = ("left", "right", "disparity", "valid", "occlusion", "disparity_right", "valid_right", "occlusion_right")
-    changes = {name: None if getattr(sample, name) is None else np.ascontiguousarray(getattr(sample, name)[window])
-               for name in fields}
-    return sample.replace(**changes)
 
 
 class PreparedDataset:
@@ -219,41 +191,6 @@ class PreparedDataset:
             raise IndexError(index)
         sample = rescale_sample(self.dataset[index], self.scale)
         return sample if self.crop is None else centre_crop(sample, self.crop)
-
-
-# ----------------------------------------------------------------------------- classical reference
-def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disparity: float = MAX_DISPARITY) -> np.ndarray:
-    """OpenCV semi-global block matching (3-way, 5×5 blocks) on uint8 RGB (H, W, 3) → (H, W) float32,
-    searching ``max_disparity`` rounded up to a multiple of 16 (at most the image width allows).
-
-    Pixels SGBM leaves invalid are filled along their row with the smaller of the nearest valid values
-    to the left and right (the usual background fill), so every pixel gets a disparity.
-    """
-    block = 5
-    widest = max(16, (left.shape[1] - 1) // 16 * 16)  # OpenCV needs numDisparities < image width
-    count = min(widest, max(16, math.ceil(max_disparity / 16) * 16))
-    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=count, blockSize=block,
-                                    P1=8 * 3 * block**2, P2=32 * 3 * block**2, disp12MaxDiff=1,
-                                    uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                    mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    gray = [cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY) for image in (left, right)]
-    disparity = matcher.compute(gray[0], gray[1]).astype(np.float32) / 16.0
-    return fill_invalid_rows(np.where(disparity >= 0, disparity, np.nan).astype(np.float32))
-
-
-def fill_invalid_rows(disparity: np.ndarray) -> np.ndarray:
-    """Replace NaN by min(nearest valid to the left, nearest valid to the right) in each row (0 if a row
-    has no valid value)."""
-    height, width = disparity.shape
-    columns = np.arange(width)
-    valid = np.isfinite(disparity)
-    left_index = np.maximum.accumulate(np.where(valid, columns, -1), axis=1)
-    right_index = np.flip(np.minimum.accumulate(np.flip(np.where(valid, columns, width), axis=1), axis=1), axis=1)
-    rows = np.arange(height)[:, None]
-    from_left = np.where(left_index >= 0, disparity[rows, np.clip(left_index, 0, width - 1)], np.inf)
-    from_right = np.where(right_index < width, disparity[rows, np.clip(right_index, 0, width - 1)], np.inf)
-    filled = np.where(valid, disparity, np.minimum(from_left, from_right))
-    return np.where(np.isfinite(filled), filled, 0.0).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- datasets
@@ -502,22 +439,6 @@ def _pad_small_training_samples(args: argparse.Namespace, model: nn.Module, augm
         print(f"note: training samples of {small[0][0]}x{small[0][1]} are smaller than the model's minimum input "
               f"{min_h}x{min_w}; they are padded and the padding is left out of the loss")
     return Compose([*([augmentation] if augmentation is not None else []), PadTo(min_h, min_w)])
-
-
-CHECKPOINTING_CHOICES = ("default", "all", "none")
-
-
-def set_gradient_checkpointing(model: nn.Module, choice: str) -> None:
-    """``--gradient-checkpointing``: ``default`` keeps each branch's setting (STTR recomputes in
-    backward, PCWNet does not); ``all``/``none`` switch every part that supports it on/off. ``all``
-    halves a training step's memory for about 20 % more time (benchmarks/README.md)."""
-    if choice not in CHECKPOINTING_CHOICES:
-        raise UsageError(f"--gradient-checkpointing must be one of {', '.join(CHECKPOINTING_CHOICES)}, got {choice!r}")
-    if choice == "default":
-        return
-    for module in model.modules():
-        if hasattr(module, "gradient_checkpointing"):
-            module.gradient_checkpointing = choice == "all"
 
 
 def build_untrained_model(seed: int) -> EvidentialFusion:

@@ -15,7 +15,10 @@ from torch import nn
 
 from backbones.elfnet import cli, normalize_images
 from evidential_fusion import NIG, BranchOutput, EvidentialFusion, EvidentialLoss
+from evidential_fusion.baselines import fill_invalid_rows, sgbm_disparity
+from evidential_fusion.compose import set_gradient_checkpointing
 from evidential_fusion.data import load_sample, read_pfm, write_rgb
+from evidential_fusion.data.resize import centre_crop, rescale_sample
 from evidential_fusion.engine.predict import output_names
 
 REPO = Path(__file__).resolve().parents[2]
@@ -192,14 +195,14 @@ def test_gradient_checkpointing_option_switches_every_branch():
     flags = lambda: {name: m.gradient_checkpointing for name, m in model.named_modules()  # noqa: E731
                      if hasattr(m, "gradient_checkpointing")}
     assert flags() == {"pcwnet": False, "sttr": True, "sttr.transformer": True}  # the defaults
-    cli.set_gradient_checkpointing(model, "default")
+    set_gradient_checkpointing(model, "default")
     assert flags() == {"pcwnet": False, "sttr": True, "sttr.transformer": True}
-    cli.set_gradient_checkpointing(model, "all")
+    set_gradient_checkpointing(model, "all")
     assert set(flags().values()) == {True}
-    cli.set_gradient_checkpointing(model, "none")
+    set_gradient_checkpointing(model, "none")
     assert set(flags().values()) == {False}
-    with pytest.raises(cli.UsageError, match="one of default, all, none"):
-        cli.set_gradient_checkpointing(model, "some")
+    with pytest.raises(ValueError, match="one of default, all, none"):
+        set_gradient_checkpointing(model, "some")
 
 
 def test_the_training_objective_is_the_elfnet_loss_on_batches():
@@ -213,20 +216,20 @@ def test_sgbm_recovers_a_constant_shift_and_holes_are_filled():
     texture = np.repeat(np.repeat(texture[::2, ::2], 2, 0), 2, 1)[:64, :140]
     left = np.ascontiguousarray(texture[:, 2:130])  # texture column c sits at x = c − 2 on the left
     right = np.ascontiguousarray(texture[:, 8:136])  # and at x − 6 on the right: disparity 6
-    disparity = cli.sgbm_disparity(left, right, max_disparity=32)
+    disparity = sgbm_disparity(left, right, max_disparity=32)
     interior = disparity[8:-8, 40:-8]
     assert np.isfinite(disparity).all()
     assert (np.abs(interior - 6) < 0.5).mean() > 0.95
     holes = np.array([[np.nan, 3.0, np.nan, np.nan, 5.0, np.nan], [np.nan] * 6], dtype=np.float32)
-    np.testing.assert_array_equal(cli.fill_invalid_rows(holes), [[3, 3, 3, 3, 5, 5], [0] * 6])
+    np.testing.assert_array_equal(fill_invalid_rows(holes), [[3, 3, 3, 3, 5, 5], [0] * 6])
 
 
 def test_rescale_and_crop_keep_ground_truth_consistent():
     sample = load_sample("motorcycle")
-    small = cli.rescale_sample(sample, 0.25)
+    small = rescale_sample(sample, 0.25)
     assert (small.height, small.width) == (125, 185)
     assert small.disparity[small.valid].max() == pytest.approx(0.25 * sample.disparity[sample.valid].max(), rel=0.05)
-    crop = cli.centre_crop(small, (64, 80))
+    crop = centre_crop(small, (64, 80))
     assert crop.left.shape == (64, 80, 3) and crop.valid.shape == (64, 80)
     np.testing.assert_array_equal(crop.left, small.left[30:94, 52:132])
 
