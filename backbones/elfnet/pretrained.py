@@ -5,6 +5,11 @@ A *model file* is a ``torch.save`` of plain data (read back with ``weights_only=
     {"format": MODEL_FORMAT, "config": {"pcwnet": {...}, "sttr": {...}},
      "state_dict": {name: tensor (fp16 for floating tensors)}, "metadata": {...}}
 
+A model with a post-hoc calibration (``model.calibration``, :mod:`evidential_fusion.calibration`)
+keeps its ``calibration.*`` tensors at their own precision (float64) in the state dict, and
+:func:`load_model` attaches it again, so the commands apply it (``metadata["calibration"]`` records
+how it was fitted).
+
 :func:`export_model` writes one from a model or an ``elfnet train`` checkpoint, :func:`load_model`
 builds the ELFNet it describes and loads it in float32. :data:`DEFAULT_MODEL` is the ELFNet-lite
 trained by this project on synthetic scenes (see ``default/MODEL_CARD.md`` beside this file).
@@ -21,6 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from evidential_fusion.calibration import CALIBRATION_PREFIX, calibration_from_state_dict
 from evidential_fusion.checkpoint import (
     CheckpointError,
     compare_keys,
@@ -50,7 +56,8 @@ def export_model(
     metadata: Mapping[str, Any] | None = None,
     dtype: torch.dtype = torch.float16,
 ) -> Path:
-    """Write a model file (atomically): floating tensors stored as ``dtype``, the rest unchanged.
+    """Write a model file (atomically): floating tensors stored as ``dtype``, the rest (and the
+    ``calibration.*`` tensors of a post-hoc calibration) unchanged.
 
     Args:
         source: the model, or its state dict.
@@ -60,7 +67,8 @@ def export_model(
     """
     state = source.state_dict() if isinstance(source, torch.nn.Module) else dict(source)
     stored = {
-        key: value.detach().to("cpu", dtype) if value.is_floating_point() else value.detach().cpu()
+        key: value.detach().to("cpu", dtype)
+        if value.is_floating_point() and not key.startswith(CALIBRATION_PREFIX) else value.detach().cpu()
         for key, value in state.items()
     }
     payload = {
@@ -116,7 +124,9 @@ def load_model(path: str | os.PathLike = DEFAULT_MODEL) -> tuple[EvidentialFusio
 
 def _model_from_payload(payload: dict[str, Any], path: str | os.PathLike) -> tuple[EvidentialFusion, dict[str, Any]]:
     model = build_from_config(payload["config"])
-    state = {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+    state = {k: v.float() if v.is_floating_point() and not k.startswith(CALIBRATION_PREFIX) else v
+             for k, v in payload["state_dict"].items()}
+    model.calibration = calibration_from_state_dict(state)
     load_matching_state_dict(model, state, what=f"model file {path}")
     return model.eval(), dict(payload.get("metadata", {}))
 

@@ -13,9 +13,16 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from evidential_fusion.compose import EvidentialFusion
 from evidential_fusion.registry import register_backbone
 
-from .checkpoint import BUNDLED_HEAD_PATH, load_evidence_head, load_official_weights
+from .checkpoint import (
+    BUNDLED_HEAD_PATH,
+    PSMNET_OUTPUT,
+    load_evidence_head,
+    load_head_calibration,
+    load_official_weights,
+)
 from .model import EvidentialPSMNet
 from .network import PSMNet, PSMNetVolumes, soft_argmin_disparity
 from .weights import fetch_kitti2015_weights
@@ -57,13 +64,33 @@ def build_psmnet(
     return branch
 
 
+def build_psmnet_model(pretrained: bool | PathLike = True, head: bool | PathLike | None = None,
+                       calibrated: bool = True, **kwargs: Any) -> EvidentialFusion:
+    """PSMNet alone as a composition, ``EvidentialFusion({"psmnet": branch})``, with the post-hoc
+    calibration its head file carries attached when ``calibrated`` (outputs ``psmnet`` and ``fused``,
+    the same NIG). Arguments as :func:`build_psmnet`.
+
+    Example:
+        >>> model = build_psmnet_model(pretrained=False, head=False, max_disp=16)
+        >>> model.branch_names, model.calibration is None
+        (('psmnet',), True)
+    """
+    model = EvidentialFusion({PSMNET_OUTPUT: build_psmnet(pretrained=pretrained, head=head, **kwargs)})
+    head_file = BUNDLED_HEAD_PATH if (head is True or (head is None and pretrained is True)) else head
+    if calibrated and head_file not in (None, False):
+        model.calibration = load_head_calibration(head_file)[0]
+    return model.eval()
+
+
 __all__ = [
     "EvidentialPSMNet",
     "PSMNet",
     "PSMNetVolumes",
     "build_psmnet",
+    "build_psmnet_model",
     "fetch_kitti2015_weights",
     "load_evidence_head",
+    "load_head_calibration",
     "load_official_weights",
     "soft_argmin_disparity",
 ]

@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from evidential_fusion.calibration import OutputCalibration
 from evidential_fusion.checkpoint import (
     CheckpointError,
     KeyReport,
@@ -103,16 +104,41 @@ def psmnet_to_official(model: PSMNet) -> dict[str, Tensor]:
 # ----------------------------------------------------------------------------- evidence head files
 HEAD_FORMAT = "evidential_fusion.psmnet.evidence_head/1"
 BUNDLED_HEAD_PATH = Path(__file__).with_name("evidence_head_kitti2015.pt")
+PSMNET_OUTPUT = "psmnet"
 
 
-def save_evidence_head(head: torch.nn.Module, path: str | os.PathLike, recipe: Mapping | None = None) -> Path:
-    """Save only the evidence head's tensors (and a JSON-able ``recipe``) atomically to ``path``."""
+def save_evidence_head(head: torch.nn.Module, path: str | os.PathLike, recipe: Mapping | None = None,
+                       calibration: OutputCalibration | None = None, calibration_record: Mapping | None = None) -> Path:
+    """Save only the evidence head's tensors (and a JSON-able ``recipe``) atomically to ``path``.
+
+    ``calibration`` (optional): the post-hoc calibration of the one-branch composition
+    ``EvidentialFusion({"psmnet": branch})`` with this head (outputs ``psmnet`` and ``fused``), kept
+    as ``"calibration"`` (its float64 state dict) with ``"calibration_json"`` (``calibration_record``,
+    how it was fitted); :func:`load_head_calibration` reads it back.
+    """
     payload = {
         "format": HEAD_FORMAT,
         "state_dict": {k: v.detach().cpu().clone() for k, v in head.state_dict().items()},
         "recipe_json": json.dumps(dict(recipe or {}), sort_keys=True),
     }
+    if calibration is not None:
+        payload["calibration"] = {k: v.detach().cpu().clone() for k, v in calibration.state_dict().items()}
+        payload["calibration_json"] = json.dumps(dict(calibration_record or {}), sort_keys=True)
     return save_atomic(payload, path)
+
+
+def load_head_calibration(path: str | os.PathLike = BUNDLED_HEAD_PATH) -> tuple[OutputCalibration | None, dict]:
+    """The calibration stored in an evidence-head file (None when it has none) and its record.
+
+    It calibrates ``EvidentialFusion({"psmnet": branch})``; in a larger fusion keep only the branch's
+    map: ``calibration.subset(["psmnet"])``.
+    """
+    payload = load_safely(path, map_location="cpu")
+    if not isinstance(payload, Mapping) or payload.get("format") != HEAD_FORMAT:
+        raise CheckpointError(f"{str(path)!r} is not a PSMNet evidence-head file (format {HEAD_FORMAT!r})")
+    if "calibration" not in payload:
+        return None, {}
+    return OutputCalibration.from_state_dict(payload["calibration"]), json.loads(payload.get("calibration_json", "{}"))
 
 
 def load_evidence_head(head: torch.nn.Module, path: str | os.PathLike = BUNDLED_HEAD_PATH) -> dict:
