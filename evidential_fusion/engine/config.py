@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -210,8 +210,3 @@ def _checked_keys(cls: type, data: Mapping[str, Any], what: str) -> dict[str, An
     if unknown:
         raise ValueError(f"unknown {what} key(s) {unknown}; the keys are {sorted(known)}")
     return dict(data)
-
-
-def as_rules(rules: Sequence[ParamGroupRule | Mapping[str, Any]]) -> tuple[ParamGroupRule, ...]:
-    """Normalise a list of rules given as objects or dicts."""
-    return tuple(r if isinstance(r, ParamGroupRule) else ParamGroupRule.from_dict(r) for r in rules)

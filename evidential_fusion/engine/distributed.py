@@ -149,15 +149,6 @@ def all_gather_objects(value: Any, context: DistributedContext) -> list[Any]:
     return gathered
 
 
-def broadcast_object(value: Any, context: DistributedContext, src: int = 0) -> Any:
-    """Rank ``src``'s ``value`` on every process."""
-    if not context.distributed:
-        return value
-    box = [value]
-    dist.broadcast_object_list(box, src=src)
-    return box[0]
-
-
 def barrier(context: DistributedContext) -> None:
     if context.distributed:
         dist.barrier()
