@@ -228,7 +228,7 @@ class ELFNetLoss(nn.Module):
             l1_combine, occ_be, aggregated`` (float32, differentiable) and, detached, for the STTR output
             (no suffix), PCWNet (``_pcw``) and the fused output (``_combine``): ``error_px``, ``total_px``,
             ``epe``, ``D1``, plus ``iou`` for STTR's occlusion. See :func:`official_disparity_metrics` and
-            :func:`occlusion_iou` for their exact (official) semantics.
+            :func:`two_class_occlusion_iou` for their exact (official) semantics.
         """
         if disp.dim() != 3:
             raise ValueError(f"disp must have shape (B, H, W), got {tuple(disp.shape)}")
@@ -278,7 +278,7 @@ class ELFNetLoss(nn.Module):
 
             with torch.no_grad():
                 self._add_metrics(losses, sttr.nig.delta, target, valid, "")
-                losses["iou"] = occlusion_iou(occ_pred, occluded, valid)
+                losses["iou"] = two_class_occlusion_iou(occ_pred, occluded, valid)
                 self._add_metrics(losses, local.nig.delta, target, valid, "_pcw")
                 self._add_metrics(losses, output.fused.delta, target, valid, "_combine")
         return _official_order(losses)
@@ -379,7 +379,7 @@ def official_disparity_metrics(
     }
 
 
-def occlusion_iou(occ_pred: Tensor, occ_mask: Tensor, valid: Tensor, threshold: float = 0.5) -> Tensor:
+def two_class_occlusion_iou(occ_pred: Tensor, occ_mask: Tensor, valid: Tensor, threshold: float = 0.5) -> Tensor:
     """The official two-class occlusion IoU, pooled over the batch.
 
     With ``P = occ_pred > threshold`` (predicted occluded), ``O = occ_mask`` and ``V = valid``:

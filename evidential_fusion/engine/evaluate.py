@@ -59,14 +59,14 @@ from evidential_fusion.metrics import (
     DEFAULT_NUM_BINS,
     DisparityMetrics,
     IntervalCalibration,
-    OcclusionIoU,
+    OcclusionMaskIoU,
     UncertaintyMetrics,
     bad_pixel_rate,
     central_coverage,
     coverage_error,
     d1_error,
     end_point_error,
-    occlusion_iou,
+    occlusion_mask_iou,
     pearson_correlation,
     predictive_nll,
     sparsification,
@@ -261,7 +261,7 @@ class SourceMetrics:
         self.config = config
         self.name = name
         self.disparity = DisparityMetrics(bad_thresholds=(1.0, 3.0))
-        self.occlusion = OcclusionIoU(config.occlusion_threshold)
+        self.occlusion = OcclusionMaskIoU(config.occlusion_threshold)
         self.uncertainty = UncertaintyMetrics(UNCERTAINTIES, num_bins=config.num_bins,
                                               keep_pixels=config.pooled_sparsification,
                                               coverage_levels=config.coverage_levels)
@@ -286,7 +286,7 @@ class SourceMetrics:
             occ = prediction.occlusion.detach().float().cpu()
             self.occlusion.update(occ, truth.occlusion, truth.known)
             for b, record in enumerate(records):
-                record["occ_iou"] = occlusion_iou(occ[b], truth.occlusion[b], truth.known[b],
+                record["occ_iou"] = occlusion_mask_iou(occ[b], truth.occlusion[b], truth.known[b],
                                                   self.config.occlusion_threshold)
         if prediction.nig is not None:
             self.has_uncertainty = True

@@ -128,8 +128,10 @@ class D1Error(RatioAccumulator):
         self.add(_per_image_sum(~within & keep), _per_image_sum(keep))
 
 
-class OcclusionIoU(RatioAccumulator):
-    """Intersection over union of predicted and true occlusion masks."""
+class OcclusionMaskIoU(RatioAccumulator):
+    """IoU of the occluded class alone: |P ∩ O| / |P ∪ O| over the scored pixels, P the predicted and O
+    the true occlusion mask, each (B, H, W). (ELFNet's training log reports a different, two-class
+    quantity: ``backbones.elfnet.objective.two_class_occlusion_iou``.)"""
 
     def __init__(self, threshold: float = 0.5) -> None:
         self.threshold = float(threshold)
@@ -220,7 +222,7 @@ def d1_error(pred: ArrayLike, target: ArrayLike, mask: ArrayLike | None = None, 
     return _single(D1Error(), reduction, pred, target, mask)
 
 
-def occlusion_iou(pred: ArrayLike, target: ArrayLike, mask: ArrayLike | None = None, threshold: float = 0.5,
+def occlusion_mask_iou(pred: ArrayLike, target: ArrayLike, mask: ArrayLike | None = None, threshold: float = 0.5,
                   reduction: str = "pooled") -> float:
-    """Occlusion IoU of one batch (see :class:`OcclusionIoU`)."""
-    return _single(OcclusionIoU(threshold), reduction, pred, target, mask)
+    """IoU of the predicted and true occlusion masks of one batch (see :class:`OcclusionMaskIoU`)."""
+    return _single(OcclusionMaskIoU(threshold), reduction, pred, target, mask)

@@ -15,8 +15,8 @@ from backbones.elfnet.objective import (
     PAPER_WEIGHTS,
     ELFNetLoss,
     ELFNetLossWeights,
-    occlusion_iou,
     official_disparity_metrics,
+    two_class_occlusion_iou,
 )
 from backbones.elfnet.stereo_losses import (
     low_res_smooth_l1,
@@ -233,7 +233,7 @@ def test_occlusion_iou_is_right_over_right_plus_twice_wrong() -> None:
     valid = torch.tensor([[[False, False, True, True, True, False]]])
     # Per pixel: right, wrong, right, wrong, right, ignored (neither occluded nor valid).
     occ_pred = torch.tensor([[[0.9, 0.1, 0.2, 0.7, 0.3, 0.9]]])
-    assert float(occlusion_iou(occ_pred, occ_mask, valid)) == pytest.approx(3 / (3 + 2 * 2))
+    assert float(two_class_occlusion_iou(occ_pred, occ_mask, valid)) == pytest.approx(3 / (3 + 2 * 2))
 
 
 def test_stereo_losses_match_closed_forms_and_ignore_masked_garbage() -> None:

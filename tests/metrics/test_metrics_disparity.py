@@ -13,11 +13,11 @@ from evidential_fusion.metrics import (
     D1Error,
     DisparityMetrics,
     EndPointError,
-    OcclusionIoU,
+    OcclusionMaskIoU,
     bad_pixel_rate,
     d1_error,
     end_point_error,
-    occlusion_iou,
+    occlusion_mask_iou,
 )
 
 # One image, six pixels.  errors: 0, 2, 4, 4, 0.5, 10
@@ -96,14 +96,14 @@ def test_collection_with_max_disparity_and_numpy_inputs():
 def test_occlusion_iou_by_hand():
     truth = torch.tensor([[True, True, False, False], [False, False, False, False]])
     probability = torch.tensor([[0.9, 0.2, 0.7, 0.1], [0.1, 0.0, 0.3, 0.2]])
-    metric = OcclusionIoU(threshold=0.5)
+    metric = OcclusionMaskIoU(threshold=0.5)
     metric.update(probability, truth)
     result = metric.compute()
     # image 0: prediction {0, 2}, truth {0, 1}: IoU 1/3; image 1: both empty -> no IoU
     assert result.pooled == pytest.approx(1 / 3) and result.per_image == pytest.approx(1 / 3)
     assert result.num_images == 1
     mask = torch.tensor([[True, False, True, True], [True, True, True, True]])
-    assert occlusion_iou(probability > 0.5, truth, mask) == pytest.approx(1 / 2)
+    assert occlusion_mask_iou(probability > 0.5, truth, mask) == pytest.approx(1 / 2)
     with pytest.raises(ValueError, match="boolean"):
         metric.update(probability, truth.float())
 
