@@ -57,6 +57,7 @@ from evidential_fusion.metrics import (
     DEFAULT_COVERAGE_LEVELS,
     DEFAULT_INTERVAL_LEVELS,
     DEFAULT_NUM_BINS,
+    CorrelationMatrix,
     DisparityMetrics,
     IntervalCalibration,
     OcclusionMaskIoU,
@@ -196,38 +197,6 @@ class GroundTruth:
 
 
 # ----------------------------------------------------------------------------- streaming pieces
-class CorrelationMatrix:
-    """Exact pooled Pearson correlation matrix of K variables streamed in chunks (float64, Chan et al.)."""
-
-    def __init__(self, num_variables: int) -> None:
-        self.count = 0
-        self.mean = np.zeros(num_variables)
-        self.scatter = np.zeros((num_variables, num_variables))
-
-    def update(self, values: np.ndarray) -> None:
-        """``values``: (N, K) observations."""
-        values = np.asarray(values, dtype=np.float64)
-        if values.shape[0] == 0:
-            return
-        mean = values.mean(axis=0)
-        centred = values - mean
-        total = self.count + values.shape[0]
-        delta = mean - self.mean
-        self.scatter += centred.T @ centred + np.outer(delta, delta) * (self.count * values.shape[0] / total)
-        self.mean += delta * values.shape[0] / total
-        self.count = total
-
-    def compute(self) -> np.ndarray:
-        """(K, K) correlations; NaN where a variable is constant or fewer than two observations were seen."""
-        scale = np.sqrt(np.diag(self.scatter))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            corr = self.scatter / np.outer(scale, scale)
-        corr[~np.isfinite(corr)] = np.nan
-        if self.count < 2:
-            corr[:] = np.nan
-        return corr
-
-
 def _nan_to_none(value: Any) -> Any:
     """JSON-safe copy: NaN/inf → None, tensors/arrays → lists, numpy scalars → Python numbers."""
     if isinstance(value, Mapping):
@@ -349,7 +318,7 @@ class SourceMetrics:
         if count:
             self.image_means.append((means[0], means[1], means[2]))
             stacked = torch.stack([error[scored], maps["aleatoric"][scored], maps["epistemic"][scored]], dim=1)
-            self.pixel_correlation.update(stacked.numpy())
+            self.pixel_correlation.update(stacked)
 
     def summary(self) -> dict[str, Any]:
         """``pooled``, ``per_image_mean`` and ``image_level`` flat dicts, plus ``sparsification`` curves."""

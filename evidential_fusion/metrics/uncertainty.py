@@ -36,6 +36,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -246,33 +247,52 @@ def _check_levels(levels: Sequence[float]) -> tuple[float, ...]:
 
 
 # ----------------------------------------------------------------------------- streaming
-class _StreamingPearson:
-    """Exact pooled Pearson correlation over batches (Chan et al.'s pairwise update, float64)."""
+class CorrelationMatrix:
+    """Exact pooled Pearson correlation matrix of K variables streamed in chunks.
 
-    def __init__(self) -> None:
+    Chan et al.'s pairwise update of the running mean (K) and scatter matrix (K, K), in float64 on the
+    CPU: the result equals the correlation of all chunks concatenated, whatever the chunking.
+
+    Shape:
+        ``update(values)``: values (N, K), a tensor on any device or an array; ``compute()``: (K, K).
+
+    Example:
+        >>> matrix = CorrelationMatrix(2)
+        >>> matrix.update(torch.tensor([[0.0, 1.0], [1.0, 3.0]]))
+        >>> matrix.update(torch.tensor([[2.0, 5.0]]))
+        >>> matrix.compute()
+        array([[1., 1.],
+               [1., 1.]])
+    """
+
+    def __init__(self, num_variables: int) -> None:
         self.count = 0
-        self.mean_x = self.mean_y = self.m2_x = self.m2_y = self.c_xy = 0.0
+        self.mean = torch.zeros(num_variables, dtype=torch.float64)
+        self.scatter = torch.zeros(num_variables, num_variables, dtype=torch.float64)
 
-    def update(self, x: Tensor, y: Tensor) -> None:
-        n_b = x.numel()
-        if n_b == 0:
+    def update(self, values: ArrayLike) -> None:
+        """Add N observations of the K variables, ``values`` (N, K)."""
+        chunk = torch.as_tensor(values).to(torch.float64)
+        size = chunk.shape[0]
+        if size == 0:
             return
-        mean_xb, mean_yb = float(x.mean()), float(y.mean())
-        dx, dy = x - mean_xb, y - mean_yb
-        m2_xb, m2_yb, c_xyb = float((dx * dx).sum()), float((dy * dy).sum()), float((dx * dy).sum())
-        total = self.count + n_b
-        delta_x, delta_y = mean_xb - self.mean_x, mean_yb - self.mean_y
-        weight = self.count * n_b / total
-        self.m2_x += m2_xb + delta_x * delta_x * weight
-        self.m2_y += m2_yb + delta_y * delta_y * weight
-        self.c_xy += c_xyb + delta_x * delta_y * weight
-        self.mean_x += delta_x * n_b / total
-        self.mean_y += delta_y * n_b / total
+        mean = chunk.mean(dim=0)
+        centred = chunk - mean
+        scatter, mean = (centred.T @ centred).cpu(), mean.cpu()
+        total = self.count + size
+        delta = mean - self.mean
+        self.scatter += scatter + torch.outer(delta, delta) * (self.count * size / total)
+        self.mean += delta * size / total
         self.count = total
 
-    def compute(self) -> float:
-        denominator = math.sqrt(self.m2_x * self.m2_y)
-        return self.c_xy / denominator if self.count >= 2 and denominator > 0 else math.nan
+    def compute(self) -> np.ndarray:
+        """(K, K) correlations; NaN where a variable is constant or fewer than two observations were seen."""
+        scale = torch.sqrt(torch.diagonal(self.scatter))
+        corr = (self.scatter / torch.outer(scale, scale)).numpy()
+        corr[~np.isfinite(corr)] = np.nan
+        if self.count < 2:
+            corr[:] = np.nan
+        return corr
 
 
 def _nanmean(values: Sequence[float]) -> float:
@@ -302,7 +322,7 @@ class SparsificationMetrics:
         self._pearson: list[float] = []
         self._spearman: list[float] = []
         self._image_means: list[tuple[float, float]] = []
-        self._pooled = _StreamingPearson()
+        self._pooled = CorrelationMatrix(2)
         self._kept: list[tuple[Tensor, Tensor]] = []
 
     def update(self, error: ArrayLike, uncertainty: ArrayLike, mask: ArrayLike | None = None) -> None:
@@ -318,7 +338,7 @@ class SparsificationMetrics:
             self._pearson.append(_pearson(unc, err))
             self._spearman.append(_pearson(average_ranks(unc), average_ranks(err)) if err.numel() >= 2 else math.nan)
             self._image_means.append((float(unc.mean()), float(err.mean())))
-            self._pooled.update(unc, err)
+            self._pooled.update(torch.stack((unc, err), dim=1))
             if self.keep_pixels:
                 self._kept.append((err.float().cpu(), unc.float().cpu()))
 
@@ -332,7 +352,7 @@ class SparsificationMetrics:
             out["oracle_per_image"] = torch.stack([s.oracle for s in self._per_image]).mean(0).tolist()
         else:
             out["ause_per_image"] = out["aurg_per_image"] = math.nan
-        out["pearson_pooled"] = self._pooled.compute()
+        out["pearson_pooled"] = float(self._pooled.compute()[0, 1])
         out["pearson_per_image"] = _nanmean(self._pearson)
         out["spearman_per_image"] = _nanmean(self._spearman)
         means = torch.tensor(self._image_means, dtype=torch.float64).reshape(-1, 2)
