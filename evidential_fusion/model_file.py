@@ -3,7 +3,7 @@
 A model file is a ``torch.save`` of plain data, read back with ``weights_only=True``::
 
     {"format": "evidential_fusion.model", "version": 1,
-     "model": name in the zoo, "config": the builder's keyword configuration (JSON-safe),
+     "model": name in the zoo or "package.module:function", "config": its keyword configuration,
      "state_dict": {key: tensor}, "metadata": {...}}
 
 :func:`save_model` writes one atomically (floating tensors in ``dtype``, float16 by default: half the
@@ -93,10 +93,10 @@ def load_model_file(path: str | os.PathLike, payload: Any = None) -> tuple[nn.Mo
     """Rebuild the model a model file describes (eval mode, float32). Returns (model, metadata).
 
     ``payload``: the file's content when the caller has read it already (files are read once)."""
-    from .zoo import create_model
+    from .zoo import build_from_spec
 
     payload = check_model_file_payload(load_safely(path) if payload is None else payload, path)
-    model = create_model(payload["model"], **payload["config"])
+    model = build_from_spec(payload["model"], **payload["config"])
     load_matching_state_dict(model, float_state(payload["state_dict"]), what=f"model file {path}")
     return model.eval(), dict(payload.get("metadata", {}))
 

@@ -30,6 +30,7 @@ Example:
 from __future__ import annotations
 
 import fnmatch
+import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -213,6 +214,50 @@ def create_model(name: str, pretrained: bool | None = None, checkpoint_path: str
     return _remember(model, base, chosen.tag if chosen else None, merged)
 
 
+def is_callable_spec(spec: str) -> bool:
+    """Whether ``spec`` names an importable callable, ``"package.module:function"``."""
+    module, _, attribute = spec.partition(":")
+    return bool(module and attribute) and all(part.isidentifier() for part in (*module.split("."), attribute))
+
+
+def build_from_spec(spec: str, **config: Any) -> nn.Module:
+    """``create_model(spec, **config)`` for a zoo name, or the module (``nn.Module``) that the callable
+    ``"package.module:function"`` returns when called with ``config``."""
+    if not is_callable_spec(spec):
+        return create_model(spec, **config)
+    module_name, _, attribute = spec.partition(":")
+    try:
+        function = getattr(importlib.import_module(module_name), attribute)
+    except (ImportError, AttributeError) as err:
+        raise ModelZooError(f"cannot import {spec!r} ({type(err).__name__}: {err}); give package.module:function "
+                            "of an importable module (is it on PYTHONPATH?)") from None
+    model = function(**config)
+    if not isinstance(model, nn.Module):
+        raise ModelZooError(f"{spec!r} returned {type(model).__name__}, not an nn.Module")
+    return _remember(model, spec, None, config)
+
+
+def resolve_model(spec: str, **config: Any) -> nn.Module:
+    """The model a command-line ``--model`` names: ``NAME`` or ``NAME.TAG`` of the zoo (a tag loads
+    its weights), a model file of :mod:`evidential_fusion.model_file`, or ``package.module:function``.
+
+    Raises:
+        ModelZooError: an unknown name or tag, a file that is not a model file, an import that fails.
+    """
+    from pathlib import Path
+
+    if Path(spec).is_file():
+        from .checkpoint import load_safely
+        from .model_file import is_model_file_payload, load_model_file
+
+        payload = load_safely(spec)
+        if not is_model_file_payload(payload):
+            raise ModelZooError(f"{spec} is not a model file of evidential-fusion; pass --model NAME and the file "
+                                "as --checkpoint (a model's own checkpoint formats), or save one with save_model")
+        return load_model_file(spec, payload)[0]
+    return build_from_spec(spec, **config)
+
+
 def _remember(model: nn.Module, name: str, tag: str | None, config: Mapping[str, Any]) -> nn.Module:
     model.model_name, model.model_tag, model.model_config = name, tag, dict(config)
     return model
@@ -250,11 +295,13 @@ __all__ = [
     "ModelEntry",
     "ModelZooError",
     "WeightSet",
+    "build_from_spec",
     "create_model",
     "describe_weights",
     "list_models",
     "register_model",
     "register_weights",
+    "resolve_model",
     "split_name",
     "unregister_model",
     "weight_set",

@@ -70,6 +70,7 @@ from evidential_fusion.engine.predict import (
 )
 from evidential_fusion.registry import BackboneRegistryError
 from evidential_fusion.validation import StereoInputError
+from evidential_fusion.zoo import is_callable_spec
 
 from .preprocess import normalize_images
 
@@ -137,10 +138,13 @@ def _register_branches() -> None:
         importlib.import_module(module)
 
 
-def build_model(checkpoint: str | None, reference_seed: int | None = None, log: Log | None = print) -> EvidentialFusion:
-    """The ELFNet to run: ``checkpoint`` (an official ``.tar``/``.pth``, a model file of this project
-    or an ``elfnet train`` checkpoint), else the reference weights of ``reference_seed`` when given,
-    else the shipped default model (:data:`~.pretrained.DEFAULT_MODEL`)."""
+def build_model(checkpoint: str | None, reference_seed: int | None = None, log: Log | None = print,
+                model: str | None = None) -> nn.Module:
+    """The model to run. ``model`` (``--model``): a zoo name (``NAME`` or ``NAME.TAG``), a model file or
+    ``package.module:function``, with ``checkpoint`` loaded into it when given. Without ``model``, an
+    ELFNet: ``checkpoint`` (an official ``.tar``/``.pth``, a model file of this project or an ``elfnet
+    train`` checkpoint), else the reference weights of ``reference_seed`` when given, else the shipped
+    default model (:data:`~.pretrained.DEFAULT_MODEL`)."""
     from .model import build_elfnet
     from .pretrained import DEFAULT_MODEL, load_any, load_model
 
@@ -148,9 +152,17 @@ def build_model(checkpoint: str | None, reference_seed: int | None = None, log: 
     started = time.perf_counter()
     if checkpoint is not None and reference_seed is not None:
         raise UsageError("give either --checkpoint or --reference-seed, not both")
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise UsageError(f"checkpoint file not found: {checkpoint}")
+    if model is not None:
+        if reference_seed is not None:
+            raise UsageError("--reference-seed is for ELFNet; with --model use the tag elfnet.reference_seed0")
+        built = _model_from_spec(model, checkpoint)
+        if log is not None:
+            log(f"model: {model}" + (f", weights: {checkpoint}" if checkpoint else "")
+                + f" (ready in {time.perf_counter() - started:.1f} s)")
+        return built
     if checkpoint is not None:
-        if not Path(checkpoint).is_file():
-            raise UsageError(f"checkpoint file not found: {checkpoint}")
         model = load_any(checkpoint)
         note = f"weights: {checkpoint}"
     elif reference_seed is not None:
@@ -191,6 +203,30 @@ class PreparedDataset:
             raise IndexError(index)
         sample = rescale_sample(self.dataset[index], self.scale)
         return sample if self.crop is None else centre_crop(sample, self.crop)
+
+
+def _model_from_spec(spec: str, checkpoint: str | None) -> nn.Module:
+    """``--model SPEC [--checkpoint FILE]`` → the model (eval mode)."""
+    from evidential_fusion.zoo import ModelZooError, resolve_model, split_name
+    from evidential_fusion.zoo import create_model as zoo_create
+
+    try:
+        if checkpoint is None:
+            model = resolve_model(spec)
+        elif Path(spec).is_file():
+            raise UsageError("a model file carries its weights; give it as --model alone, without --checkpoint")
+        elif is_callable_spec(spec):
+            from evidential_fusion.model_file import load_weights_file
+
+            model = load_weights_file(resolve_model(spec), checkpoint)
+        else:
+            model = zoo_create(split_name(spec)[0], checkpoint_path=checkpoint)
+    except ModelZooError as err:
+        raise UsageError(str(err)) from None
+    if not isinstance(model, EvidentialFusion):  # a single branch: the tool runs it as a one-branch fusion
+        name = getattr(model, "model_name", "branch")
+        model = EvidentialFusion({name if name.isidentifier() else "branch": model})
+    return model.eval()
 
 
 # ----------------------------------------------------------------------------- datasets
@@ -249,7 +285,8 @@ def _device(spec: str) -> torch.device:
 
 
 def run_predict(args: argparse.Namespace) -> int:
-    predict_files(lambda: build_model(args.checkpoint, args.reference_seed), args.left, args.right, args.output,
+    predict_files(lambda: build_model(args.checkpoint, args.reference_seed, model=args.model), args.left,
+                  args.right, args.output,
                   batch_size=args.batch_size, device=args.device, preprocess=elfnet_preprocess,
                   max_uncertainty=args.max_uncertainty, uncertainty_kind=args.uncertainty,
                   max_disparity=args.max_disparity_color, scale=args.scale, memory_check=not args.no_memory_check)
@@ -268,7 +305,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     dataset = PreparedDataset(open_dataset(args), args.scale, args.crop, args.limit)
     if len(dataset) == 0:
         raise UsageError(f"dataset {args.dataset} holds no sample")
-    model = build_model(args.checkpoint, args.reference_seed)
+    model = build_model(args.checkpoint, args.reference_seed, model=args.model)
     scale = args.scale
     references = {"sgbm": lambda s: sgbm_disparity(s.left, s.right, MAX_DISPARITY * scale)} if args.sgbm else None
     result = evaluate(model, dataset, _evaluation_config(args), preprocess=elfnet_preprocess, device=device,
@@ -310,7 +347,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if problems:
         raise UsageError(problems[0])
     height, width = max(1, round(500 * args.scale)), max(1, round(741 * args.scale))
-    model = build_model(args.checkpoint, args.reference_seed).to(device).eval()
+    model = build_model(args.checkpoint, args.reference_seed, model=args.model).to(device).eval()
     if not args.no_memory_check:
         check_inference_memory(model, height, width, device=device, what=f"the demo pair at --scale {args.scale:g}",
                                current_scale=args.scale)
@@ -386,7 +423,8 @@ def build_objective(preset: str) -> Any:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from evidential_fusion.engine import load_recipe, train
+    from evidential_fusion.engine import TrainConfig, load_recipe, train
+    from evidential_fusion.engine.objective import objective_for
 
     overrides: dict[str, Any] = {"output_dir": args.output_dir, "seed": args.seed, "bf16": args.bf16,
                                  "device": None if args.device == "auto" else str(_device(args.device)),
@@ -394,8 +432,9 @@ def run_train(args: argparse.Namespace) -> int:
     for key in ("epochs", "max_steps", "batch_size", "grad_accum_steps", "checkpoint_every", "log_every"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
+    recipe = args.recipe or {"elfnet": "elfnet", "lite": "elfnet_lite"}.get(args.model)
     try:
-        config = load_recipe(args.recipe, **overrides)
+        config = load_recipe(recipe, **overrides) if recipe else TrainConfig(**overrides)
     except ValueError as err:
         raise UsageError(str(err)) from None
     if args.resume not in (None, "latest") and not Path(args.resume).is_file():
@@ -405,7 +444,13 @@ def run_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--output-dir {output_dir} exists and is not a folder; name a folder (created if missing)")
     check_output_dir(output_dir)
     dataset, augmentation = _train_dataset(args)
-    if args.model == "lite":
+    objective = None
+    if args.model not in ("elfnet", "lite"):
+        if args.from_reference:
+            raise UsageError("--from-reference is for ELFNet; with --model give a tag with weights instead")
+        model = build_model(args.checkpoint, model=args.model, log=None).train()
+        objective = objective_for(model)
+    elif args.model == "lite":
         if args.checkpoint or args.from_reference:
             raise UsageError("--model lite starts from PSMNet's trunk; --checkpoint/--from-reference are for "
                              "the full ELFNet (resume a lite run with --resume)")
@@ -418,7 +463,8 @@ def run_train(args: argparse.Namespace) -> int:
         model = build_untrained_model(args.seed)
     set_gradient_checkpointing(model, args.gradient_checkpointing)
     augmentation = _pad_small_training_samples(args, model, augmentation)
-    result = train(model, build_objective(args.loss), dataset, config, resume=args.resume, transform=augmentation)
+    objective = objective or build_objective(args.loss)
+    result = train(model, objective, dataset, config, resume=args.resume, transform=augmentation)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
               f"log: {Path(args.output_dir) / 'log.jsonl'}")
@@ -430,7 +476,7 @@ def _pad_small_training_samples(args: argparse.Namespace, model: nn.Module, augm
     truth, so the loss ignores it); says so when the configured scenes or crops are that small."""
     from evidential_fusion.data.transforms import Compose, PadTo
 
-    min_h, min_w = model.min_input_size
+    min_h, min_w = getattr(model, "min_input_size", (1, 1))
     sizes = [tuple(args.train_crop)] if args.train_crop else []
     if args.dataset == "synthetic":
         sizes.append(tuple(args.synthetic_size))
@@ -472,8 +518,12 @@ def build_untrained_lite(seed: int, psmnet_trunk: str | None) -> EvidentialFusio
 
 
 # ----------------------------------------------------------------------------- parser
-def _add_model_options(parser: argparse.ArgumentParser) -> None:
+def _add_model_options(parser: argparse.ArgumentParser, model_option: bool = True) -> None:
     group = parser.add_argument_group("model")
+    if model_option:
+        group.add_argument("--model", metavar="NAME[.TAG]|FILE|MODULE:FUNCTION", default=None,
+                           help="any model instead of ELFNet: a zoo name (e.g. psmnet.kitti2015, "
+                           "elfnet_lite.synthetic), a model file, or an importable function returning a composition")
     group.add_argument("--checkpoint", help="official ELFNet checkpoint (.tar/.pth) or one of `elfnet train`")
     group.add_argument("--reference-seed", type=int, default=None,
                        help="instead of the default model: the deterministic (untrained) reference weights "
@@ -551,7 +601,9 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd = commands.add_parser("train", help="train ELFNet (the official recipe; torchrun for several processes)")
     _add_dataset_options(train_cmd, default=None)
     train_cmd.add_argument("--output-dir", required=True, help="log.jsonl and checkpoints/ go here")
-    train_cmd.add_argument("--recipe", default="elfnet", help="training recipe (evidential_fusion/engine/recipes)")
+    train_cmd.add_argument("--recipe", default=None,
+                           help="training recipe (evidential_fusion/engine/recipes); default: elfnet for ELFNet, "
+                           "elfnet_lite for lite, the engine's defaults (one parameter group) for other models")
     train_cmd.add_argument("--loss", default="official_pretrain", choices=("official", "official_pretrain", "paper"),
                            help="loss preset (official_pretrain: the official terms with weight_reg 0.5)")
     train_cmd.add_argument("--epochs", type=positive_int)
@@ -567,15 +619,17 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--resume", help="a training checkpoint, or 'latest' in --output-dir")
     train_cmd.add_argument("--from-reference", action="store_true",
                            help="start from the reference weights instead of the branches' initialisation")
-    train_cmd.add_argument("--model", choices=("elfnet", "lite"), default="elfnet",
+    train_cmd.add_argument("--model", default="elfnet", metavar="elfnet|lite|NAME[.TAG]|FILE|MODULE:FUNCTION",
                            help="elfnet: the official configuration; lite: the reduced ELFNet-lite "
-                           "(backbones/elfnet/lite.py), its PCWNet trunk from PSMNet's KITTI 2015 weights")
+                           "(backbones/elfnet/lite.py), its PCWNet trunk from PSMNet's KITTI 2015 weights; "
+                           "anything else: that model, trained with its declared objective or the generic "
+                           "evidential one (EvidentialLoss on every branch and the fused output)")
     train_cmd.add_argument("--gradient-checkpointing", choices=CHECKPOINTING_CHOICES, default="default",
                            help="recompute activations in backward: default (STTR only, as the official "
                            "code), all (lowest memory, slower), none (fastest, most memory)")
     train_cmd.add_argument("--psmnet-trunk", metavar="TAR",
                            help="--model lite: PSMNet checkpoint for the trunk (default: the fetch step's cache)")
-    _add_model_options(train_cmd)
+    _add_model_options(train_cmd, model_option=False)
     return parser
 
 
