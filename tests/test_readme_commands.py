@@ -24,6 +24,8 @@ REDUCED = {
     "python examples/wrap_psmnet.py --elfnet-checkpoint default --scale 0.5": "--scale 0.3",
     "elfnet predict left.png right.png -o out/": "",
     "elfnet predict 'left/*.png' 'right/*.png' -o out/ --max-uncertainty 4": "",
+    "elfnet predict left.png right.png -o out/ --model psmnet.kitti2015": "",
+    "elfnet predict left.png right.png -o out/ --scale 0.5": "",
     "elfnet evaluate --dataset synthetic --num-samples 8 -o eval/": "--num-samples 1 --synthetic-size 128x160",
     "torchrun --nproc_per_node=2 -m backbones.elfnet.cli train --dataset synthetic --output-dir runs/ddp": LITE_TRAIN,
     "elfnet train ... --gradient-checkpointing all": "",
