@@ -1,7 +1,11 @@
-"""ELFNet from the command line: ``python examples/elfnet.py {demo,predict,evaluate,train} ...``.
+"""ELFNet in a page: two registered branches, one evidential fusion, weights by name, the bundled pair.
 
-A thin wrapper around :func:`backbones.elfnet.cli.main` (installed as the ``elfnet`` console script);
-``python examples/elfnet.py --help`` lists the commands and ``... <command> --help`` their options.
+    python examples/elfnet.py                          # ELFNet-lite on Middlebury Motorcycle: the table
+    python examples/elfnet.py demo|predict|evaluate|train ...   # the whole tool (the `elfnet` command)
+
+ELFNet is a local cost-volume branch (PCWNet) and a global transformer branch (STTR), each predicting a
+Normal-Inverse-Gamma per pixel, fused by the MoNIG ⊕ operator. Here it is assembled by hand from the two
+registered backbones, in the reduced ELFNet-lite configuration of the shipped default model.
 """
 
 from __future__ import annotations
@@ -9,11 +13,50 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-try:
-    from backbones.elfnet.cli import main
-except ModuleNotFoundError:  # run from a source checkout that is not installed
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from backbones.elfnet.cli import main
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # also from a checkout that is not installed
+
+
+def assemble_elfnet_lite():
+    """PCWNet ⊕ STTR in ELFNet-lite's configuration, untrained."""
+    import backbones.pcwnet
+    import backbones.sttr  # noqa: F401
+    from backbones.elfnet.lite import LITE_CONFIG
+    from evidential_fusion import EvidentialFusion, create_backbone
+
+    return EvidentialFusion({
+        "pcwnet": create_backbone("pcwnet", **LITE_CONFIG["pcwnet"]),  # local: cost volumes, three fused stages
+        "sttr": create_backbone("sttr", **LITE_CONFIG["sttr"]),  # global: attention along epipolar lines
+    })
+
+
+def main() -> int:
+    import torch
+
+    from evidential_fusion import create_model
+    from evidential_fusion.data import load_sample, normalize_images
+    from evidential_fusion.data.resize import rescale_sample
+
+    model = assemble_elfnet_lite()
+    trained = create_model("elfnet_lite.synthetic")  # the shipped weights, by name (with their calibration)
+    model.calibration = trained.calibration
+    model.load_state_dict(trained.state_dict())
+    model.eval()
+
+    pair = rescale_sample(load_sample("motorcycle"), 0.5)  # 250x370, the scale the default was trained for
+    with torch.inference_mode():
+        out = model(normalize_images(pair.left[None]), normalize_images(pair.right[None]))
+
+    truth, valid = torch.from_numpy(pair.disparity), torch.from_numpy(pair.valid)
+    print(f"{'output':<8} {'EPE (px)':>9} {'mean aleatoric':>15} {'mean epistemic':>15}")
+    for name, nig in [(n, out[n].nig) for n in out.branches] + [("fused", out.fused)]:
+        epe = (nig.delta[0] - truth).abs()[valid].mean()
+        print(f"{name:<8} {epe:9.3f} {nig.aleatoric[0][valid].mean():15.3f} {nig.epistemic[0][valid].mean():15.3f}")
+    return 0
+
 
 if __name__ == "__main__":
+    if len(sys.argv) > 1:
+        from backbones.elfnet.cli import main as tool
+
+        sys.exit(tool())
     sys.exit(main())

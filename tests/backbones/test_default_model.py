@@ -105,3 +105,15 @@ def test_readme_table_is_delimited_once():
     text = (REPO / "README.md").read_text(encoding="utf-8")
     assert text.count(TABLE_START) == text.count(TABLE_END) == 1
     assert re.search(r"\| fused \(ELFNet\)", text)
+
+
+def test_the_example_assembles_elfnet_by_hand_and_gets_the_demo_numbers():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, str(REPO / "examples" / "elfnet.py")], capture_output=True, text=True,
+                          timeout=300, check=True)
+    rows = {line.split()[0]: float(line.split()[1]) for line in done.stdout.splitlines()[1:]}
+    table = readme_demo_table()
+    for name, label in (("pcwnet", "local (pcwnet)"), ("sttr", "global (sttr)"), ("fused", "fused (ELFNet)")):
+        assert abs(rows[name] - table[label]["EPE (px)"]) <= TOLERANCE["EPE (px)"], name
