@@ -9,7 +9,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .layers import conv_bn_3d, conv_bn_mish_3d, mish, upconv_bn_3d, with_mish
+from backbones.common.layers import conv_bn_3d, upconv_bn_3d, with_activation
+
+from .layers import conv_bn_mish_3d, mish
 
 
 class Hourglass(nn.Module):
@@ -74,12 +76,12 @@ class PyramidHourglass(nn.Module):
 
 def stem_3d(in_channels: int, channels: int) -> nn.Sequential:
     """Two 3×3×3 conv-BN-Mish layers: the matching volume (B, in, D, h, w) → (B, channels, D, h, w)."""
-    return with_mish(conv_bn_3d(in_channels, channels), conv_bn_3d(channels, channels))
+    return with_activation(conv_bn_3d(in_channels, channels), conv_bn_3d(channels, channels))
 
 
 def residual_body_3d(channels: int) -> nn.Sequential:
     """conv-BN-Mish then conv-BN (no final activation); the caller adds its input back."""
-    return with_mish(conv_bn_3d(channels, channels), conv_bn_3d(channels, channels), activate_last=False)
+    return with_activation(conv_bn_3d(channels, channels), conv_bn_3d(channels, channels), activate_last=False)
 
 
 def stage_classifier(channels: int) -> nn.Sequential:

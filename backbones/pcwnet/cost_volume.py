@@ -1,7 +1,8 @@
 """Stereo matching volumes of the PCWNet branch.
 
 * :func:`matching_volume`: the 3-D network's input at one pyramid level, the group-wise correlation
-  volume (Guo et al., GwcNet) and the concatenation volume written side by side into one buffer.
+  volume (Guo et al., GwcNet) and the concatenation volume (PSMNet) written side by side into one
+  buffer (both from :mod:`backbones.common.cost_volume`).
 * :func:`refinement_correlation`: the 1-group correlation over ±radius column offsets that feeds the
   refinement net, including the official layout of its negative offsets (see there).
 
@@ -12,6 +13,8 @@ column would be outside the image are 0.
 from __future__ import annotations
 
 from torch import Tensor
+
+from backbones.common.cost_volume import concatenation_volume, groupwise_correlation_volume
 
 
 def matching_volume(
@@ -35,22 +38,15 @@ def matching_volume(
         (B, G + 2C', D, h, w): channels [0, G) the correlation, [G, G+C') the left concat features,
         [G+C', G+2C') the shifted right concat features; zero where x < d.
     """
-    batch, channels, height, width = left_correlation.shape
-    if channels % num_groups:
-        raise ValueError(f"{channels} correlation channels cannot form {num_groups} equal groups")
-    per_group = channels // num_groups
+    batch, _, height, width = left_correlation.shape
     concat_channels = left_concat.shape[1]
     volume = left_correlation.new_zeros(
         (batch, num_groups + 2 * concat_channels, num_disparities, height, width)
     )
-    correlation_part = volume[:, :num_groups]
-    left_part = volume[:, num_groups : num_groups + concat_channels]
-    right_part = volume[:, num_groups + concat_channels :]
-    for d in range(min(num_disparities, width)):
-        product = left_correlation[..., d:] * right_correlation[..., : width - d]
-        correlation_part[:, :, d, :, d:] = product.view(batch, num_groups, per_group, height, width - d).mean(2)
-        left_part[:, :, d, :, d:] = left_concat[..., d:]
-        right_part[:, :, d, :, d:] = right_concat[..., : width - d]
+    groupwise_correlation_volume(
+        left_correlation, right_correlation, num_disparities, num_groups, out=volume[:, :num_groups]
+    )
+    concatenation_volume(left_concat, right_concat, num_disparities, out=volume[:, num_groups:])
     return volume
 
 

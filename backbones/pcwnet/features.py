@@ -11,17 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from .layers import (
-    ConvBN,
-    activation_factory,
-    conv_bn_2d,
-    projection_head_2d,
-    residual_stage,
-    use_channels_last,
-    with_mish,
-)
+from backbones.common.layers import ConvBN, activation_factory, conv_bn_2d, residual_stage, with_activation
+from backbones.common.trunk import TRUNK_MODULES, ResidualTrunk
+
+from .layers import projection_head_2d, use_channels_last
 
 CORRELATION_CHANNELS = 320
 CONCAT_CHANNELS = 12
@@ -54,10 +49,9 @@ class PyramidFeatures:
 
 
 PYRAMID_CHANNELS = (192, 256)  # layer5 (1/8) and layer7 (1/16) in ELFNet
-TRUNK_MODULES = ("firstconv", "layer1", "layer2", "layer3", "layer4")
 
 
-class FeatureExtractor(nn.Module):
+class FeatureExtractor(ResidualTrunk):
     """Image (B, 3, H, W), H and W multiples of 16 → :class:`PyramidFeatures`.
 
     Args:
@@ -75,16 +69,8 @@ class FeatureExtractor(nn.Module):
         freeze_trunk: bool = False,
         pyramid_channels: tuple[int, int] = PYRAMID_CHANNELS,
     ) -> None:
-        super().__init__()
-        act = activation_factory(trunk_activation)
+        super().__init__(activation_factory(trunk_activation))
         self.freeze_trunk = bool(freeze_trunk)
-        self.firstconv = with_mish(
-            conv_bn_2d(3, 32, 3, stride=2), conv_bn_2d(32, 32, 3), conv_bn_2d(32, 32, 3), activation=act
-        )
-        self.layer1 = residual_stage(32, 32, 3, activation=act)
-        self.layer2 = residual_stage(32, 64, 16, stride=2, activation=act)  # 1/4
-        self.layer3 = residual_stage(64, 128, 3, activation=act)
-        self.layer4 = residual_stage(128, 128, 3, dilation=2, activation=act)
         if len(pyramid_channels) != 2 or min(pyramid_channels) < 1:
             raise ValueError(f"pyramid_channels must be two positive widths, got {pyramid_channels}")
         eighth, sixteenth = (int(c) for c in pyramid_channels)
@@ -95,7 +81,7 @@ class FeatureExtractor(nn.Module):
         self.gw2 = projection_head_2d(eighth, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
         self.gw3 = projection_head_2d(sixteenth, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
         self.layer11 = projection_head_2d(quarter_channels, CORRELATION_CHANNELS, CORRELATION_CHANNELS)
-        self.layer_refine = with_mish(conv_bn_2d(quarter_channels, 128, 3), conv_bn_2d(128, REFINE_CHANNELS, 1))
+        self.layer_refine = with_activation(conv_bn_2d(quarter_channels, 128, 3), conv_bn_2d(128, REFINE_CHANNELS, 1))
         self.lastconv = projection_head_2d(quarter_channels, 128, CONCAT_CHANNELS)
         self.concat2 = projection_head_2d(eighth, 128, CONCAT_CHANNELS)
         self.concat3 = projection_head_2d(sixteenth, 128, CONCAT_CHANNELS)
@@ -116,11 +102,10 @@ class FeatureExtractor(nn.Module):
         return self
 
     def trunk(self, image: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Image (B, 3, H, W) → the 1/4-resolution outputs of ``layer2``, ``layer3`` and ``layer4``."""
+        """Image (B, 3, H, W) → the 1/4-resolution outputs of ``layer2``, ``layer3`` and ``layer4``
+        (B, 64 / 128 / 128, H/4, W/4); no gradients reach a frozen trunk."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_trunk):
-            quarter_a = self.layer2(self.layer1(self.firstconv(image)))
-            quarter_b = self.layer3(quarter_a)
-            return quarter_a, quarter_b, self.layer4(quarter_b)
+            return super().trunk(image)
 
     def forward(self, image: Tensor) -> PyramidFeatures:
         if use_channels_last(self.training, image):

@@ -11,9 +11,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.layers import conv_bn_2d, residual_stage, with_activation
+
 from .cost_volume import refinement_correlation
 from .features import REFINE_CHANNELS
-from .layers import conv_bn_2d, residual_stage, with_mish
 
 CORRELATION_RADIUS = 24
 # feature difference + left features + disparity embedding + disparity + correlation offsets
@@ -77,10 +78,10 @@ class RefinementNet(nn.Module):
         if len(widths) != 4 or min(widths) < 1:
             raise ValueError(f"refinement widths must be 4 positive channel counts, got {widths}")
         width, width5, width6, width7 = (int(w) for w in widths)
-        self.conv1 = with_mish(conv_bn_2d(in_channels, width, 3))
-        self.conv2 = with_mish(conv_bn_2d(width, width, 3))
-        self.conv3 = with_mish(conv_bn_2d(width, width, 3, dilation=2))
-        self.conv4 = with_mish(conv_bn_2d(width, width, 3, dilation=4))
+        self.conv1 = with_activation(conv_bn_2d(in_channels, width, 3))
+        self.conv2 = with_activation(conv_bn_2d(width, width, 3))
+        self.conv3 = with_activation(conv_bn_2d(width, width, 3, dilation=2))
+        self.conv4 = with_activation(conv_bn_2d(width, width, 3, dilation=4))
         self.conv5 = residual_stage(width, width5, 1, dilation=8)
         self.conv6 = residual_stage(width5, width6, 1, dilation=16)
         self.conv7 = residual_stage(width6, width7, 1)
@@ -94,4 +95,4 @@ class RefinementNet(nn.Module):
 
 def disparity_embedding() -> nn.Sequential:
     """1×1 conv-BN-Mish lifting δ (B, 1, H, W) to (B, 32, H, W) (the official ``dispupsample``)."""
-    return with_mish(conv_bn_2d(1, REFINE_CHANNELS, 1))
+    return with_activation(conv_bn_2d(1, REFINE_CHANNELS, 1))

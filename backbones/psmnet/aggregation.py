@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .layers import conv_bn_3d, deconv_bn_3d
+from .layers import conv_bn_3d, deconv_bn_3d, relu
 
 AGGREGATION_CHANNELS = 32
 
@@ -17,14 +17,14 @@ AGGREGATION_CHANNELS = 32
 def cost_stem(in_channels: int, channels: int = AGGREGATION_CHANNELS) -> nn.Sequential:
     """``dres0``: two conv-BN-ReLU units, (B, C_in, D, h, w) → (B, channels, D, h, w)."""
     return nn.Sequential(
-        conv_bn_3d(in_channels, channels), nn.ReLU(inplace=True),
-        conv_bn_3d(channels, channels), nn.ReLU(inplace=True),
+        conv_bn_3d(in_channels, channels), relu(),
+        conv_bn_3d(channels, channels), relu(),
     )
 
 
 def cost_residual(channels: int = AGGREGATION_CHANNELS) -> nn.Sequential:
     """``dres1``: conv-BN-ReLU then conv-BN; the caller adds the input back."""
-    return nn.Sequential(conv_bn_3d(channels, channels), nn.ReLU(inplace=True), conv_bn_3d(channels, channels))
+    return nn.Sequential(conv_bn_3d(channels, channels), relu(), conv_bn_3d(channels, channels))
 
 
 def cost_classifier(channels: int = AGGREGATION_CHANNELS) -> nn.Sequential:
@@ -33,7 +33,7 @@ def cost_classifier(channels: int = AGGREGATION_CHANNELS) -> nn.Sequential:
     (B, channels, D, h, w) → (B, 1, D, h, w).
     """
     return nn.Sequential(
-        conv_bn_3d(channels, channels), nn.ReLU(inplace=True),
+        conv_bn_3d(channels, channels), relu(),
         nn.Conv3d(channels, 1, 3, padding=1, bias=False),
     )
 
@@ -55,10 +55,10 @@ class StackedHourglassUnit(nn.Module):
     def __init__(self, channels: int = AGGREGATION_CHANNELS) -> None:
         super().__init__()
         wide = 2 * channels
-        self.conv1 = nn.Sequential(conv_bn_3d(channels, wide, stride=2), nn.ReLU(inplace=True))
+        self.conv1 = nn.Sequential(conv_bn_3d(channels, wide, stride=2), relu())
         self.conv2 = conv_bn_3d(wide, wide)
-        self.conv3 = nn.Sequential(conv_bn_3d(wide, wide, stride=2), nn.ReLU(inplace=True))
-        self.conv4 = nn.Sequential(conv_bn_3d(wide, wide), nn.ReLU(inplace=True))
+        self.conv3 = nn.Sequential(conv_bn_3d(wide, wide, stride=2), relu())
+        self.conv4 = nn.Sequential(conv_bn_3d(wide, wide), relu())
         self.conv5 = deconv_bn_3d(wide, wide)
         self.conv6 = deconv_bn_3d(wide, channels)
 

@@ -17,7 +17,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .layers import conv_bn, residual_stage
+from backbones.common.trunk import ResidualTrunk
+
+from .layers import conv_bn, relu
 
 FEATURE_CHANNELS = 32
 POOL_WINDOWS = (64, 32, 16, 8)  # branch1 .. branch4, in pixels of the 1/4-resolution map
@@ -46,38 +48,29 @@ class WindowAveragePool(nn.Module):
 
 def _pyramid_branch(window: int, channels: int) -> nn.Sequential:
     """pool (index 0) → 1×1 conv-BN (index 1) → ReLU (index 2)."""
-    return nn.Sequential(WindowAveragePool(window), conv_bn(channels, 32, 1), nn.ReLU(inplace=True))
+    return nn.Sequential(WindowAveragePool(window), conv_bn(channels, 32, 1), relu())
 
 
-class SPPFeatureExtractor(nn.Module):
+class SPPFeatureExtractor(ResidualTrunk):
     """The feature tower shared by the left and right images: (B, 3, H, W) → (B, 32, H/4, W/4).
 
-    H and W should be multiples of 4 (PSMNet itself needs multiples of 16).
+    H and W should be multiples of 4 (PSMNet itself needs multiples of 16). The trunk
+    (``firstconv``, ``layer1``–``layer4``) is :class:`~backbones.common.trunk.ResidualTrunk` with ReLU.
     """
 
     def __init__(self) -> None:
-        super().__init__()
-        self.firstconv = nn.Sequential(
-            conv_bn(3, 32, 3, stride=2), nn.ReLU(inplace=True),
-            conv_bn(32, 32, 3), nn.ReLU(inplace=True),
-            conv_bn(32, 32, 3), nn.ReLU(inplace=True),
-        )
-        self.layer1 = residual_stage(32, 32, 3)
-        self.layer2 = residual_stage(32, 64, 16, stride=2)
-        self.layer3 = residual_stage(64, 128, 3)
-        self.layer4 = residual_stage(128, 128, 3, dilation=2)
+        super().__init__(relu, fold=False)
         self.branch1 = _pyramid_branch(POOL_WINDOWS[0], 128)
         self.branch2 = _pyramid_branch(POOL_WINDOWS[1], 128)
         self.branch3 = _pyramid_branch(POOL_WINDOWS[2], 128)
         self.branch4 = _pyramid_branch(POOL_WINDOWS[3], 128)
         self.lastconv = nn.Sequential(
-            conv_bn(64 + 128 + 4 * 32, 128, 3), nn.ReLU(inplace=True),
+            conv_bn(64 + 128 + 4 * 32, 128, 3), relu(),
             nn.Conv2d(128, FEATURE_CHANNELS, 1, bias=False),
         )
 
     def forward(self, image: Tensor) -> Tensor:
-        quarter = self.layer2(self.layer1(self.firstconv(image)))  # (B, 64, H/4, W/4)
-        deep = self.layer4(self.layer3(quarter))  # (B, 128, H/4, W/4)
+        quarter, _, deep = self.trunk(image)  # (B, 64, H/4, W/4), layer3's output, (B, 128, H/4, W/4)
         size = deep.shape[-2:]
         pooled = [
             F.interpolate(branch(deep), size=size, mode="bilinear", align_corners=True)

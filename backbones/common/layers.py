@@ -1,0 +1,173 @@
+"""Convolution units of the PSMNet family (PSMNet, PCWNet, the timm GwcNet), laid out for checkpoints.
+
+Naming scheme (what makes the official PSMNet and ELFNet weights load without renaming):
+
+* a "conv-BN" unit is ``Sequential(conv, bn)`` (:class:`ConvBN`), so its keys end in ``.0.weight`` and
+  ``.1.*``;
+* an activation after a unit takes the next index of the enclosing ``Sequential`` (it has no
+  parameters, so the following unit sits at index 2, 4, ...);
+* every convolution is bias-free and keeps the spatial size at stride 1 ("same" padding, dilation
+  aware).
+
+BatchNorm keeps PyTorch's defaults (eps 1e-5, momentum 0.1); in eval mode it uses its running
+statistics, so every sample of a batch gets its batch-of-one result.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+ActivationFactory = Callable[[], nn.Module]
+ACTIVATIONS: dict[str, ActivationFactory] = {"mish": nn.Mish, "relu": nn.ReLU}
+
+
+def activation_factory(name: str) -> ActivationFactory:
+    """``"mish"`` (PCWNet's own) or ``"relu"`` (the PSMNet/GwcNet trunk) → a module constructor."""
+    try:
+        return ACTIVATIONS[name]
+    except KeyError:
+        raise ValueError(f"unknown activation {name!r}; choose one of {sorted(ACTIVATIONS)}") from None
+
+
+def same_padding(kernel_size: int, dilation: int = 1) -> int:
+    """Padding that keeps the size of an odd ``kernel_size`` convolution at stride 1."""
+    return dilation * (kernel_size // 2)
+
+
+def with_activation(
+    *blocks: nn.Module, activate_last: bool = True, activation: ActivationFactory = nn.Mish
+) -> nn.Sequential:
+    """``Sequential(block, act, block, act, ...)``: an activation (Mish unless ``activation`` says
+    otherwise) after every block (but the last when ``activate_last=False``). Blocks then sit at the
+    even indices 0, 2, 4, ..."""
+    modules: list[nn.Module] = []
+    for index, block in enumerate(blocks):
+        modules.append(block)
+        if activate_last or index < len(blocks) - 1:
+            modules.append(activation())
+    return nn.Sequential(*modules)
+
+
+class ConvBN(nn.Sequential):
+    """``Sequential(conv, BatchNorm)`` (keys ``.0.*`` and ``.1.*``) that can fold the BatchNorm into the
+    convolution in eval mode.
+
+    With running statistics the BatchNorm is the per-channel affine map y·s + t (s = γ/√(var+ε),
+    t = β − mean·s), so conv-then-BN equals one convolution with weights W·s and bias t: one pass over
+    the output instead of two. The folded weights are recomputed on every eval call (O(parameters),
+    negligible next to the convolution), so they can never be stale. Training mode runs the two layers
+    as they are (batch statistics, running-statistic updates), and so does eval mode with ``fold``
+    False (PSMNet's published arithmetic, or a frozen part of a model in training).
+
+    Shapes: those of ``conv``: (B, C_in, *S) → (B, C_out, *S') for 2-D and 3-D (transposed) convs.
+    """
+
+    def __init__(self, conv: nn.Module, norm: nn.Module, fold: bool = True) -> None:
+        super().__init__(conv, norm)
+        self.fold = bool(fold)
+
+    def forward(self, x: Tensor) -> Tensor:
+        conv, norm = self[0], self[1]
+        if self.training or not self.fold or not norm.track_running_stats or norm.running_var is None:
+            return norm(conv(x))
+        scale = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
+        bias = norm.bias - norm.running_mean * scale
+        if conv.bias is not None:
+            bias = bias + conv.bias * scale
+        if isinstance(conv, nn.ConvTranspose3d):  # weight (C_in, C_out, k, k, k)
+            weight = conv.weight * scale.view(1, -1, 1, 1, 1)
+            return F.conv_transpose3d(
+                x, weight, bias, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation
+            )
+        weight = conv.weight * scale.view(-1, *([1] * (conv.weight.dim() - 1)))
+        function = F.conv2d if isinstance(conv, nn.Conv2d) else F.conv3d
+        return function(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
+def conv_bn_2d(
+    in_channels: int, out_channels: int, kernel_size: int, stride: int = 1, dilation: int = 1, fold: bool = True
+) -> ConvBN:
+    """``ConvBN(Conv2d (no bias), BatchNorm2d)``: (B, C_in, H, W) → (B, C_out, H/stride, W/stride)."""
+    conv = nn.Conv2d(
+        in_channels,
+        out_channels,
+        kernel_size,
+        stride=stride,
+        padding=same_padding(kernel_size, dilation),
+        dilation=dilation,
+        bias=False,
+    )
+    return ConvBN(conv, nn.BatchNorm2d(out_channels), fold)
+
+
+def conv_bn_3d(
+    in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, fold: bool = True
+) -> ConvBN:
+    """``ConvBN(Conv3d (no bias), BatchNorm3d)``: (B, C_in, D, H, W) → (B, C_out, D/s, H/s, W/s)."""
+    conv = nn.Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=same_padding(kernel_size),
+                     bias=False)
+    return ConvBN(conv, nn.BatchNorm3d(out_channels), fold)
+
+
+def upconv_bn_3d(in_channels: int, out_channels: int, fold: bool = True) -> ConvBN:
+    """``ConvBN(ConvTranspose3d 3×3×3 stride 2, BatchNorm3d)``: doubles D, H and W exactly.
+
+    (B, C_in, D, H, W) → (B, C_out, 2D, 2H, 2W).
+    """
+    deconv = nn.ConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False)
+    return ConvBN(deconv, nn.BatchNorm3d(out_channels), fold)
+
+
+class BasicBlock(nn.Module):
+    """Residual block of PSMNet and PCWNet: ``conv2(conv1(x)) + shortcut(x)``, no activation after the sum.
+
+    ``conv1`` is a 3×3 conv-BN (stride ``stride``) followed by ``activation`` (keys ``conv1.0.{0,1}``),
+    ``conv2`` a 3×3 conv-BN (``conv2.{0,1}``). The shortcut is the identity, or a 1×1 conv-BN
+    (``downsample.{0,1}``) when the stride or width changes.
+
+    Shapes: (B, C_in, H, W) → (B, C_out, H/stride, W/stride).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        stride: int = 1,
+        dilation: int = 1,
+        activation: ActivationFactory = nn.Mish,
+        fold: bool = True,
+    ) -> None:
+        super().__init__()
+        self.conv1 = with_activation(
+            conv_bn_2d(in_channels, out_channels, 3, stride, dilation, fold), activation=activation
+        )
+        self.conv2 = conv_bn_2d(out_channels, out_channels, 3, 1, dilation, fold)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_channels != out_channels:
+            self.downsample = conv_bn_2d(in_channels, out_channels, 1, stride, fold=fold)
+
+    def forward(self, x: Tensor) -> Tensor:
+        shortcut = x if self.downsample is None else self.downsample(x)
+        return self.conv2(self.conv1(x)) + shortcut
+
+
+def residual_stage(
+    in_channels: int,
+    out_channels: int,
+    num_blocks: int,
+    stride: int = 1,
+    dilation: int = 1,
+    activation: ActivationFactory = nn.Mish,
+    fold: bool = True,
+) -> nn.Sequential:
+    """``num_blocks`` :class:`BasicBlock` in a row; only the first one strides and changes the width.
+
+    Shapes: (B, C_in, H, W) → (B, C_out, H/stride, W/stride).
+    """
+    blocks = [BasicBlock(in_channels, out_channels, stride, dilation, activation, fold)]
+    blocks += [BasicBlock(out_channels, out_channels, 1, dilation, activation, fold) for _ in range(num_blocks - 1)]
+    return nn.Sequential(*blocks)
