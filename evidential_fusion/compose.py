@@ -1,8 +1,8 @@
 """Evidential fusion of any registered branches: run each, fuse their NIGs with ⊕, return everything.
 
 This module knows nothing about particular networks. A *branch* is any ``nn.Module`` whose
-``forward(left, right, **kwargs)`` returns a :class:`BranchOutput`; ELFNet is
-``EvidentialFusion({"pcwnet": ..., "sttr": ...})``.
+``forward(left, right, **kwargs)`` returns a :class:`BranchOutput`; a local-global fusion is
+``EvidentialFusion({"local": ..., "global": ...})``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The MoNIG ⊕ operator: evidence-weighted fusion of several NIG predictions (ELFNet eq. 9).
+"""The MoNIG ⊕ operator: evidence-weighted fusion of several NIG predictions (Lou et al. 2023, eq. 9).
 
 For two sources, NIG(δ1,γ1,α1,β1) ⊕ NIG(δ2,γ2,α2,β2) = NIG(δ,γ,α,β) with
 

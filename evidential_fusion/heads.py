@@ -2,7 +2,7 @@
 
 * :class:`NIGActivation`: logits → (γ, α, β) with softplus and a small floor added after it.
 * :class:`NIGHead`: a 2-D convolutional head on a feature map (B, C, H, W) → NIG of (B, H, W).
-* :class:`CostVolumeNIGHead`: ELFNet's "trustworthy regression" on a 4-channel cost volume
+* :class:`CostVolumeNIGHead`: the "trustworthy regression" of Lou et al. 2023 on a 4-channel cost volume
   (B, 4, D, h, w) → NIG of (B, H, W), computed in row chunks so that the full-resolution
   4×D×H×W volume never exists at once.
 """
@@ -66,7 +66,7 @@ class NIGHead(nn.Module):
     ``num_layers`` blocks of 3×3 conv + ReLU with ``hidden_channels`` (0 layers = a single
     1×1 projection), then a 1×1 conv to 4 logits (δ, γ, α, β), or to 3 logits (γ, α, β) when
     ``predict_delta=False``: then ``forward`` takes the disparity δ (B, H, W) from elsewhere (e.g. an
-    optimal-transport regression), as STTR's uncertainty head does.
+    optimal-transport regression), as a transformer branch's uncertainty head does.
 
     Shape:
         features (B, C, H, W) [, delta (B, H, W)] → NIG with fields (B, H, W).
@@ -144,7 +144,7 @@ def _resize_axis(x: Tensor, dim: int, index: tuple[Tensor, Tensor, Tensor]) -> T
 
 
 class CostVolumeNIGHead(nn.Module):
-    """ELFNet's trustworthy regression on a cost volume: (B, 4, D, h, w) → NIG of (B, H, W).
+    """Trustworthy regression (Lou et al. 2023) on a cost volume: (B, 4, D, h, w) → NIG of (B, H, W).
 
     The four channels are (V_δ, V_γ, V_α, V_β). The volume is resized (trilinear, align_corners=True)
     to (``max_disp``, H, W); then p = softmax_k(V_δ), δ = Σ_k k·p_k and logit_i = Σ_k V_i,k·p_k for
@@ -160,7 +160,7 @@ class CostVolumeNIGHead(nn.Module):
       shipped default model's logged training curve was produced with;
     * otherwise (inference): per chunk, rows by a gather-lerp, columns by the 1-D linear kernel, then
       pixel-major GEMMs (R, then [k; Rᵀ] giving δ and q at once) around a softmax along contiguous
-      memory — inside ELFNet at 128×256 on the project's CPU, 0.19 s for all its NIG heads against 0.31 s.
+      memory, faster at inference (benchmarks/README.md).
 
     Shape:
         volume (B, 4, D, h, w), output_size (H, W) (default (h, w)) → NIG with fields (B, H, W);

@@ -35,7 +35,7 @@ def _prepare(nig: NIG, target: Tensor, valid_mask: Tensor | None) -> tuple[NIG, 
 
 
 def nig_nll(nig: NIG, target: Tensor) -> Tensor:
-    r"""Per-element negative log model evidence (ELFNet eq. 3, Amini et al.): ``-nig.log_prob(target)``.
+    r"""Per-element negative log model evidence (Lou et al. 2023 eq. 3, Amini et al.): ``-nig.log_prob(target)``.
 
     .. math::
         L^N = \tfrac12\log\frac{\pi}{\gamma} - \alpha\log\Omega + (\alpha+\tfrac12)\log\big((y-\delta)^2\gamma
@@ -57,7 +57,7 @@ def nig_nll(nig: NIG, target: Tensor) -> Tensor:
 
 
 def evidence_regularizer(nig: NIG, target: Tensor, detach_error: bool = False) -> Tensor:
-    """Per-element evidence regulariser L^R = |y − δ|·(2γ + α) (ELFNet eq. 4).
+    """Per-element evidence regulariser L^R = |y − δ|·(2γ + α) (Lou et al. 2023, eq. 4).
 
     With ``detach_error=True`` the error |y − δ| is a constant, so the term only lowers the evidence
     where the prediction is wrong and never pulls δ (a common variant).
@@ -101,7 +101,7 @@ def masked_reduce(values: Tensor, valid_mask: Tensor | None, reduction: Reductio
 
 
 class EvidentialLoss(nn.Module):
-    """L^U = mean over valid pixels of L^N + τ·L^R (ELFNet eq. 5).
+    """L^U = mean over valid pixels of L^N + τ·L^R (Lou et al. 2023, eq. 5).
 
     Args:
         tau: weight τ of the evidence regulariser (the paper uses 0.5; the official main.py 0.05).

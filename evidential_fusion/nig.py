@@ -115,7 +115,7 @@ def _marginal_log_density(delta: Tensor, gamma: Tensor, alpha: Tensor, beta: Ten
 
     −[½log(π/γ) + ½log(Ω + γe²) + α·log1p(γe²/Ω) + log Γ(α) − log Γ(α+½)],  Ω = 2β(1+γ), e = y − δ,
 
-    algebraically equal to minus the evidential NLL of Amini et al. / ELFNet eq. 3,
+    algebraically equal to minus the evidential NLL of Amini et al. (Lou et al. 2023, eq. 3),
     ½log(π/γ) − α log Ω + (α+½) log((y−δ)²γ + Ω) + log Γ(α) − log Γ(α+½).
     """
     omega = 2 * beta * (1 + gamma)

@@ -58,7 +58,7 @@ class WeightSet:
     """One set of weights of a model.
 
     Attributes:
-        tag: its name after the dot (``elfnet_lite.synthetic`` → ``synthetic``).
+        tag: its name after the dot (``mynet.kitti`` → ``kitti``).
         source: where the weights come from, in words a user can check (a package file, a pinned
             download and its SHA-256, the code that generates them).
         kind: one of ``file`` (shipped in a package), ``download`` (pinned and checksum-verified),
@@ -162,7 +162,7 @@ def _entry(name: str) -> ModelEntry:
 
 
 def split_name(name: str) -> tuple[str, str | None]:
-    """``"elfnet_lite.synthetic"`` → ``("elfnet_lite", "synthetic")``; no dot → ``(name, None)``."""
+    """``"mynet.kitti"`` → ``("mynet", "kitti")``; no dot → ``(name, None)``."""
     base, _, tag = name.partition(".")
     return base, (tag or None)
 

@@ -602,7 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset_options(train_cmd, default=None)
     train_cmd.add_argument("--output-dir", required=True, help="log.jsonl and checkpoints/ go here")
     train_cmd.add_argument("--recipe", default=None,
-                           help="training recipe (evidential_fusion/engine/recipes); default: elfnet for ELFNet, "
+                           help="training recipe: a registered name or a .json file; default: elfnet for ELFNet, "
                            "elfnet_lite for lite, the engine's defaults (one parameter group) for other models")
     train_cmd.add_argument("--loss", default="official_pretrain", choices=("official", "official_pretrain", "paper"),
                            help="loss preset (official_pretrain: the official terms with weight_reg 0.5)")

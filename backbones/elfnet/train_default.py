@@ -5,7 +5,7 @@
 
 The recipe: :data:`~.lite.LITE_CONFIG`, its PCWNet trunk from PSMNet's public KITTI 2015 weights
 (brought by ``python -m backbones.psmnet``), the training recipe ``elfnet_lite``
-(``evidential_fusion/engine/recipes/elfnet_lite.json``), the loss preset ``official_pretrain``, and
+(``backbones/elfnet/recipes/elfnet_lite.json``), the loss preset ``official_pretrain``, and
 :data:`SCENES` synthetic scenes of :data:`SCENE_SIZE` pixels with disparities in
 :data:`SCENE_DISPARITY`, drawn from seed :data:`SEED` (textures include the photographs scikit-image
 ships; the Motorcycle evaluation pair is not among them). A finished run is exported with
@@ -132,7 +132,7 @@ paper's results load the official Scene Flow checkpoint: `elfnet demo --checkpoi
 | configuration | `{json.dumps(LITE_CONFIG)}` |
 | initialisation | {init} |
 | data | {metadata['trained_on']}; textures include scikit-image's photographs (not Motorcycle) |
-| recipe | `evidential_fusion/engine/recipes/{metadata['recipe']}.json`, loss preset `{metadata['loss']}` |
+| recipe | `backbones/elfnet/recipes/{metadata['recipe']}.json`, loss preset `{metadata['loss']}` |
 | command | `make default-model` (= `{metadata['command']}`) |
 | training time | {metadata['training_seconds'] / 60:.0f} min of optimiser steps |
 | machine | {where} |

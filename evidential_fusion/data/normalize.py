@@ -1,4 +1,4 @@
-"""ImageNet normalisation of 0–255 RGB images, bit-exact with the official ELFNet evaluation.
+"""ImageNet normalisation of 0–255 RGB images, bit-exact with the official evaluation code of Lou et al. 2023.
 
 x = (v − m_c)·r_c in float32, with m_c = fl32(fl32(mean_c)·255) and r_c = fl32(1/fl32(fl32(std_c)·255)).
 For uint8 inputs this equals the official albumentations/cv2 pipeline for every value; the textbook

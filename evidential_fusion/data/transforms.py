@@ -5,7 +5,7 @@ Every transform is a callable ``transform(sample, rng) -> sample`` taking a :cla
 state, so a seed reproduces the result exactly. Inputs are not modified. Photometric transforms keep
 the image dtype (uint8 results are rounded and clipped to [0, 255]).
 
-The recipe of ELFNet/STTR on Scene Flow is :func:`sceneflow_training_augmentation`:
+The Scene Flow recipe of Lou et al. 2023 and Li et al. 2021 is :func:`sceneflow_training_augmentation`:
 flip with left/right swap, random crop, a small shift/rotation of the right image, an asymmetric
 colour shift, then either Gaussian noise or brightness/contrast.
 """
@@ -328,7 +328,7 @@ class ColourShift(_Photometric):
 
 # ----------------------------------------------------------------------------- recipes
 def sceneflow_training_augmentation(crop: tuple[int, int] | None = (360, 640)) -> Compose:
-    """The Scene Flow training recipe of ELFNet/STTR (crop ``None`` keeps the full frame)."""
+    """The Scene Flow training recipe of Lou et al. 2023 / Li et al. 2021 (crop ``None`` keeps the full frame)."""
     steps: list[Transform] = [HorizontalFlipSwap(p=0.5)]
     if crop is not None:
         steps.append(RandomCrop(*crop))

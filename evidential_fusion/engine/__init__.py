@@ -2,7 +2,7 @@
 
     from evidential_fusion.engine import TrainConfig, load_recipe, train
 
-    config = load_recipe("elfnet", output_dir="runs/elfnet", checkpoint_every=1000)
+    config = load_recipe("my_recipe", output_dir="runs/mine", checkpoint_every=1000)
     result = train(model, objective, dataset, config, transform=augment, resume="latest")
 
 The same script runs under ``torchrun --nproc_per_node=N`` without change (DDP, gloo on CPU, NCCL on CUDA).

@@ -1,9 +1,9 @@
 """Training configuration: one frozen dataclass, plain data in and out (dict / JSON).
 
-The defaults are the official ELFNet recipe except for anything that names modules: AdamW with weight
-decay 1e-4, base learning rate 2e-4, gradient-norm clipping at 0.1, MultiStepLR ×0.5 at epochs 4, 8,
-10 and 12, 16 epochs. Per-module learning rates are :class:`ParamGroupRule` data (see
-``recipes/elfnet.json`` for ELFNet's), so the engine itself knows no module names.
+The defaults are a complete recipe with one parameter group: AdamW with weight decay 1e-4, base
+learning rate 2e-4, gradient-norm clipping at 0.1, MultiStepLR ×0.5 at epochs 4, 8, 10 and 12, 16
+epochs. Per-module learning rates are :class:`ParamGroupRule` data in recipe files that a model's
+package registers (:func:`register_recipes`), so the engine itself knows no module names.
 
 Batch sizes: ``batch_size`` is the micro-batch of **one process**; one optimiser step consumes
 ``batch_size × grad_accum_steps × world_size`` samples (the *global batch*). The same script therefore
@@ -15,13 +15,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal
 
 SchedulerInterval = Literal["epoch", "step"]
-_RECIPES = Path(__file__).with_name("recipes")
 
 
 @dataclass(frozen=True)
@@ -191,16 +193,49 @@ class TrainConfig:
         return dataclasses.replace(self, **changes)
 
 
+RECIPE_ENTRY_POINT_GROUP = "evidential_fusion.recipes"
+_recipe_folders: list[Path] = []
+
+
+def register_recipes(folder: str | Path) -> None:
+    """Make the ``*.json`` recipes in ``folder`` loadable by name (a model's package registers its own;
+    another distribution can advertise a module that does so in the entry-point group
+    ``evidential_fusion.recipes``)."""
+    folder = Path(folder)
+    if folder not in _recipe_folders:
+        _recipe_folders.append(folder)
+
+
+def _recipe_files() -> dict[str, Path]:
+    for ep in metadata.entry_points(group=RECIPE_ENTRY_POINT_GROUP):
+        try:
+            ep.load()
+        except Exception as err:  # a broken package must not hide the other recipes
+            warnings.warn(f"recipe entry point {ep.value!r} failed to load: {type(err).__name__}: {err}",
+                          stacklevel=3)
+    found: dict[str, Path] = {}
+    for folder in _recipe_folders:
+        for path in sorted(folder.glob("*.json")):
+            found.setdefault(path.stem, path)
+    return found
+
+
 def list_recipes() -> list[str]:
-    """Names of the recipes shipped in ``evidential_fusion/engine/recipes`` (JSON files)."""
-    return sorted(p.stem for p in _RECIPES.glob("*.json"))
+    """Names of the registered recipes (JSON files in the folders given to :func:`register_recipes`)."""
+    return sorted(_recipe_files())
 
 
-def load_recipe(name: str, **overrides: Any) -> TrainConfig:
-    """A shipped recipe as a :class:`TrainConfig`, e.g. ``load_recipe("elfnet", output_dir="runs/x")``."""
-    path = _RECIPES / f"{name}.json"
-    if not path.is_file():
-        raise ValueError(f"unknown training recipe {name!r}; the recipes are {list_recipes()}")
+def load_recipe(name: str | os.PathLike, **overrides: Any) -> TrainConfig:
+    """A registered recipe by name, or a recipe JSON file by path, as a :class:`TrainConfig`
+    (``load_recipe("my_recipe", output_dir="runs/x")``; without any recipe the :class:`TrainConfig`
+    defaults are a complete recipe with one parameter group)."""
+    path = Path(name)
+    if not (path.suffix == ".json" and path.is_file()):
+        recipes = _recipe_files()
+        if str(name) not in recipes:
+            raise ValueError(f"unknown training recipe {str(name)!r}; the recipes are {sorted(recipes)} (or give a "
+                             "recipe .json file)")
+        path = recipes[str(name)]
     return TrainConfig.from_json(path, **overrides)
 
 

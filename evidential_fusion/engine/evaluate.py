@@ -9,7 +9,7 @@ and of the fused output, per image and over the whole set, written as JSON, Mark
 What is scored (the conventions of :mod:`evidential_fusion.metrics`; rates are printed in %):
 
 * **Pixels.** A pixel is scored when its ground truth is valid and ``0 < d < max_disparity`` (192 by
-  default, the "disparity < 192" protocol; ``d > 0`` as in the official ELFNet code), optionally also
+  default, the "disparity < 192" protocol; ``d > 0`` as in the official evaluation code of Lou et al.), optionally also
   not occluded (``exclude_occluded``). Every metric of one image uses the same pixels.
 * **EPE** = mean |δ − d|. **D1-1px** = share of pixels with error > 1 px (the official code's
   "px error" at threshold 1, the paper's Scene Flow column). **D1-3px** = KITTI D1: error > 3 px and
@@ -34,7 +34,7 @@ What is scored (the conventions of :mod:`evidential_fusion.metrics`; rates are p
   uncertainty against its EPE (the paper's Figure 3c/d analysis).
 
 The model sees only the two images (ground truth is not passed to it unless
-``ground_truth_to_model``: the official STTR code lets the true occlusion mask change its prediction).
+``ground_truth_to_model``: some official code lets the true occlusion mask change its prediction).
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ class EvaluationConfig:
         occlusion_threshold: ``occ_pred`` above it counts as occluded.
         pooled_sparsification: compute the pooled AUSE/AURG (keeps every scored pixel on the CPU).
         ground_truth_to_model: pass ``disp``/``occ_mask``/``occ_mask_right`` to the model, as the
-            official evaluation does (STTR's prediction then depends on the true occlusion).
+            official evaluation does (a branch's prediction may then depend on the true occlusion).
         batch_size: samples per forward pass (consecutive samples of one size only).
     """
 
@@ -392,7 +392,7 @@ class Evaluator:
 
     Args:
         config: an :class:`EvaluationConfig`.
-        labels: display names of outputs (e.g. ``{"pcwnet": "local (pcwnet)"}``); default their names.
+        labels: display names of outputs (e.g. ``{"local": "local branch"}``); default their names.
     """
 
     def __init__(self, config: EvaluationConfig | None = None, labels: Mapping[str, str] | None = None) -> None:
@@ -483,7 +483,7 @@ def evaluate(
         model: an :class:`~evidential_fusion.compose.EvidentialFusion` (or any module whose output has
             ``.fused`` and ``.branches`` like :class:`~evidential_fusion.compose.FusionOutput`).
         dataset: ``len`` and ``[i]`` giving :class:`StereoSample` with ground truth.
-        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input (e.g. ELFNet's ``normalize_images``).
+        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input (e.g. ``normalize_images``).
         device: ``"auto"``, ``"cpu"``, ``"cuda"``...
         labels: display names of the outputs.
         extra_outputs: reference methods without uncertainty, name → ``fn(sample) -> (H, W) disparity``

@@ -1,5 +1,5 @@
 """Plots of an :class:`~.evaluate.EvaluationResult`: sparsification curves, the correlation heat map of
-(EPE, aleatoric, epistemic) like the ELFNet paper's Figure 3c/d, and the reliability diagram of the
+(EPE, aleatoric, epistemic) like Figure 3c/d of Lou et al. 2023, and the reliability diagram of the
 central predictive intervals (nominal vs observed coverage, before and after calibration).
 
 With matplotlib installed (extra ``plots``) the figures are matplotlib's (the sparsification one via

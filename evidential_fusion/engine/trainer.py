@@ -1,7 +1,7 @@
 """The training loop: any model, any objective, any map-style dataset, one or N processes.
 
     from evidential_fusion.engine import TrainConfig, train
-    result = train(model, objective, dataset, TrainConfig(epochs=16, output_dir="runs/elfnet"))
+    result = train(model, objective, dataset, TrainConfig(epochs=16, output_dir="runs/mine"))
 
 * ``model(left, right, **ground_truth)`` is called on each micro-batch (see :func:`default_model_inputs`).
 * ``objective(output, batch)`` returns a 0-dim loss tensor, or a mapping with the loss under
@@ -445,7 +445,7 @@ def use_deterministic_kernels() -> None:
 class BatchObjective:
     """Adapt a loss taking ``(output, *targets)`` to the trainer's ``(output, batch)`` protocol.
 
-    ``BatchObjective(ELFNetLoss.preset("paper"))`` calls ``loss(output, batch["disp"],
+    ``BatchObjective(my_loss)`` calls ``loss(output, batch["disp"],
     batch.get("occ_mask"), batch.get("occ_mask_right"))``; entries missing from the batch are ``None``.
     """
 

@@ -130,8 +130,8 @@ class D1Error(RatioAccumulator):
 
 class OcclusionMaskIoU(RatioAccumulator):
     """IoU of the occluded class alone: |P ∩ O| / |P ∪ O| over the scored pixels, P the predicted and O
-    the true occlusion mask, each (B, H, W). (ELFNet's training log reports a different, two-class
-    quantity: ``backbones.elfnet.objective.two_class_occlusion_iou``.)"""
+    the true occlusion mask, each (B, H, W). (Some training logs report a different, two-class
+    quantity: the IoU averaged over the occluded and the visible class.)"""
 
     def __init__(self, threshold: float = 0.5) -> None:
         self.threshold = float(threshold)

@@ -307,7 +307,7 @@ class SparsificationMetrics:
     ``ause_per_image``, ``aurg_per_image``, ``curve_per_image``/``oracle_per_image`` (mean curves,
     lists), ``fractions``, ``pearson_pooled`` (exact, streamed), ``pearson_per_image``,
     ``spearman_per_image``, ``pearson_image_level`` (across images, of each image's mean uncertainty
-    vs mean error: the image-level analysis of the ELFNet paper), ``num_images``; with
+    vs mean error: the image-level analysis of Lou et al. 2023), ``num_images``; with
     ``keep_pixels=True`` (stores every scored pixel on the CPU) also ``ause_pooled``, ``aurg_pooled``,
     ``curve_pooled``, ``oracle_pooled`` and ``spearman_pooled``.
     """
