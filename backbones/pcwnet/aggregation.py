@@ -9,13 +9,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from backbones.common.hourglass import hourglass_3d
 from backbones.common.layers import conv_bn_3d, upconv_bn_3d, with_activation
 
 from .layers import conv_bn_mish_3d, mish
 
 
 class Hourglass(nn.Module):
-    """Two stride-2 encoder levels and two transposed-conv decoder levels with 1×1×1 skip paths.
+    """Two stride-2 encoder levels and two transposed-conv decoder levels with 1×1×1 skip paths
+    (:func:`~backbones.common.hourglass.hourglass_3d` with Mish and projection skips).
 
     (B, C, D, h, w) → (B, C, D, h, w); the widths are C, 2C, 4C.
     """
@@ -32,10 +34,10 @@ class Hourglass(nn.Module):
         self.redir2 = conv_bn_3d(2 * channels, 2 * channels, kernel_size=1)
 
     def forward(self, volume: Tensor) -> Tensor:
-        half = self.conv2(self.conv1(volume))
-        quarter = self.conv4(self.conv3(half))
-        half_up = mish(self.conv5(quarter) + self.redir2(half))
-        return mish(self.conv6(half_up) + self.redir1(volume))
+        return hourglass_3d(
+            volume, lambda v: self.conv2(self.conv1(v)), lambda h: self.conv4(self.conv3(h)), self.conv5,
+            self.conv6, self.redir2, mish, skip_full=self.redir1,
+        )[0]
 
 
 class PyramidHourglass(nn.Module):
@@ -67,11 +69,15 @@ class PyramidHourglass(nn.Module):
         self.redir3 = conv_bn_3d(4 * channels, 4 * channels, kernel_size=1)
 
     def forward(self, volume: Tensor, eighth: Tensor, sixteenth: Tensor) -> Tensor:
-        half = self.conv2(self.combine1(torch.cat((self.conv1(volume), eighth), dim=1)))
-        quarter = self.conv4(self.combine2(torch.cat((self.conv3(half), sixteenth), dim=1)))
-        quarter = mish(self.redir3(quarter))
-        half_up = mish(self.conv8(quarter) + self.redir2(half))
-        return mish(self.conv9(half_up) + self.redir1(volume))
+        def down_half(full: Tensor) -> Tensor:
+            return self.conv2(self.combine1(torch.cat((self.conv1(full), eighth), dim=1)))
+
+        def down_quarter(half: Tensor) -> Tensor:
+            return mish(self.redir3(self.conv4(self.combine2(torch.cat((self.conv3(half), sixteenth), dim=1)))))
+
+        return hourglass_3d(
+            volume, down_half, down_quarter, self.conv8, self.conv9, self.redir2, mish, skip_full=self.redir1
+        )[0]
 
 
 def stem_3d(in_channels: int, channels: int) -> nn.Sequential:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.hourglass import hourglass_3d
+
 from .layers import conv_bn_3d, deconv_bn_3d, relu
 
 AGGREGATION_CHANNELS = 32
@@ -49,7 +51,7 @@ class StackedHourglassUnit(nn.Module):
     * ``out`` = conv6(up) at 1/4 (C channels).
 
     Returns ``(out, mid, up)``; the next hourglass takes them as its skips, which is how PSMNet chains
-    its three hourglasses.
+    its three hourglasses (the computation is :func:`~backbones.common.hourglass.hourglass_3d`).
     """
 
     def __init__(self, channels: int = AGGREGATION_CHANNELS) -> None:
@@ -65,8 +67,11 @@ class StackedHourglassUnit(nn.Module):
     def forward(
         self, x: Tensor, skip_low: Tensor | None = None, skip_mid: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:
-        mid = self.conv2(self.conv1(x))
-        mid = F.relu(mid if skip_mid is None else mid + skip_mid)
-        low = self.conv4(self.conv3(mid))
-        up = F.relu(self.conv5(low) + (mid if skip_low is None else skip_low))
-        return self.conv6(up), mid, up
+        def down_half(volume: Tensor) -> Tensor:
+            mid = self.conv2(self.conv1(volume))
+            return F.relu(mid if skip_mid is None else mid + skip_mid)
+
+        return hourglass_3d(
+            x, down_half, lambda mid: self.conv4(self.conv3(mid)), self.conv5, self.conv6,
+            lambda mid: mid if skip_low is None else skip_low, F.relu,
+        )

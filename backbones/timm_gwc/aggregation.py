@@ -8,6 +8,8 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.hourglass import hourglass_3d
+
 
 def conv3d_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:
     """3×3×3 conv (no bias) → BatchNorm3d → ReLU."""
@@ -27,7 +29,8 @@ def upconv3d_bn(in_channels: int, out_channels: int) -> nn.Sequential:
 
 
 class Hourglass3D(nn.Module):
-    """Encoder-decoder with skips: (B, C, D, h, w) → (B, C, D, h, w), via 1/2 (2C) and 1/4 (4C)."""
+    """Encoder-decoder with identity skips: (B, C, D, h, w) → (B, C, D, h, w), via 1/2 (2C) and 1/4 (4C)
+    (:func:`~backbones.common.hourglass.hourglass_3d` with ReLU)."""
 
     def __init__(self, channels: int) -> None:
         super().__init__()
@@ -38,10 +41,8 @@ class Hourglass3D(nn.Module):
         self.up1 = upconv3d_bn(wide, channels)
 
     def forward(self, x: Tensor) -> Tensor:
-        half = self.down1(x)
-        quarter = self.down2(half)
-        half = F.relu(self.up2(quarter) + half)
-        return F.relu(self.up1(half) + x)
+        return hourglass_3d(x, self.down1, self.down2, self.up2, self.up1, lambda half: half, F.relu,
+                            skip_full=lambda full: full)[0]
 
 
 class EvidentialAggregation(nn.Module):

@@ -1,0 +1,54 @@
+"""The 3-D hourglass of the PSMNet family's cost aggregation, written once for every layout.
+
+PSMNet, PCWNet and the timm GwcNet branch name (and group) the layers of their hourglasses as their
+checkpoints do, so each keeps its own module tree; the computation is this one function, which each
+``forward`` calls with its own layers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from torch import Tensor
+
+Layer = Callable[[Tensor], Tensor]
+
+
+def hourglass_3d(
+    volume: Tensor,
+    down_half: Layer,
+    down_quarter: Layer,
+    up_half: Layer,
+    up_full: Layer,
+    skip_half: Layer,
+    activation: Layer,
+    skip_full: Layer | None = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Encoder to 1/2 and 1/4 of the input's (D, h, w), decoder back with skip connections:
+
+        half    = down_half(volume)                                  (B, C₁, D/2, h/2, w/2)
+        half_up = activation(up_half(down_quarter(half)) + skip_half(half))
+        out     = up_full(half_up)                                   (B, C, D, h, w)
+        out     = activation(out + skip_full(volume))                only when skip_full is given
+
+    Args:
+        volume: (B, C, D, h, w), D, h and w multiples of 4.
+        down_half: stride-2 encoder level, C → C₁ channels.
+        down_quarter: stride-2 encoder level, C₁ → C₂ channels (at 1/4).
+        up_half: transposed conv back to 1/2, C₂ → C₁.
+        up_full: transposed conv back to the input size, C₁ → C.
+        skip_half: the 1/2-level skip applied to ``half`` (identity, a 1×1 projection, or a volume
+            from the previous hourglass of a stack).
+        activation: applied after each skip sum.
+        skip_full: the input-level skip applied to ``volume``; None: ``out`` is returned as
+            ``up_full`` gives it (PSMNet adds its own residual outside).
+
+    Returns:
+        ``(out, half, half_up)``; a stacked hourglass (PSMNet) passes ``half`` and ``half_up`` on.
+    """
+    half = down_half(volume)
+    half_up = activation(up_half(down_quarter(half)) + skip_half(half))
+    out = up_full(half_up)
+    if skip_full is not None:
+        out = activation(out + skip_full(volume))
+    return out, half, half_up
