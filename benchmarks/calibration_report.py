@@ -11,8 +11,10 @@ Scores, with :func:`evidential_fusion.engine.evaluate.evaluate` (raw numbers und
 
 Seed 2103 is used by nothing else: the calibrations were fitted on seed 2104, the method chosen by
 cross-validation on seeds 2101/2102, the models trained on seeds 0 (ELFNet-lite) and 8 (PSMNet's
-head). Writes ``report.json``, ``report.md`` and ``reliability_motorcycle.png`` (both models'
-fused outputs, raw dashed, calibrated solid). Takes about 10 minutes on two CPU cores.
+head). Writes ``report.json``, ``report.md`` and ``reliability_motorcycle.png``/``.json`` (every
+ELFNet-lite output and PSMNet on Motorcycle, raw dashed, calibrated solid; ``docs/calibration_reliability.png``
+is this picture). Takes about 10 minutes on two CPU cores (``--synthetic-scenes 0``: Motorcycle only,
+about 2 minutes).
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output-dir", type=Path, required=True)
     parser.add_argument("--elfnet", default=str(DEFAULT_MODEL), help="ELFNet model file (with its calibration)")
     parser.add_argument("--psmnet-head", default=str(BUNDLED_HEAD_PATH), help="PSMNet head file (with calibration)")
-    parser.add_argument("--synthetic-scenes", type=int, default=16)
+    parser.add_argument("--synthetic-scenes", type=int, default=16, help="0: Motorcycle only")
     parser.add_argument("--seed", type=int, default=2103)
     parser.add_argument("--skip", nargs="*", default=[], choices=["elfnet", "psmnet"])
     parser.add_argument("--threads", type=int, default=2)
@@ -89,17 +91,19 @@ def main(argv: list[str] | None = None) -> int:
         if model.calibration is None:
             raise SystemExit(f"{args.elfnet} carries no calibration")
         scenes = SyntheticSceneConfig(height=250, width=370, disparity_range=(1.0, 44.0))
-        runs += [("ELFNet-lite", model, "Motorcycle 250x370", [demo_sample(0.5, None)]),
-                 ("ELFNet-lite", model, f"{args.synthetic_scenes} synthetic (seed {args.seed})",
-                  SyntheticStereoDataset(args.synthetic_scenes, scenes, seed=args.seed))]
+        runs += [("ELFNet-lite", model, "Motorcycle 250x370", [demo_sample(0.5, None)])]
+        if args.synthetic_scenes:
+            runs += [("ELFNet-lite", model, f"{args.synthetic_scenes} synthetic (seed {args.seed})",
+                      SyntheticStereoDataset(args.synthetic_scenes, scenes, seed=args.seed))]
     if "psmnet" not in args.skip:
         psmnet = build_psmnet_model(pretrained=True, head=Path(args.psmnet_head))  # with the file's calibration
         if psmnet.calibration is None:
             raise SystemExit(f"{args.psmnet_head} carries no calibration")
         scenes = SyntheticSceneConfig(height=256, width=320, disparity_range=(1.0, 64.0))
-        runs += [("PSMNet+head", psmnet, "Motorcycle 500x741", [load_sample("motorcycle")]),
-                 ("PSMNet+head", psmnet, f"{args.synthetic_scenes} synthetic (seed {args.seed})",
-                  SyntheticStereoDataset(args.synthetic_scenes, scenes, seed=args.seed))]
+        runs += [("PSMNet+head", psmnet, "Motorcycle 500x741", [load_sample("motorcycle")])]
+        if args.synthetic_scenes:
+            runs += [("PSMNet+head", psmnet, f"{args.synthetic_scenes} synthetic (seed {args.seed})",
+                      SyntheticStereoDataset(args.synthetic_scenes, scenes, seed=args.seed))]
     for model_name, model, data_name, data in runs:
         result = evaluate(model, data, config, device="cpu", log=None, dataset_name=data_name)
         table += rows(result, model_name, data_name)
@@ -115,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     (args.output_dir / "report.md").write_text(text + "\n")
     print(text)
     if reliability:
+        (args.output_dir / "reliability_motorcycle.json").write_text(json.dumps(reliability, indent=2) + "\n")
         plot_reliability_diagram(reliability, args.output_dir / "reliability_motorcycle.png",
                                  title="Motorcycle: central intervals before (dashed) and after (solid) calibration")
     return 0

@@ -117,3 +117,12 @@ def test_the_example_assembles_elfnet_by_hand_and_gets_the_demo_numbers():
     table = readme_demo_table()
     for name, label in (("pcwnet", "local (pcwnet)"), ("sttr", "global (sttr)"), ("fused", "fused (ELFNet)")):
         assert abs(rows[name] - table[label]["EPE (px)"]) <= TOLERANCE["EPE (px)"], name
+
+
+def test_demo_applies_the_shipped_calibration_and_its_intervals_hold_on_motorcycle(demo_run):
+    assert demo_run.output.calibration is not None
+    fused = pooled(demo_run, cli.FUSED)
+    # raw: the 90 % interval holds 74 % of the pixels; calibrated on synthetic scenes only
+    assert fused["coverage_error"] <= 0.05 and fused["coverage_error"] <= fused["raw/coverage_error"] / 2
+    assert 0.85 <= fused["coverage_0.9"] <= 0.95 and fused["raw/coverage_0.9"] < 0.8
+    assert fused["nll"] < fused["raw/nll"]
