@@ -557,6 +557,15 @@ def build_parser() -> argparse.ArgumentParser:
                                      "untrained reference weights.")
     commands = parser.add_subparsers(dest="command", required=True, metavar="{predict,evaluate,demo,train}")
 
+    _add_predict_command(commands)
+    _add_evaluate_command(commands)
+    _add_demo_command(commands)
+    _add_train_command(commands)
+    return parser
+
+
+def _add_predict_command(commands: Any) -> None:
+    """The ``predict`` sub-command and its options."""
     predict = commands.add_parser("predict", help="disparity and uncertainty maps of stereo pairs")
     predict.add_argument("left", help="left image, folder of left images, or quoted glob pattern")
     predict.add_argument("right", help="right image, folder or pattern (folders pair files by name)")
@@ -572,6 +581,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="top of the disparity colour scale (default: each map's maximum)")
     _add_model_options(predict)
 
+
+def _add_evaluate_command(commands: Any) -> None:
+    """The ``evaluate`` sub-command and its options."""
     evaluate_cmd = commands.add_parser("evaluate", help="metrics table, JSON, Markdown and plots on a dataset")
     _add_dataset_options(evaluate_cmd, default="motorcycle")
     evaluate_cmd.add_argument("-o", "--output", default="elfnet_eval", help="output folder")
@@ -590,6 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate_cmd.add_argument("--plot-backend", choices=("auto", "matplotlib", "opencv"), default="auto")
     _add_model_options(evaluate_cmd)
 
+
+def _add_demo_command(commands: Any) -> None:
+    """The ``demo`` sub-command and its options."""
     demo = commands.add_parser("demo", help="run on the bundled Motorcycle pair: one picture and a table")
     demo.add_argument("-o", "--output", default="out/demo.png", help="picture to write (.png)")
     demo.add_argument("--scale", type=positive_float, default=DEMO_SCALE,
@@ -598,6 +613,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop after scaling")
     _add_model_options(demo)
 
+
+def _add_train_command(commands: Any) -> None:
+    """The ``train`` sub-command and its options."""
     train_cmd = commands.add_parser("train", help="train ELFNet (the official recipe; torchrun for several processes)")
     _add_dataset_options(train_cmd, default=None)
     train_cmd.add_argument("--output-dir", required=True, help="log.jsonl and checkpoints/ go here")
@@ -630,7 +648,6 @@ def build_parser() -> argparse.ArgumentParser:
     train_cmd.add_argument("--psmnet-trunk", metavar="TAR",
                            help="--model lite: PSMNet checkpoint for the trunk (default: the fetch step's cache)")
     _add_model_options(train_cmd, model_option=False)
-    return parser
 
 
 _COMMANDS = {"predict": run_predict, "evaluate": run_evaluate, "demo": run_demo, "train": run_train}
