@@ -100,6 +100,15 @@ class QuantileRecalibration(nn.Module):
     def num_knots(self) -> int:
         return int(self.knots.numel())
 
+    def _apply(self, fn: Any, recurse: bool = True) -> QuantileRecalibration:
+        """Follow device moves but never a dtype cast: ``model.half()`` would merge the tail knots."""
+        kept = dict(self._buffers)
+        super()._apply(fn, recurse)
+        for name, value in kept.items():
+            if value is not None:
+                self._buffers[name] = value.to(device=self._buffers[name].device, dtype=torch.float64)
+        return self
+
     @staticmethod
     def _interpolate(x: Tensor, xs: Tensor, ys: Tensor) -> Tensor:
         x = x.to(torch.float64).clamp(0.0, 1.0)

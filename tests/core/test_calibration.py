@@ -45,6 +45,15 @@ def test_map_is_the_linear_interpolation_and_its_inverse():
     torch.testing.assert_close(r.log_slope(inside).exp(), numeric, rtol=1e-6, atol=0)
 
 
+def test_map_stays_float64_when_the_model_is_cast():
+    model = toy_model()
+    model.calibration = OutputCalibration(fused=fit_quantile_recalibration(torch.rand(2000, dtype=torch.float64)))
+    knots = model.calibration.fused.knots.clone()
+    model.half()
+    assert model.calibration.fused.knots.dtype == torch.float64 and torch.equal(model.calibration.fused.knots, knots)
+    assert next(model.a.parameters()).dtype == torch.float16  # the rest was cast
+
+
 def test_map_rejects_non_monotone_or_open_knots():
     with pytest.raises(ValueError, match="increase strictly"):
         QuantileRecalibration(torch.tensor([0.0, 0.5, 0.5, 1.0]), torch.tensor([0.0, 0.2, 0.4, 1.0]))
