@@ -51,9 +51,9 @@ def collect(model_name: str, cache: Path) -> list[tuple[dict[str, torch.Tensor],
 
             model, config = load_model()[0], SyntheticSceneConfig(height=250, width=370, disparity_range=(1.0, 44.0))
         else:
-            from backbones.psmnet import build_psmnet_model
+            from backbones.psmnet import psmnet_composition
 
-            model, config = build_psmnet_model(calibrated=False), SyntheticSceneConfig(height=256, width=320)
+            model, config = psmnet_composition(calibrated=False), SyntheticSceneConfig(height=256, width=320)
         scenes = []
         for seed, count in SPLITS.items():
             pixels = collect_calibration_pixels(model, SyntheticStereoDataset(count, config, seed=seed),

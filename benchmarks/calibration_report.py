@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from backbones.elfnet.cli import demo_sample  # noqa: E402
 from backbones.elfnet.pretrained import DEFAULT_MODEL, load_model  # noqa: E402
-from backbones.psmnet import build_psmnet_model  # noqa: E402
+from backbones.psmnet import psmnet_composition  # noqa: E402
 from backbones.psmnet.checkpoint import BUNDLED_HEAD_PATH  # noqa: E402
 from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset, load_sample  # noqa: E402
 from evidential_fusion.engine.evaluate import EvaluationConfig, evaluate  # noqa: E402
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
             runs += [("ELFNet-lite", model, f"{args.synthetic_scenes} synthetic (seed {args.seed})",
                       SyntheticStereoDataset(args.synthetic_scenes, scenes, seed=args.seed))]
     if "psmnet" not in args.skip:
-        psmnet = build_psmnet_model(pretrained=True, head=Path(args.psmnet_head))  # with the file's calibration
+        psmnet = psmnet_composition(pretrained=True, head=Path(args.psmnet_head))  # with the file's calibration
         if psmnet.calibration is None:
             raise SystemExit(f"{args.psmnet_head} carries no calibration")
         scenes = SyntheticSceneConfig(height=256, width=320, disparity_range=(1.0, 64.0))

@@ -64,14 +64,14 @@ def build_psmnet(
     return branch
 
 
-def build_psmnet_model(pretrained: bool | PathLike = True, head: bool | PathLike | None = None,
+def psmnet_composition(pretrained: bool | PathLike = True, head: bool | PathLike | None = None,
                        calibrated: bool = True, **kwargs: Any) -> EvidentialFusion:
     """PSMNet alone as a composition, ``EvidentialFusion({"psmnet": branch})``, with the post-hoc
     calibration its head file carries attached when ``calibrated`` (outputs ``psmnet`` and ``fused``,
     the same NIG). Arguments as :func:`build_psmnet`.
 
     Example:
-        >>> model = build_psmnet_model(pretrained=False, head=False, max_disp=16)
+        >>> model = psmnet_composition(pretrained=False, head=False, max_disp=16)
         >>> model.branch_names, model.calibration is None
         (('psmnet',), True)
     """
@@ -87,10 +87,10 @@ __all__ = [
     "PSMNet",
     "PSMNetVolumes",
     "build_psmnet",
-    "build_psmnet_model",
     "fetch_kitti2015_weights",
     "load_evidence_head",
     "load_head_calibration",
     "load_official_weights",
+    "psmnet_composition",
     "soft_argmin_disparity",
 ]

@@ -6,7 +6,7 @@ it in the head file (the head's tensors and recipe are copied unchanged): one co
 The composition calibrated is ``EvidentialFusion({"psmnet": branch})`` (outputs ``psmnet`` and
 ``fused``, the same NIG); the scenes are :data:`NUM_SCENES` synthetic scenes of :data:`SCENE_SIZE`
 (the head's training size and disparity range, 1-64 px) from seed :data:`SEED`, never used in
-training (the head was trained on seed 8). :func:`~.build_psmnet_model` attaches the calibration.
+training (the head was trained on seed 8). :func:`~.psmnet_composition` attaches the calibration.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from evidential_fusion.checkpoint import CheckpointError, load_safely, save_atom
 from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset
 from evidential_fusion.engine.calibrate import DEFAULT_PIXELS_PER_IMAGE, fit_calibration
 
-from . import build_psmnet_model
+from . import psmnet_composition
 from .checkpoint import BUNDLED_HEAD_PATH, HEAD_FORMAT
 
 SEED = 2104
@@ -55,7 +55,7 @@ def calibrate_head_file(
     payload = load_safely(head, map_location="cpu")
     if not isinstance(payload, dict) or payload.get("format") != HEAD_FORMAT:
         raise CheckpointError(f"{str(head)!r} is not a PSMNet evidence-head file (format {HEAD_FORMAT!r})")
-    model = build_psmnet_model(pretrained=weights or True, head=Path(head), calibrated=False)
+    model = psmnet_composition(pretrained=weights or True, head=Path(head), calibrated=False)
     config = SyntheticSceneConfig(height=size[0], width=size[1], disparity_range=tuple(disparity))
     describe = {"dataset": "SyntheticStereoDataset", "num_scenes": num_scenes, "seed": seed,
                 "size": list(size), "disparity_range": list(disparity)}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 
 from backbones.elfnet.pretrained import DEFAULT_MODEL, export_model, load_model, read_model_file
-from backbones.psmnet import EvidentialPSMNet, build_psmnet_model
+from backbones.psmnet import EvidentialPSMNet, psmnet_composition
 from backbones.psmnet.checkpoint import BUNDLED_HEAD_PATH, load_head_calibration, save_evidence_head
 from evidential_fusion.calibration import OutputCalibration, fit_quantile_recalibration
 
@@ -44,9 +44,9 @@ def test_head_file_calibration_round_trips_and_the_bundled_head_has_one(tmp_path
     assert record == {"note": "test"} and torch.equal(loaded.branches["psmnet"].values,
                                                        calibration.branches["psmnet"].values)
     assert load_head_calibration(save_evidence_head(head, tmp_path / "plain.pt"))[0] is None
-    model = build_psmnet_model(pretrained=False, head=path, max_disp=32)
+    model = psmnet_composition(pretrained=False, head=path, max_disp=32)
     assert model.calibration.outputs == ("psmnet",)
-    assert build_psmnet_model(pretrained=False, head=path, calibrated=False, max_disp=32).calibration is None
+    assert psmnet_composition(pretrained=False, head=path, calibrated=False, max_disp=32).calibration is None
     bundled, record = load_head_calibration(BUNDLED_HEAD_PATH)
     assert bundled.outputs == ("psmnet", "fused")
     assert record["data"]["seed"] not in TRAINING_SEEDS | {REPORT_SEED}
