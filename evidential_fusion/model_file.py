@@ -35,6 +35,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .calibration import CALIBRATION_PREFIX, calibration_from_state_dict
 from .checkpoint import CheckpointError, extract_state_dict, load_matching_state_dict, load_safely, save_atomic
 
 MODEL_FILE_FORMAT = "evidential_fusion.model"
@@ -58,7 +59,7 @@ def save_model(model: nn.Module, path: str | os.PathLike, *, name: str | None = 
     if name is None:
         raise ValueError("save_model needs the zoo name of the model: build it with create_model or pass name=")
     config = dict(getattr(model, "model_config", {}) if config is None else config)
-    state = {key: value.detach().to("cpu", dtype) if value.is_floating_point() else value.detach().cpu()
+    state = {key: value.detach().to("cpu", dtype) if _castable(key, value) else value.detach().cpu()
              for key, value in model.state_dict().items()}
     payload = {"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": name,
                "config": _json_safe(config, "configuration"), "state_dict": state,
@@ -84,9 +85,23 @@ def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str,
     return dict(payload)
 
 
+def _castable(key: str, value: Tensor) -> bool:
+    """Floating weights change precision in a file; a post-hoc calibration's maps keep theirs (float64:
+    their tail knots would merge in lower precision)."""
+    return value.is_floating_point() and not key.startswith(CALIBRATION_PREFIX)
+
+
 def float_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    """The state dict with its floating tensors in float32."""
-    return {key: value.float() if value.is_floating_point() else value for key, value in state.items()}
+    """The state dict with its floating weights in float32 (calibration maps as stored)."""
+    return {key: value.float() if _castable(key, value) else value for key, value in state.items()}
+
+
+def _load_into(model: nn.Module, state: Mapping[str, Tensor], what: str) -> None:
+    """Strict load, with the post-hoc calibration the state carries attached to the model first."""
+    calibration = calibration_from_state_dict(state)
+    if calibration is not None:
+        model.calibration = calibration
+    load_matching_state_dict(model, float_state(state), what=what)
 
 
 def load_model_file(path: str | os.PathLike, payload: Any = None) -> tuple[nn.Module, dict[str, Any]]:
@@ -97,7 +112,7 @@ def load_model_file(path: str | os.PathLike, payload: Any = None) -> tuple[nn.Mo
 
     payload = check_model_file_payload(load_safely(path) if payload is None else payload, path)
     model = build_from_spec(payload["model"], **payload["config"])
-    load_matching_state_dict(model, float_state(payload["state_dict"]), what=f"model file {path}")
+    _load_into(model, payload["state_dict"], f"model file {path}")
     return model.eval(), dict(payload.get("metadata", {}))
 
 
@@ -109,5 +124,5 @@ def load_weights_file(model: nn.Module, path: str | os.PathLike) -> nn.Module:
         state = check_model_file_payload(payload, path)["state_dict"]
     else:
         state = {key.removeprefix("module."): value for key, value in extract_state_dict(payload).items()}
-    load_matching_state_dict(model, float_state(state), what=f"checkpoint {path}")
+    _load_into(model, state, f"checkpoint {path}")
     return model

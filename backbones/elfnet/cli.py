@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from evidential_fusion.baselines import sgbm_disparity
+from evidential_fusion.calibration import set_calibration_enabled
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.compose import (
     CHECKPOINTING_CHOICES,
@@ -139,7 +140,17 @@ def _register_branches() -> None:
 
 
 def build_model(checkpoint: str | None, reference_seed: int | None = None, log: Log | None = print,
-                model: str | None = None) -> nn.Module:
+                model: str | None = None, raw_uncertainty: bool = False) -> nn.Module:
+    """The model to run (see :func:`_build_model`), with its calibration switched off for
+    ``raw_uncertainty``."""
+    built = _build_model(checkpoint, reference_seed, log, model)
+    if raw_uncertainty and set_calibration_enabled(built, False) and log is not None:
+        log("calibration: off (--raw-uncertainty), the raw predictive intervals are reported")
+    return built
+
+
+def _build_model(checkpoint: str | None, reference_seed: int | None, log: Log | None,
+                 model: str | None) -> nn.Module:
     """The model to run. ``model`` (``--model``): a zoo name (``NAME`` or ``NAME.TAG``), a model file or
     ``package.module:function``, with ``checkpoint`` loaded into it when given. Without ``model``, an
     ELFNet: ``checkpoint`` (an official ``.tar``/``.pth``, a model file of this project or an ``elfnet
@@ -225,7 +236,8 @@ def _model_from_spec(spec: str, checkpoint: str | None) -> nn.Module:
         raise UsageError(str(err)) from None
     if not isinstance(model, EvidentialFusion):  # a single branch: the tool runs it as a one-branch fusion
         name = getattr(model, "model_name", "branch")
-        model = EvidentialFusion({name if name.isidentifier() else "branch": model})
+        name = name if name.isidentifier() else "branch"
+        model = EvidentialFusion({name: model}, calibration=getattr(model, "composition_calibration", None))
     return model.eval()
 
 
@@ -285,7 +297,8 @@ def _device(spec: str) -> torch.device:
 
 
 def run_predict(args: argparse.Namespace) -> int:
-    predict_files(lambda: build_model(args.checkpoint, args.reference_seed, model=args.model), args.left,
+    predict_files(lambda: build_model(args.checkpoint, args.reference_seed, model=args.model,
+                                      raw_uncertainty=args.raw_uncertainty), args.left,
                   args.right, args.output,
                   batch_size=args.batch_size, device=args.device, preprocess=elfnet_preprocess,
                   max_uncertainty=args.max_uncertainty, uncertainty_kind=args.uncertainty,
@@ -305,7 +318,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     dataset = PreparedDataset(open_dataset(args), args.scale, args.crop, args.limit)
     if len(dataset) == 0:
         raise UsageError(f"dataset {args.dataset} holds no sample")
-    model = build_model(args.checkpoint, args.reference_seed, model=args.model)
+    model = build_model(args.checkpoint, args.reference_seed, model=args.model,
+                                      raw_uncertainty=args.raw_uncertainty)
     scale = args.scale
     references = {"sgbm": lambda s: sgbm_disparity(s.left, s.right, MAX_DISPARITY * scale)} if args.sgbm else None
     result = evaluate(model, dataset, _evaluation_config(args), preprocess=elfnet_preprocess, device=device,
@@ -347,7 +361,8 @@ def run_demo(args: argparse.Namespace) -> int:
     if problems:
         raise UsageError(problems[0])
     height, width = max(1, round(500 * args.scale)), max(1, round(741 * args.scale))
-    model = build_model(args.checkpoint, args.reference_seed, model=args.model).to(device).eval()
+    model = build_model(args.checkpoint, args.reference_seed, model=args.model,
+                                      raw_uncertainty=args.raw_uncertainty).to(device).eval()
     if not args.no_memory_check:
         check_inference_memory(model, height, width, device=device, what=f"the demo pair at --scale {args.scale:g}",
                                current_scale=args.scale)
@@ -461,6 +476,8 @@ def run_train(args: argparse.Namespace) -> int:
         model = build_model(None, 0 if args.reference_seed is None else args.reference_seed)
     else:
         model = build_untrained_model(args.seed)
+    if getattr(model, "calibration", None) is not None:  # training invalidates a post-hoc calibration
+        model.calibration = None
     set_gradient_checkpointing(model, args.gradient_checkpointing)
     augmentation = _pad_small_training_samples(args, model, augmentation)
     objective = objective or build_objective(args.loss)
@@ -529,6 +546,10 @@ def _add_model_options(parser: argparse.ArgumentParser, model_option: bool = Tru
                        help="instead of the default model: the deterministic (untrained) reference weights "
                        "of this seed")
     group.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
+    if model_option:
+        group.add_argument("--raw-uncertainty", action="store_true",
+                           help="ignore the model's post-hoc calibration: report the raw predictive intervals, "
+                           "coverage and NLL (disparities, variances and rankings are the same either way)")
     group.add_argument("--no-memory-check", action="store_true",
                        help="run even when the estimated peak memory exceeds the free memory")
 
@@ -555,13 +576,28 @@ def build_parser() -> argparse.ArgumentParser:
                                      "Without --checkpoint the commands run the project's default model "
                                      "(ELFNet-lite trained on synthetic scenes); --reference-seed 0 gives the "
                                      "untrained reference weights.")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="{predict,evaluate,demo,train}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="{predict,evaluate,demo,train,calibrate}")
 
     _add_predict_command(commands)
     _add_evaluate_command(commands)
     _add_demo_command(commands)
     _add_train_command(commands)
+    _add_calibrate_command(commands)
     return parser
+
+
+def _add_calibrate_command(commands: Any) -> None:
+    """The ``calibrate`` sub-command: fit a model file's post-hoc calibration on held-out synthetic scenes."""
+    from .calibrate import add_arguments
+
+    add_arguments(commands.add_parser("calibrate", help="fit the post-hoc calibration of a model file on held-out "
+                                      "synthetic scenes and store it in the file (weights unchanged)"))
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from .calibrate import run
+
+    return run(args, command="elfnet calibrate " + " ".join(sys.argv[2:]))
 
 
 def _add_predict_command(commands: Any) -> None:
@@ -650,7 +686,8 @@ def _add_train_command(commands: Any) -> None:
     _add_model_options(train_cmd, model_option=False)
 
 
-_COMMANDS = {"predict": run_predict, "evaluate": run_evaluate, "demo": run_demo, "train": run_train}
+_COMMANDS = {"predict": run_predict, "evaluate": run_evaluate, "demo": run_demo, "train": run_train,
+             "calibrate": run_calibrate}
 _USER_ERRORS = (UsageError, CheckpointError, FileNotFoundError, DataFormatError, MissingOptionalDependencyError,
                 NotADirectoryError, PermissionError, MemoryBudgetError, NonFiniteOutputError, NoGroundTruthError,
                 StereoInputError, BackboneRegistryError)

@@ -41,7 +41,9 @@ def build_elfnet_lite_model(pcwnet: Mapping[str, Any] | None = None,
 def load_elfnet_file(model: EvidentialFusion, path: str) -> EvidentialFusion:
     """Any file the ``elfnet`` commands take (an official ``.tar``/``.pth``, a model file, an ``elfnet
     train`` checkpoint), loaded into ``model`` (whose configuration it must fit)."""
-    model.load_state_dict(load_any(path).state_dict())
+    loaded = load_any(path)
+    model.calibration = loaded.calibration  # None, or the file's post-hoc calibration
+    model.load_state_dict(loaded.state_dict())
     return model
 
 

@@ -11,7 +11,7 @@ from typing import Any
 from evidential_fusion.zoo import WeightSet, register_model, register_weights
 
 from . import build_psmnet
-from .checkpoint import BUNDLED_HEAD_PATH, load_evidence_head, load_official_weights
+from .checkpoint import BUNDLED_HEAD_PATH, load_evidence_head, load_head_calibration, load_official_weights
 from .model import EvidentialPSMNet
 from .weights import SDIST_REQUIREMENT, SDIST_SHA256, WEIGHTS_MEMBER, WEIGHTS_SHA256, fetch_kitti2015_weights
 
@@ -24,6 +24,9 @@ def build_psmnet_model(**config: Any) -> EvidentialPSMNet:
 def _load_kitti2015(model: EvidentialPSMNet) -> None:
     load_official_weights(model.psmnet, fetch_kitti2015_weights())
     load_evidence_head(model.evidence_head, BUNDLED_HEAD_PATH)
+    # The head file's calibration is for EvidentialFusion({"psmnet": branch}); kept beside the branch, not
+    # as a submodule, so that the branch's state dict stays the checkpoints' layout.
+    model.__dict__["composition_calibration"] = load_head_calibration()[0]
 
 
 register_model("psmnet", build_psmnet_model,

@@ -49,7 +49,7 @@ def tiny(monkeypatch):
     """Replace the (slow) ELFNet build by the tiny model; records each build."""
     built = []
 
-    def fake_build_model(checkpoint, reference_seed=None, log=print, model=None):
+    def fake_build_model(checkpoint, reference_seed=None, log=print, model=None, raw_uncertainty=False):
         built.append((checkpoint, reference_seed))
         return tiny_elfnet(0 if reference_seed is None else reference_seed)
 

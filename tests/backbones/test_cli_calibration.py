@@ -1,0 +1,40 @@
+"""The tool and the calibration: fitted by one command, applied by default, switched off by a flag, and
+kept through the one model-file format."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+
+from backbones.elfnet import cli
+from evidential_fusion import create_model
+from evidential_fusion.model_file import load_model_file, save_model
+
+
+def test_calibrate_command_then_raw_and_calibrated_evaluation(tmp_path, capsys):
+    calibrated = tmp_path / "calibrated.pt"
+    assert cli.main(["calibrate", "--checkpoint", "default", "--output", str(calibrated), "--num-scenes", "2",
+                     "--size", "128x160", "--pixels-per-image", "4000"]) == 0
+    reports = {}
+    for flag in ([], ["--raw-uncertainty"]):
+        out = tmp_path / ("raw" if flag else "calibrated")
+        assert cli.main(["evaluate", "--checkpoint", str(calibrated), "--scale", "0.25", "-o", str(out), "--no-plots",
+                         "--device", "cpu", *flag]) == 0
+        reports[bool(flag)] = json.loads((out / "metrics.json").read_text())["outputs"]["fused"]["pooled"]
+    calibrated_run, raw_run = reports[False], reports[True]
+    assert calibrated_run["epe"] == raw_run["epe"]
+    assert calibrated_run["aleatoric/ause"] == raw_run["aleatoric/ause"]
+    assert calibrated_run["coverage_0.9"] != raw_run["coverage_0.9"]  # the calibration is applied by default
+    assert "calibration: off (--raw-uncertainty)" in capsys.readouterr().out
+
+
+def test_model_files_keep_the_calibration_exactly(tmp_path):
+    model = create_model("elfnet_lite.synthetic")
+    assert model.calibration is not None
+    path = save_model(model, tmp_path / "lite.pt")
+    again, _ = load_model_file(path)
+    ours, theirs = model.calibration.state_dict(), again.calibration.state_dict()
+    assert ours.keys() == theirs.keys()
+    for key in ours:
+        assert theirs[key].dtype == ours[key].dtype == torch.float64 and torch.equal(theirs[key], ours[key]), key
