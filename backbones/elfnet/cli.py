@@ -302,7 +302,8 @@ def run_predict(args: argparse.Namespace) -> int:
                   args.right, args.output,
                   batch_size=args.batch_size, device=args.device, preprocess=elfnet_preprocess,
                   max_uncertainty=args.max_uncertainty, uncertainty_kind=args.uncertainty,
-                  max_disparity=args.max_disparity_color, scale=args.scale, memory_check=not args.no_memory_check)
+                  max_disparity=args.max_disparity_color, scale=args.scale, interval=args.interval,
+                  memory_check=not args.no_memory_check)
     return 0
 
 
@@ -613,6 +614,9 @@ def _add_predict_command(commands: Any) -> None:
                          help="confidence filter: pixels whose uncertainty is above this are marked invalid")
     predict.add_argument("--uncertainty", choices=UNCERTAINTY_KINDS, default="variance",
                          help="uncertainty the filter uses (variance = aleatoric + epistemic)")
+    predict.add_argument("--interval", type=float, default=None, metavar="LEVEL",  # checked with the inputs
+                         help="also write the bounds of the central predictive interval of this probability "
+                         "(e.g. 0.9), calibrated when the model carries a calibration")
     predict.add_argument("--max-disparity-color", type=float, default=None, metavar="PX",
                          help="top of the disparity colour scale (default: each map's maximum)")
     _add_model_options(predict)

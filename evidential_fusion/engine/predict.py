@@ -47,6 +47,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from evidential_fusion.calibration import FUSED as FUSED_OUTPUT
+from evidential_fusion.calibration import interval_maps
 from evidential_fusion.compose import check_finite
 from evidential_fusion.data.errors import DataFormatError
 from evidential_fusion.data.image_io import image_header, read_rgb
@@ -328,6 +330,7 @@ class PairPrediction:
     aleatoric: np.ndarray
     epistemic: np.ndarray
     keep: np.ndarray
+    interval: tuple[np.ndarray, np.ndarray] | None = None  # (low, high) of the central predictive interval
 
     @property
     def variance(self) -> np.ndarray:
@@ -345,9 +348,12 @@ def confidence_mask(aleatoric: np.ndarray, epistemic: np.ndarray, max_uncertaint
     return np.isfinite(value) & (value <= max_uncertainty)
 
 
-def output_names(name: str) -> dict[str, str]:
-    """Output kind → file name for the pair ``name``."""
-    return {
+def output_names(name: str, interval: float | None = None) -> dict[str, str]:
+    """Output kind → file name for the pair ``name`` (with ``interval``, e.g. 0.9, its bounds too)."""
+    bounds = {} if interval is None else {
+        f"interval_{side}_{kind}": f"{name}_interval{100 * interval:g}_{side}.{kind}"
+        for side in ("low", "high") for kind in ("pfm", "npy")}
+    return bounds | {
         "disparity_pfm": f"{name}_disp.pfm",
         "disparity_png16": f"{name}_disp.png",
         "disparity_color": f"{name}_disp_color.png",
@@ -360,7 +366,8 @@ def output_names(name: str) -> dict[str, str]:
     }
 
 
-def encode_prediction(prediction: PairPrediction, name: str, max_disparity: float | None = None) -> dict[str, bytes]:
+def encode_prediction(prediction: PairPrediction, name: str, max_disparity: float | None = None,
+                      interval: float | None = None) -> dict[str, bytes]:
     """File name → bytes of every output of one pair (see the module docstring)."""
     disparity = prediction.disparity.astype(np.float32)
     keep = prediction.keep & np.isfinite(disparity)
@@ -377,6 +384,12 @@ def encode_prediction(prediction: PairPrediction, name: str, max_disparity: floa
         contents[names[f"{kind}_pfm"]] = encode_pfm(values)
         contents[names[f"{kind}_npy"]] = encode_npy(values)
         contents[names[f"{kind}_color"]] = encode_png(colorize_uncertainty(values))
+    if interval is not None and prediction.interval is not None:
+        bounds = output_names(name, interval)
+        for side, values in zip(("low", "high"), prediction.interval):
+            values = values.astype(np.float32)
+            contents[bounds[f"interval_{side}_pfm"]] = encode_pfm(values)
+            contents[bounds[f"interval_{side}_npy"]] = encode_npy(values)
     return contents
 
 
@@ -402,11 +415,22 @@ def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
     return max(1, round(height * scale)), max(1, round(width * scale))
 
 
+@dataclass(frozen=True)
+class ModelMaps:
+    """What :func:`run_model` returns: (B, H, W) float32 maps, the interval bounds, the model time."""
+
+    disparity: np.ndarray
+    aleatoric: np.ndarray
+    epistemic: np.ndarray
+    interval: tuple[np.ndarray, np.ndarray] | None
+    seconds: float
+
+
 @torch.inference_mode()
 def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: torch.device,
-              preprocess: ImagePreprocess = imagenet_preprocess,
-              scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Fused δ, aleatoric and epistemic maps of a batch of pairs.
+              preprocess: ImagePreprocess = imagenet_preprocess, scale: float = 1.0,
+              interval: float | None = None) -> ModelMaps:
+    """Fused δ, aleatoric and epistemic maps of a batch of pairs (and the bounds of a central interval).
 
     Args:
         model: an evidential model whose output has ``.fused`` (a NIG with (B, H, W) fields), e.g.
@@ -414,8 +438,10 @@ def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: tor
         left, right: (B, H, W, 3) uint8 RGB.
         scale: run the model on the pair resized by this factor; the maps come back at (H, W), the
             disparity divided by ``scale`` and the variances by ``scale²``.
+        interval: also the central predictive interval of this probability (e.g. 0.9) of the fused
+            output, recalibrated when the model carries a calibration.
     Returns:
-        (disparity, aleatoric, epistemic) float32 (B, H, W) NumPy arrays and the model time in seconds.
+        :class:`ModelMaps`: float32 (B, H, W) NumPy arrays and the model time in seconds.
 
     Raises:
         NonFiniteOutputError: the model produced NaN/Inf (naming the branch, for a composition).
@@ -434,12 +460,16 @@ def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: tor
     elapsed = time.perf_counter() - started
     fused = output.fused.float()
     check_finite("the model's fused output", fused)
-    maps = [value[:, : run_size[0], : run_size[1]].detach().cpu().numpy().astype(np.float32)
-            for value in (fused.delta, fused.aleatoric, fused.epistemic)]
+    fields = [fused.delta, fused.aleatoric, fused.epistemic]
+    if interval is not None:
+        fields += list(interval_maps(output, FUSED_OUTPUT, interval))
+    maps = [value[:, : run_size[0], : run_size[1]].detach().cpu().numpy().astype(np.float32) for value in fields]
     if run_size != (height, width):
         factor = width / run_size[1]
-        maps = [_resize_maps(m, (height, width), f) for m, f in zip(maps, (factor, factor**2, factor**2))]
-    return maps[0], maps[1], maps[2], elapsed
+        factors = (factor, factor**2, factor**2, factor, factor)
+        maps = [_resize_maps(m, (height, width), f) for m, f in zip(maps, factors)]
+    bounds = (maps[3], maps[4]) if interval is not None else None
+    return ModelMaps(maps[0], maps[1], maps[2], bounds, elapsed)
 
 
 def plan_batches(pairs: Sequence[StereoPairFiles], sizes: Mapping[str, tuple[int, int]],
@@ -463,6 +493,7 @@ def validate_prediction_inputs(
     max_uncertainty: float | None = None,
     uncertainty_kind: str = "variance",
     scale: float = 1.0,
+    interval: float | None = None,
 ) -> tuple[list[StereoPairFiles], dict[str, tuple[int, int]], torch.device]:
     """Check every input of :func:`predict_files` (images by their headers only) and write nothing.
 
@@ -482,6 +513,8 @@ def validate_prediction_inputs(
         problems.append(f"batch size must be >= 1, got {batch_size}")
     if not (math.isfinite(scale) and scale > 0):
         problems.append(f"the scale must be a number > 0, got {scale}")
+    if interval is not None and not 0 < interval < 1:
+        problems.append(f"the interval level must be a probability strictly between 0 and 1 (e.g. 0.9), got {interval}")
     torch_device = torch.device("cpu")
     try:
         torch_device = resolve_device(device)
@@ -501,7 +534,8 @@ def validate_prediction_inputs(
         problems += err.problems
     else:
         out = Path(output_dir)
-        problems += destination_problems([out / name for pair in pairs for name in output_names(pair.name).values()])
+        problems += destination_problems([out / name for pair in pairs
+                                          for name in output_names(pair.name, interval).values()])
     if problems:
         raise PredictionInputError(problems)
     return pairs, sizes, torch_device
@@ -553,6 +587,7 @@ def predict_files(
     uncertainty_kind: str = "variance",
     max_disparity: float | None = None,
     scale: float = 1.0,
+    interval: float | None = None,
     memory_check: bool = True,
     log: Log | None = print,
     progress: bool = True,
@@ -571,6 +606,9 @@ def predict_files(
         max_uncertainty: confidence filter threshold (px²) on ``uncertainty_kind``; None = no filter.
         max_disparity: top of the disparity colour scale (default: each map's largest value).
         scale: run the model on each pair resized by this factor (outputs at the input size).
+        interval: also write the bounds of the fused central predictive interval of this probability
+            (``NAME_interval90_low/high`` .pfm/.npy for 0.9), recalibrated when the model carries a
+            calibration: the maps whose meaning calibration fixes.
         memory_check: refuse (:class:`~.memory.MemoryBudgetError`) a batch whose estimated peak memory
             exceeds the free memory, before any image is decoded.
         log: where notices and the closing line go (None: silent).
@@ -584,7 +622,7 @@ def predict_files(
     started = time.perf_counter()
     pairs, sizes, torch_device = validate_prediction_inputs(
         left, right, output_dir, batch_size=batch_size, device=device, max_uncertainty=max_uncertainty,
-        uncertainty_kind=uncertainty_kind, scale=scale)
+        uncertainty_kind=uncertainty_kind, scale=scale, interval=interval)
     if not isinstance(model, nn.Module):
         model = model()
 
@@ -604,11 +642,13 @@ def predict_files(
     for batch in batches:
         lefts = np.stack([read_rgb(p.left) for p in batch])
         rights = np.stack([read_rgb(p.right) for p in batch])
-        disparity, aleatoric, epistemic, seconds = run_model(model, lefts, rights, torch_device, preprocess, scale)
+        maps = run_model(model, lefts, rights, torch_device, preprocess, scale, interval)
+        disparity, aleatoric, epistemic, seconds = maps.disparity, maps.aleatoric, maps.epistemic, maps.seconds
         for index, pair in enumerate(batch):
             keep = confidence_mask(aleatoric[index], epistemic[index], max_uncertainty, uncertainty_kind)
-            prediction = PairPrediction(disparity[index], aleatoric[index], epistemic[index], keep)
-            contents = encode_prediction(prediction, pair.name, max_disparity)
+            bounds = None if maps.interval is None else (maps.interval[0][index], maps.interval[1][index])
+            prediction = PairPrediction(disparity[index], aleatoric[index], epistemic[index], keep, bounds)
+            contents = encode_prediction(prediction, pair.name, max_disparity, interval)
             report.files[pair.name] = write_files_atomically({out / n: c for n, c in contents.items()})
             report.model_seconds[pair.name] = seconds / len(batch)
             done += 1

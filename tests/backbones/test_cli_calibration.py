@@ -38,3 +38,30 @@ def test_model_files_keep_the_calibration_exactly(tmp_path):
     assert ours.keys() == theirs.keys()
     for key in ours:
         assert theirs[key].dtype == ours[key].dtype == torch.float64 and torch.equal(theirs[key], ours[key]), key
+
+
+def test_predict_writes_calibrated_interval_bounds(tmp_path):
+    import numpy as np
+
+    from evidential_fusion.data import load_sample
+    from evidential_fusion.data.image_io import write_rgb
+    from evidential_fusion.data.pfm import read_pfm
+    from evidential_fusion.data.resize import rescale_sample
+
+    pair = rescale_sample(load_sample("motorcycle"), 0.25)
+    write_rgb(tmp_path / "left.png", pair.left)
+    write_rgb(tmp_path / "right.png", pair.right)
+    bounds = {}
+    for flag in ([], ["--raw-uncertainty"]):
+        out = tmp_path / ("raw" if flag else "calibrated")
+        assert cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "-o", str(out),
+                         "--interval", "0.9", "--device", "cpu", *flag]) == 0
+        low, high = (read_pfm(out / f"left_interval90_{side}.pfm")[0] for side in ("low", "high"))
+        disparity = read_pfm(out / "left_disp.pfm")[0]
+        assert (low < disparity).all() and (disparity < high).all()
+        np.testing.assert_array_equal(np.load(out / "left_interval90_low.npy"), low)
+        bounds[bool(flag)] = (low, high, disparity)
+    np.testing.assert_array_equal(bounds[False][2], bounds[True][2])  # the same disparity
+    assert not np.array_equal(bounds[False][1], bounds[True][1])  # other bounds
+    assert cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "-o", str(tmp_path / "x"),
+                     "--interval", "1.5"]) == 2
