@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from backbones.psmnet import EvidentialPSMNet, build_psmnet, load_evidence_head
+from backbones.psmnet.checkpoint import load_head_calibration
 from backbones.psmnet.model import pad_top_right
 from backbones.psmnet.train_head import HeadRecipe, train_evidence_head
 from evidential_fusion import EvidentialFusion, create_backbone, moe_nig, register_backbone
@@ -81,7 +82,12 @@ def build_model(args: argparse.Namespace) -> tuple[EvidentialFusion, dict]:
         checkpoint = None if args.elfnet_checkpoint == "default" else args.elfnet_checkpoint
         elfnet = build_elfnet_model(checkpoint)  # "default": the project's shipped ELFNet-lite
         branches = {"pcwnet": elfnet.pcwnet, "sttr": elfnet.sttr, "psmnet": branch}
-    return EvidentialFusion(branches), report
+    # The shipped head file carries a calibration of PSMNet's predictive (fitted on synthetic scenes);
+    # in a larger fusion only PSMNet's own map applies. A retrained head has none.
+    calibration = None if args.train else load_head_calibration()[0]
+    if calibration is not None and len(branches) > 1:
+        calibration = calibration.subset(["psmnet"])
+    return EvidentialFusion(branches, calibration=calibration), report
 
 
 def evaluate_on_motorcycle(model: EvidentialFusion, device: torch.device, scale: float = 1.0) -> dict[str, Any]:
