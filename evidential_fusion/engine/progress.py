@@ -20,6 +20,7 @@ Example:
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Mapping
@@ -38,6 +39,15 @@ def format_duration(seconds: float) -> str:
     hours, rest = divmod(whole, 3600)
     minutes, secs = divmod(rest, 60)
     return f"{hours}:{minutes:02d}:{secs:02d}" if hours else f"{minutes}:{secs:02d}"
+
+
+def _terminal_size(stream: TextIO) -> tuple[int, int]:
+    """(columns, lines) of the terminal behind ``stream``; (0, 0) when it has none or reports none."""
+    try:
+        size = os.get_terminal_size(stream.fileno())
+    except (AttributeError, OSError, ValueError):
+        return 0, 0
+    return size.columns, size.lines
 
 
 def _metric_text(metrics: Mapping[str, Any], keys: tuple[str, ...], separator: str) -> str:
@@ -82,8 +92,10 @@ class ProgressDisplay:
         self._last_tenth = self.initial * 10 // self.total
         self._bar = None
         if self.mode == "bar":
+            sized = min(_terminal_size(self.stream)) > 0  # a terminal that reports 0x0 gets 100x20
             self._bar = tqdm(total=self.total, initial=self.initial, desc=desc or None, unit=unit,
-                             file=self.stream, dynamic_ncols=True, mininterval=0.2, leave=True)
+                             file=self.stream, dynamic_ncols=sized, ncols=None if sized else 100,
+                             nrows=None if sized else 20, mininterval=0.2, leave=True)
 
     def update(self, done: int, metrics: Mapping[str, Any] | None = None) -> None:
         """Record that ``done`` units (in all) are finished, with the latest ``metrics``."""
