@@ -85,3 +85,23 @@ def test_tensorboard_is_optional(tmp_path, monkeypatch):
     assert not board.active
     board.write(1, {"loss": 1.0})
     board.close()
+
+
+def test_progress_bar_draws_on_a_pseudo_terminal_that_reports_no_size():
+    import os
+    import pty
+
+    master, slave = pty.openpty()  # a fresh pseudo-terminal reports 0 columns and 0 rows
+    stream = os.fdopen(slave, "w")
+    try:
+        assert os.get_terminal_size(slave).columns == 0
+        progress = ProgressDisplay(3, desc="train", stream=stream)
+        assert progress.mode == "bar"
+        progress.update(3, {"loss": 0.5})
+        progress.close()
+        stream.flush()
+        drawn = os.read(master, 65536).decode(errors="replace")
+    finally:
+        stream.close()
+        os.close(master)
+    assert "3/3" in drawn and "loss=0.5" in drawn
