@@ -191,6 +191,14 @@ def create_model(name: str, pretrained: bool | None = None, checkpoint_path: str
 
     The model gets ``model_name``, ``model_tag`` and ``model_config`` attributes (what
     :mod:`evidential_fusion.model_file` saves to rebuild it).
+
+    Example:
+        >>> import torch
+        >>> _ = register_model("doc_linear", lambda width=2: torch.nn.Linear(width, 1))
+        >>> model = create_model("doc_linear", width=5)
+        >>> model.in_features, model.model_name, model.model_config
+        (5, 'doc_linear', {'width': 5})
+        >>> unregister_model("doc_linear")
     """
     base, tag = split_name(name)
     if base not in _models and base not in _model_entry_points() and base in list_backbones():
@@ -265,7 +273,15 @@ def _remember(model: nn.Module, name: str, tag: str | None, config: Mapping[str,
 
 def list_models(pattern: str = "*", pretrained: bool = False) -> list[str]:
     """Sorted model names matching a shell-style ``pattern`` (registered ones, entry points, and the
-    registered backbones); with ``pretrained=True`` one ``name.tag`` per weight set instead."""
+    registered backbones); with ``pretrained=True`` one ``name.tag`` per weight set instead.
+
+    Example:
+        >>> import torch
+        >>> _ = register_model("doc_listed", lambda: torch.nn.Identity())
+        >>> list_models("doc_list*")
+        ['doc_listed']
+        >>> unregister_model("doc_listed")
+    """
     if pretrained:
         for name in _model_entry_points():
             if name not in _models:

@@ -1,7 +1,6 @@
 """The public core API carries runnable examples, and the test command runs them."""
 
 import doctest
-from pathlib import Path
 
 import pytest
 
@@ -10,7 +9,7 @@ import evidential_fusion as ef
 PUBLIC_WITH_EXAMPLES = [
     ef.NIG, ef.StudentTPredictive, ef.UncertaintyDecomposition, ef.uncertainty_decomposition, ef.moe_nig, ef.MoNIG,
     ef.NIGActivation, ef.NIGHead, ef.CostVolumeNIGHead, ef.EvidentialLoss, ef.nig_nll, ef.evidence_regularizer,
-    ef.register_backbone, ef.EvidentialFusion,
+    ef.register_backbone, ef.EvidentialFusion, ef.create_model, ef.list_models,
 ]
 
 
@@ -21,8 +20,6 @@ def test_public_api_has_an_example(obj):
     assert "Example:" in obj.__doc__
 
 
-def test_pytest_runs_the_package_doctests():
-    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
-    config = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
-    assert "--doctest-modules" in config["addopts"].split()
-    assert "evidential_fusion" in config["testpaths"]
+def test_pytest_runs_the_package_doctests(request):
+    assert request.config.option.doctestmodules  # what this very run does, read from pytest itself
+    assert "evidential_fusion" in request.config.getini("testpaths")
