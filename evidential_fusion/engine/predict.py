@@ -5,9 +5,11 @@
 
 Inputs. ``left``/``right`` are two image files, two folders (pairs are the files with the same name in
 both; other names are an error) or two glob patterns (pairs in sorted order; the counts must agree).
-**Every** input is checked before anything is written: each file exists and decodes as an image, and
-both images of a pair have the same size; the output folder is (or can be made) a writable folder.
-All problems are reported together, one line each, in a :class:`PredictionInputError`.
+**Every** input is checked before anything is written: first from the image headers alone (each file
+exists and is an image, both images of a pair have one size and one colour mode, the output folder is
+or can be made a writable folder, no output name is taken by a folder) and, once the estimated memory
+of the largest batch is known to fit, by decoding every image once. All problems are reported
+together, one line each, in a :class:`PredictionInputError`.
 
 Outputs, for a pair named ``NAME`` (the left file's stem), in the output folder:
 
@@ -541,6 +543,17 @@ def validate_prediction_inputs(
     return pairs, sizes, torch_device
 
 
+def _undecodable(pairs: Sequence[StereoPairFiles]) -> list[str]:
+    """One line per image of ``pairs`` whose pixels do not decode."""
+    problems = []
+    for path in dict.fromkeys(p for pair in pairs for p in (pair.left, pair.right)):
+        try:
+            read_rgb(path)
+        except (OSError, DataFormatError) as err:
+            problems.append(_one_line(err))
+    return problems
+
+
 def small_input_note(model: nn.Module, height: int, width: int) -> str | None:
     """The notice for a (height, width) input below the model's ``min_input_size`` (None otherwise):
     such inputs are padded (edge replication) and the outputs cropped back."""
@@ -636,6 +649,9 @@ def predict_files(
         check_inference_memory(model, height, width, batch=len(largest), device=torch_device,
                                what=f"pair {largest[0].name!r}" + (f" at scale {scale:g}" if scale != 1 else ""),
                                current_scale=scale)
+    undecodable = _undecodable(pairs)  # headers can be intact where the pixel data is truncated
+    if undecodable:
+        raise PredictionInputError(undecodable)
     _note_small_inputs(model, sizes, scale, log)
     bar = ProgressDisplay(len(pairs), desc="predict", unit="pair", keys=(), enabled=progress, plain_lines=False)
     done = 0

@@ -266,3 +266,16 @@ def test_device_resolution():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="CUDA is not available"):
             resolve_device("cuda")
+
+
+def test_a_truncated_image_with_an_intact_header_stops_the_run_before_any_write(tmp_path):
+    for side, offset in (("L", 0), ("R", 1)):
+        (tmp_path / side).mkdir()
+        for name, seed in (("a", 0), ("b", 2)):
+            write_rgb(tmp_path / side / f"{name}.png", random_image(16, 16, seed + offset))
+    whole = (tmp_path / "L" / "b.png").read_bytes()
+    (tmp_path / "L" / "b.png").write_bytes(whole[: len(whole) // 2])  # the header says 16x16, the pixels stop
+    with pytest.raises(PredictionInputError) as caught:
+        predict_files(pixel_model(), tmp_path / "L", tmp_path / "R", tmp_path / "out", device="cpu", log=None)
+    assert len(caught.value.problems) == 1 and "b.png" in caught.value.problems[0]
+    assert not (tmp_path / "out").exists()  # pair "a" was fine, but nothing is written
