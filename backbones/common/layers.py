@@ -122,6 +122,15 @@ def upconv_bn_3d(in_channels: int, out_channels: int, fold: bool = True) -> Conv
     return ConvBN(deconv, nn.BatchNorm3d(out_channels), fold)
 
 
+def residual_unit(x: Tensor, body: Callable[[Tensor], Tensor], shortcut: nn.Module | None,
+                  after: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+    """``after(body(x) + shortcut(x))``: the residual unit of every ResNet-style basic block here, whatever
+    its layers are called (the identity shortcut when ``shortcut`` is None, nothing after the sum when
+    ``after`` is None). Shapes: those of ``body``'s output."""
+    out = body(x) + (x if shortcut is None else shortcut(x))
+    return out if after is None else after(out)
+
+
 class BasicBlock(nn.Module):
     """Residual block of PSMNet and PCWNet: ``conv2(conv1(x)) + shortcut(x)``, no activation after the sum.
 
@@ -151,8 +160,7 @@ class BasicBlock(nn.Module):
             self.downsample = conv_bn_2d(in_channels, out_channels, 1, stride, fold=fold)
 
     def forward(self, x: Tensor) -> Tensor:
-        shortcut = x if self.downsample is None else self.downsample(x)
-        return self.conv2(self.conv1(x)) + shortcut
+        return residual_unit(x, lambda inp: self.conv2(self.conv1(inp)), self.downsample)
 
 
 def residual_stage(

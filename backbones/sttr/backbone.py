@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.layers import residual_unit
+
 from .layers import PairBatchNorm2d, conv3x3
 
 SPP_POOL_SIZES = (16, 8, 4, 2)
@@ -32,7 +34,9 @@ def conv_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> list[n
 
 
 class BasicBlock(nn.Module):
-    """ResNet basic block (two 3×3 convs) with per-pair BatchNorm; (2B, Cin, H, W) → (2B, C, H/s, W/s)."""
+    """ResNet basic block (two 3×3 convs) with per-pair BatchNorm and a ReLU after the sum, in the official
+    STTR key layout (``conv1``, ``bn1``, ``conv2``, ``bn2``, ``downsample.{0,1}``); the unit itself is
+    :func:`~backbones.common.layers.residual_unit`. (2B, Cin, H, W) → (2B, C, H/s, W/s)."""
 
     def __init__(self, in_channels: int, channels: int, stride: int = 1) -> None:
         super().__init__()
@@ -49,10 +53,10 @@ class BasicBlock(nn.Module):
             )
 
     def forward(self, x: Tensor) -> Tensor:
-        shortcut = x if self.downsample is None else self.downsample(x)
-        out = self.relu(self.bn1(self.conv1(x)))
-        out = self.bn2(self.conv2(out))
-        return self.relu(out + shortcut)
+        return residual_unit(x, self._body, self.downsample, after=self.relu)
+
+    def _body(self, x: Tensor) -> Tensor:
+        return self.bn2(self.conv2(self.relu(self.bn1(self.conv1(x)))))
 
 
 def residual_stage(in_channels: int, channels: int, blocks: int, stride: int) -> nn.Sequential:

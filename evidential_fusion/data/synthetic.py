@@ -254,62 +254,47 @@ def _build_layers(config: SyntheticSceneConfig, rng: np.random.Generator) -> lis
 
 
 # ----------------------------------------------------------------------------- rendering
-def _render_left(layers, height, width):
+def _render(layers, height, width, right_view: bool):
+    """One view by z-buffer: each layer paints the pixels it covers where it is nearer (larger
+    disparity) than what is there. Returns (image, disparity, surface ids)."""
     image = np.zeros((height, width, 3), dtype=np.float32)
     depth = np.full((height, width), -np.inf)
     ids = np.full((height, width), -1, dtype=np.int32)
     columns = np.arange(width, dtype=np.float64)
     for index, layer in enumerate(layers):
-        finite = np.isfinite(layer.lo)
-        c0 = max(0, math.ceil(layer.lo[finite].min()))
-        c1 = min(width - 1, math.floor(layer.hi[finite].max()))
+        lo, hi = layer.right_interval() if right_view else (layer.lo, layer.hi)
+        finite = np.isfinite(lo)
+        c0 = max(0, math.ceil(lo[finite].min()))
+        c1 = min(width - 1, math.floor(hi[finite].max()))
         if c0 > c1:
             continue
         rows = slice(layer.row0, layer.row0 + layer.lo.shape[0])
         xs = columns[None, c0:c1 + 1]
         ys = layer.rows[:, None]
-        covered = (layer.lo[:, None] <= xs) & (xs <= layer.hi[:, None])
-        disparity = layer.a + layer.b * xs + layer.c * ys
-        update = covered & (disparity > depth[rows, c0:c1 + 1])
-        np.copyto(depth[rows, c0:c1 + 1], disparity, where=update)
-        np.copyto(ids[rows, c0:c1 + 1], index, where=update)
-        patch = layer.texture[:, c0 - layer.tex_col0:c1 + 1 - layer.tex_col0]
-        np.copyto(image[rows, c0:c1 + 1], patch, where=update[:, :, None])
-    return image, depth, ids
-
-
-def _render_right(layers, height, width):
-    image = np.zeros((height, width, 3), dtype=np.float32)
-    depth = np.full((height, width), -np.inf)
-    ids = np.full((height, width), -1, dtype=np.int32)
-    columns = np.arange(width, dtype=np.float64)
-    for index, layer in enumerate(layers):
-        rlo, rhi = layer.right_interval()
-        finite = np.isfinite(rlo)
-        c0 = max(0, math.ceil(rlo[finite].min()))
-        c1 = min(width - 1, math.floor(rhi[finite].max()))
-        if c0 > c1:
-            continue
-        n_rows = layer.lo.shape[0]
-        rows = slice(layer.row0, layer.row0 + n_rows)
-        xr = columns[None, c0:c1 + 1]
-        ys = layer.rows[:, None]
-        covered = (rlo[:, None] <= xr) & (xr <= rhi[:, None])
-        x_left = (xr + layer.a + layer.c * ys) / (1 - layer.b)
+        covered = (lo[:, None] <= xs) & (xs <= hi[:, None])
+        x_left = (xs + layer.a + layer.c * ys) / (1 - layer.b) if right_view else xs
         disparity = layer.a + layer.b * x_left + layer.c * ys
         update = covered & (disparity > depth[rows, c0:c1 + 1])
         if not update.any():
             continue
         np.copyto(depth[rows, c0:c1 + 1], disparity, where=update)
         np.copyto(ids[rows, c0:c1 + 1], index, where=update)
-        inv = 1.0 / (1 - layer.b)
-        # right pixel (u, v) of the box samples texture column x_left − tex_col0, row v
-        matrix = np.array([[inv, layer.c * inv, (c0 + layer.a + layer.c * layer.row0) * inv - layer.tex_col0],
-                           [0.0, 1.0, 0.0]])
-        patch = cv2.warpAffine(layer.texture, matrix, (c1 - c0 + 1, n_rows),
-                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-        np.copyto(image[rows, c0:c1 + 1], patch.reshape(n_rows, c1 - c0 + 1, 3), where=update[:, :, None])
+        texture_columns = slice(c0 - layer.tex_col0, c1 + 1 - layer.tex_col0)
+        patch = _right_patch(layer, c0, c1) if right_view else layer.texture[:, texture_columns]
+        np.copyto(image[rows, c0:c1 + 1], patch, where=update[:, :, None])
     return image, depth, ids
+
+
+def _right_patch(layer, c0: int, c1: int) -> np.ndarray:
+    """The layer's texture seen in right-view columns c0..c1: right pixel (u, v) of the box samples
+    texture column x_left − tex_col0, row v (an affine map, bilinear)."""
+    n_rows = layer.lo.shape[0]
+    inv = 1.0 / (1 - layer.b)
+    matrix = np.array([[inv, layer.c * inv, (c0 + layer.a + layer.c * layer.row0) * inv - layer.tex_col0],
+                       [0.0, 1.0, 0.0]])
+    patch = cv2.warpAffine(layer.texture, matrix, (c1 - c0 + 1, n_rows),
+                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    return patch.reshape(n_rows, c1 - c0 + 1, 3)
 
 
 def _occlusion(layers, depth, ids, to_right: bool):
@@ -363,8 +348,8 @@ def generate_scene(
     rng = _as_generator(seed)
     layers = _build_layers(config, rng)
     height, width = config.height, config.width
-    left, left_depth, left_ids = _render_left(layers, height, width)
-    right, right_depth, right_ids = _render_right(layers, height, width)
+    left, left_depth, left_ids = _render(layers, height, width, right_view=False)
+    right, right_depth, right_ids = _render(layers, height, width, right_view=True)
     occlusion = _occlusion(layers, left_depth, left_ids, to_right=True)
     occlusion_right = _occlusion(layers, right_depth, right_ids, to_right=False)
     full = np.ones((height, width), dtype=bool)
