@@ -10,7 +10,8 @@ Scores, with :func:`evidential_fusion.engine.evaluate.evaluate` (raw numbers und
   (500×741) and on 16 held-out synthetic scenes (seed 2103, 256×320, disparities 1-64 px).
 
 Seed 2103 is used by nothing else: the calibrations were fitted on seed 2104, the method chosen by
-cross-validation on seeds 2101/2102, the models trained on seeds 0 (ELFNet-lite) and 8 (PSMNet's
+cross-validation on seeds 2101/2102 and 2105-2107
+(``calibration_methods.py --shifted``), the models trained on seeds 0 (ELFNet-lite) and 8 (PSMNet's
 head). Writes ``report.json``, ``report.md`` and ``reliability_motorcycle.png``/``.json`` (every
 ELFNet-lite output and PSMNet on Motorcycle, raw dashed, calibrated solid; ``docs/calibration_reliability.png``
 is this picture). Takes about 10 minutes on two CPU cores (``--synthetic-scenes 0``: Motorcycle only,
@@ -31,23 +32,25 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from backbones.elfnet.cli import demo_sample  # noqa: E402
 from backbones.elfnet.pretrained import DEFAULT_MODEL, load_model  # noqa: E402
 from backbones.psmnet import psmnet_composition  # noqa: E402
 from backbones.psmnet.checkpoint import BUNDLED_HEAD_PATH  # noqa: E402
 from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset, load_sample  # noqa: E402
 from evidential_fusion.engine.evaluate import EvaluationConfig, evaluate  # noqa: E402
 from evidential_fusion.engine.evaluate_plots import plot_reliability_diagram  # noqa: E402
+from evidential_fusion.tool.demo import demo_sample  # noqa: E402
 
 KEYS = ("coverage_error", "coverage_0.5", "coverage_0.9", "coverage_0.95", "nll", "width_0.9")
 UNCHANGED = ("epe", "aleatoric/ause", "epistemic/ause")
 
 
-def rows(result: Any, model_name: str, data_name: str) -> list[dict[str, Any]]:
+def rows(result: Any, model_name: str, data_name: str, model: Any) -> list[dict[str, Any]]:
     out = []
     for output in result.outputs:
         pooled = result.summary[output]["pooled"]
+        recalibration = model.calibration.map_for(output)
         out.append({"model": model_name, "data": data_name, "output": output,
+                    "family": None if recalibration is None else recalibration.family_name,
                     **{f"raw/{k}": pooled.get(f"raw/{k}") for k in KEYS},
                     **{k: pooled.get(k) for k in KEYS}, **{k: pooled.get(k) for k in UNCHANGED},
                     "coverage_error_per_image": result.summary[output]["per_image_mean"].get("coverage_error"),
@@ -106,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                       SyntheticStereoDataset(args.synthetic_scenes, scenes, seed=args.seed))]
     for model_name, model, data_name, data in runs:
         result = evaluate(model, data, config, device="cpu", log=None, dataset_name=data_name)
-        table += rows(result, model_name, data_name)
+        table += rows(result, model_name, data_name, model)
         if data_name.startswith("Motorcycle"):
             output = "psmnet" if model_name.startswith("PSMNet") else "fused"
             reliability[f"{model_name} {output}"] = result.summary[output]["reliability"]

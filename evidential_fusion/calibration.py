@@ -14,6 +14,19 @@ overconfident model's pile-up of PITs near 0 or 1 is resolved) — it takes the 
 held-out PIT values, blended with the identity by a small ε so that it is strictly increasing
 (invertible, with a positive density everywhere).
 
+Two families of R (:data:`FAMILIES`; the map's ``family`` buffer says which one it is):
+
+* ``"quantile"`` — R is the (blended) empirical CDF of u itself: it can widen, narrow, skew and
+  *shift* the predictive, so it also learns a systematic bias of the held-out data (e.g. a network
+  that overestimates the disparity on the calibration scenes);
+* ``"symmetric"`` — R is fitted to the two-sided tail probability τ = 2·min(u, 1 − u): with S the
+  (blended) empirical CDF of τ, R(u) = S(2u)/2 for u ≤ ½ and R(u) = 1 − S(2 − 2u)/2 above, so that
+  R(1 − u) = 1 − R(u) and R(½) = ½. It rescales the width of every central interval (the coverage
+  of the central interval of level p becomes 1 − S(1 − p)) but cannot learn a shift: the median stays
+  at δ. Its central intervals are those the quantile family gives on the symmetrised data (u and
+  1 − u pooled), which is what transfers when the bias of the held-out data is not the bias of the
+  images the model will see.
+
 What calibration changes and what it does not:
 
 * the NIG of every output is left as it is: δ (the disparity), the aleatoric and epistemic maps and
@@ -46,8 +59,12 @@ CALIBRATION_PREFIX = "calibration."
 DEFAULT_KNOTS = 129
 DEFAULT_QUANTILE_KNOTS = 128
 DEFAULT_BLEND = 1e-3
+FAMILIES = ("quantile", "symmetric")  # the code stored in a map's ``family`` buffer is the index
+DEFAULT_FAMILY = "quantile"
 _TAIL_LOGIT = 10.0  # the outermost inner knots sit at sigmoid(±10): 4.5e-5 from 0 and 1
 _BUFFERS = ("knots", "values")
+_FAMILY = "family"
+_SYMMETRY_TOLERANCE = 1e-12
 
 
 def default_knots(num_knots: int = DEFAULT_KNOTS) -> Tensor:
@@ -70,9 +87,15 @@ class QuantileRecalibration(nn.Module):
     Args:
         knots: (K,) increasing, from 0 to 1.
         values: (K,) R at the knots, strictly increasing, from 0 to 1.
+        family: which family of :data:`FAMILIES` the map belongs to; ``"symmetric"`` requires
+            R(1 − u) = 1 − R(u) at the knots (knots and values mirrored about ½, to 1e-12).
+        store_family: keep ``family`` in the state dict (True). A map rebuilt from a state dict
+            written before the field existed (``knots`` and ``values`` only: the quantile family) gets
+            False, so that the state dict it gives back is the one it was read from.
 
     Buffers ``knots`` and ``values`` (float64, so that R is exact near 0 and 1 where the tails
-    live). Inputs of any shape; computed and returned in float64.
+    live) and ``family`` (a 0-d int64 tensor, the index in :data:`FAMILIES`). Inputs of any shape;
+    computed and returned in float64.
 
     Example:
         >>> import torch
@@ -82,9 +105,12 @@ class QuantileRecalibration(nn.Module):
         ([0.4, 0.9], [0.25])
         >>> round(r.log_slope(torch.tensor([0.1], **f64)).exp().item(), 12)
         1.6
+        >>> r.family_name, sorted(r.state_dict())
+        ('quantile', ['family', 'knots', 'values'])
     """
 
-    def __init__(self, knots: Tensor, values: Tensor) -> None:
+    def __init__(self, knots: Tensor, values: Tensor, family: str = DEFAULT_FAMILY, *,
+                 store_family: bool = True) -> None:
         super().__init__()
         knots, values = torch.as_tensor(knots, dtype=torch.float64), torch.as_tensor(values, dtype=torch.float64)
         if knots.dim() != 1 or knots.shape != values.shape or knots.numel() < 2:
@@ -93,8 +119,26 @@ class QuantileRecalibration(nn.Module):
         for name, t in (("knots", knots), ("values", values)):
             if not bool((t[1:] > t[:-1]).all()) or float(t[0]) != 0.0 or float(t[-1]) != 1.0:
                 raise ValueError(f"{name} must increase strictly from 0 to 1")
+        if family not in FAMILIES:
+            raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
+        if family == "symmetric" and not _is_point_symmetric(knots, values):
+            raise ValueError("a symmetric map needs R(1 - u) = 1 - R(u): knots and values mirrored about 1/2")
+        if not store_family and family != DEFAULT_FAMILY:
+            raise ValueError(f"only the {DEFAULT_FAMILY!r} family may be stored without its family field")
         self.register_buffer("knots", knots)
         self.register_buffer("values", values)
+        self.register_buffer(_FAMILY, torch.tensor(FAMILIES.index(family), dtype=torch.int64),
+                             persistent=store_family)
+
+    @property
+    def family_name(self) -> str:
+        """``"quantile"`` or ``"symmetric"`` (see :data:`FAMILIES`)."""
+        return FAMILIES[int(self.family)]
+
+    def clone_map(self) -> QuantileRecalibration:
+        """An independent copy (same knots, values, family and state-dict keys)."""
+        return QuantileRecalibration(self.knots.clone(), self.values.clone(), self.family_name,
+                                     store_family=_FAMILY not in self._non_persistent_buffers_set)
 
     @property
     def num_knots(self) -> int:
@@ -106,7 +150,7 @@ class QuantileRecalibration(nn.Module):
         super()._apply(fn, recurse)
         for name, value in kept.items():
             if value is not None:
-                self._buffers[name] = value.to(device=self._buffers[name].device, dtype=torch.float64)
+                self._buffers[name] = value.to(device=self._buffers[name].device, dtype=value.dtype)
         return self
 
     @staticmethod
@@ -135,15 +179,26 @@ class QuantileRecalibration(nn.Module):
         return torch.log((values[index + 1] - values[index]) / (knots[index + 1] - knots[index]))
 
     def extra_repr(self) -> str:
-        return f"num_knots={self.num_knots}"
+        return f"num_knots={self.num_knots}, family={self.family_name!r}"
+
+
+def _is_point_symmetric(knots: Tensor, values: Tensor) -> bool:
+    """Whether the piecewise-linear map through (knots, values) satisfies R(1 − u) = 1 − R(u)."""
+    return bool(torch.allclose(knots, 1 - knots.flip(0), rtol=0, atol=_SYMMETRY_TOLERANCE)
+                and torch.allclose(values, 1 - values.flip(0), rtol=0, atol=_SYMMETRY_TOLERANCE))
 
 
 def fit_quantile_recalibration(pit: Tensor, num_knots: int = DEFAULT_KNOTS, blend: float = DEFAULT_BLEND,
-                               quantile_knots: int = DEFAULT_QUANTILE_KNOTS) -> QuantileRecalibration:
-    """The map R of held-out PIT values ``pit`` (any shape, in [0, 1]): at the knots x_k —
-    :func:`default_knots` ``(num_knots)`` and the quantiles of ``pit`` at j/``quantile_knots`` —
-    R(x_k) = (1 − blend)·ECDF(x_k) + blend·x_k, where ECDF is the empirical CDF of ``pit`` (knots
-    closer than float64 can separate are merged).
+                               quantile_knots: int = DEFAULT_QUANTILE_KNOTS,
+                               family: str = DEFAULT_FAMILY) -> QuantileRecalibration:
+    """The map R of held-out PIT values ``pit`` (any shape, in [0, 1]).
+
+    ``family="quantile"``: at the knots x_k — :func:`default_knots` ``(num_knots)`` and the quantiles
+    of ``pit`` at j/``quantile_knots`` — R(x_k) = (1 − blend)·ECDF(x_k) + blend·x_k, where ECDF is the
+    empirical CDF of ``pit`` (knots closer than float64 can separate are merged).
+
+    ``family="symmetric"``: the same fit S of the two-sided tail probabilities τ = 2·min(u, 1 − u),
+    mirrored: R(u) = S(2u)/2 on [0, ½] and 1 − S(2 − 2u)/2 on [½, 1] (knots x_k/2 and 1 − x_k/2).
 
     ``blend`` > 0 keeps R strictly increasing (so R⁻¹ and log R' exist everywhere): the recalibrated
     density is never below ``blend`` times the raw one.
@@ -154,12 +209,42 @@ def fit_quantile_recalibration(pit: Tensor, num_knots: int = DEFAULT_KNOTS, blen
         >>> r = fit_quantile_recalibration(pit)
         >>> round(float(r(torch.tensor(0.25))), 2)  # P(u <= 0.25) = P(rand <= 0.5)
         0.5
+        >>> s = fit_quantile_recalibration(pit, family="symmetric")  # cannot learn the skew: R(1/2) = 1/2
+        >>> s.family_name, float(s(torch.tensor(0.5)))
+        ('symmetric', 0.5)
     """
     if not 0.0 < blend < 1.0:
         raise ValueError(f"blend must be in (0, 1), got {blend}")
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
     pit = torch.as_tensor(pit).detach().to(torch.float64).reshape(-1).cpu()
     if pit.numel() == 0 or not bool(((pit >= 0) & (pit <= 1)).all()):
         raise ValueError("quantile recalibration needs at least one PIT value, all in [0, 1]")
+    if family == "symmetric":
+        knots, values = _mirrored(*_fit_ecdf_map(2 * torch.minimum(pit, 1 - pit), num_knots, blend, quantile_knots))
+        return QuantileRecalibration(knots, values, family)
+    return QuantileRecalibration(*_fit_ecdf_map(pit, num_knots, blend, quantile_knots), family)
+
+
+def _mirrored(tail_knots: Tensor, tail_values: Tensor) -> tuple[Tensor, Tensor]:
+    """(knots, values) of R(u) = S(2u)/2 on [0, ½] and 1 − R(1 − u) above, S given by (tail_knots,
+    tail_values) (increasing from 0 to 1). Knots too close to 0 to stay distinct once mirrored next to 1
+    in float64 are merged (the knot ½ stands once)."""
+    left_k, left_v = tail_knots / 2, tail_values / 2
+    right_k, right_v = 1 - left_k, 1 - left_v  # decreasing
+    keep = [0]
+    for i in range(1, left_k.numel()):
+        if right_k[i] < right_k[keep[-1]] and right_v[i] < right_v[keep[-1]]:
+            keep.append(i)
+    if keep[-1] != left_k.numel() - 1:  # the middle point (1/2, 1/2) always stays
+        keep[-1] = left_k.numel() - 1
+    index = torch.tensor(keep)
+    return (torch.cat([left_k[index], right_k[index].flip(0)[1:]]),
+            torch.cat([left_v[index], right_v[index].flip(0)[1:]]))
+
+
+def _fit_ecdf_map(pit: Tensor, num_knots: int, blend: float, quantile_knots: int) -> tuple[Tensor, Tensor]:
+    """(knots, values) of the blended empirical CDF of ``pit`` ((N,) float64 in [0, 1])."""
     ordered = torch.sort(pit).values
     fractions = torch.arange(1, max(quantile_knots, 1), dtype=torch.float64) / max(quantile_knots, 1)
     mass_knots = ordered[(fractions * (ordered.numel() - 1)).round().long()]
@@ -174,7 +259,7 @@ def fit_quantile_recalibration(pit: Tensor, num_knots: int = DEFAULT_KNOTS, blen
     if keep[-1] != knots.numel() - 1:  # the end point (1, 1) always stays
         keep[-1] = knots.numel() - 1
     index = torch.tensor(keep)
-    return QuantileRecalibration(knots[index], values[index])
+    return knots[index], values[index]
 
 
 @dataclass(frozen=True)
@@ -235,8 +320,8 @@ class OutputCalibration(nn.Module):
         >>> import torch
         >>> r = QuantileRecalibration(torch.tensor([0.0, 0.5, 1.0]), torch.tensor([0.0, 0.8, 1.0]))
         >>> calibration = OutputCalibration({"a": r}, fused=QuantileRecalibration(r.knots, r.values))
-        >>> calibration.outputs, sorted(calibration.state_dict())[:2]
-        (('a', 'fused'), ['branches.a.knots', 'branches.a.values'])
+        >>> calibration.outputs, sorted(calibration.state_dict())[:3]
+        (('a', 'fused'), ['branches.a.family', 'branches.a.knots', 'branches.a.values'])
     """
 
     def __init__(self, branches: Mapping[str, QuantileRecalibration] | None = None,
@@ -276,23 +361,24 @@ class OutputCalibration(nn.Module):
         unknown = set(names) - set(self.outputs)
         if unknown:
             raise KeyError(f"no calibration for {sorted(unknown)}; calibrated outputs are {list(self.outputs)}")
-        copy = {n: QuantileRecalibration(m.knots.clone(), m.values.clone())
-                for n in names if (m := self.map_for(n)) is not None}
+        copy = {n: m.clone_map() for n in names if (m := self.map_for(n)) is not None}
         return OutputCalibration({n: m for n, m in copy.items() if n != FUSED}, copy.get(FUSED))
 
     @classmethod
     def from_state_dict(cls, state: Mapping[str, Tensor], prefix: str = "") -> OutputCalibration:
         """Rebuild a calibration from its state-dict entries (keys ``prefix + "branches.<name>.…"`` and
-        ``prefix + "fused.…"``; keys without ``prefix`` are ignored)."""
+        ``prefix + "fused.…"``; keys without ``prefix`` are ignored). Each map has ``knots``, ``values``
+        and ``family``; a map without ``family`` (written before the field existed) is of the quantile
+        family and keeps giving a state dict without it."""
         branches: dict[str, dict[str, Tensor]] = {}
         fused: dict[str, Tensor] = {}
         for key, value in state.items():
             if not key.startswith(prefix):
                 continue
             parts = key[len(prefix):].split(".")
-            if parts[0] == "branches" and len(parts) == 3 and parts[2] in _BUFFERS:
+            if parts[0] == "branches" and len(parts) == 3 and parts[2] in (*_BUFFERS, _FAMILY):
                 branches.setdefault(parts[1], {})[parts[2]] = value
-            elif parts[0] == FUSED and len(parts) == 2 and parts[1] in _BUFFERS:
+            elif parts[0] == FUSED and len(parts) == 2 and parts[1] in (*_BUFFERS, _FAMILY):
                 fused[parts[1]] = value
             else:
                 raise ValueError(f"unexpected calibration entry {key!r}")
@@ -304,7 +390,12 @@ def _map_of(name: str, values: Mapping[str, Tensor]) -> QuantileRecalibration:
     missing = sorted(set(_BUFFERS) - set(values))
     if missing:
         raise ValueError(f"calibration of {name!r} lacks {missing}")
-    return QuantileRecalibration(values["knots"], values["values"])
+    if _FAMILY not in values:
+        return QuantileRecalibration(values["knots"], values["values"], DEFAULT_FAMILY, store_family=False)
+    code = int(values[_FAMILY])
+    if not 0 <= code < len(FAMILIES):
+        raise ValueError(f"calibration of {name!r} has an unknown family code {code}; known: {FAMILIES}")
+    return QuantileRecalibration(values["knots"], values["values"], FAMILIES[code])
 
 
 def calibration_from_state_dict(state: Mapping[str, Tensor],

@@ -9,16 +9,25 @@ per image (valid ground truth with ``0 < d < max_disparity``, the evaluation's r
 for every output), each output's raw NIG and the true disparity. :func:`fit_calibration` then fits
 one :class:`~evidential_fusion.calibration.QuantileRecalibration` per output (every branch and the
 fused NIG) to the PIT values u = F(y) of those pixels
-(:func:`~evidential_fusion.calibration.fit_quantile_recalibration`). Nothing of the model changes:
-the NIGs, hence the disparity and the ranking of pixels by uncertainty, stay as they were. Fit on
-data the model was never trained on, and never on the images you report.
+(:func:`~evidential_fusion.calibration.fit_quantile_recalibration`; ``family`` ``"quantile"`` or
+``"symmetric"``). Nothing of the model changes: the NIGs, hence the disparity and the ranking of
+pixels by uncertainty, stay as they were. Fit on data the model was never trained on, and never on
+the images you report.
+
+For the one-command calibration of a backbone's model file: :func:`fit_on_synthetic_scenes` (the
+held-out synthetic scenes, the fit and the JSON record of how it was made) and
+:func:`add_synthetic_calibration_arguments` (the command-line options of such a command, with the
+backbone's own defaults).
 """
 
 from __future__ import annotations
 
+import argparse
+import subprocess
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,19 +36,26 @@ from torch import Tensor, nn
 
 from evidential_fusion.calibration import (
     DEFAULT_BLEND,
+    DEFAULT_FAMILY,
     DEFAULT_KNOTS,
+    FAMILIES,
     FUSED,
     OutputCalibration,
     fit_quantile_recalibration,
     uncalibrated,
 )
 from evidential_fusion.data.sample import StereoSample
+from evidential_fusion.data.synthetic import SyntheticSceneConfig, SyntheticStereoDataset
 from evidential_fusion.nig import NIG
 
 from .predict import ImagePreprocess, Log, imagenet_preprocess, resolve_device
 
 DEFAULT_PIXELS_PER_IMAGE = 4096
-METHOD = "quantile recalibration of the Student-t PIT (Kuleshov et al. 2018), piecewise-linear"
+METHODS = {
+    "quantile": "quantile recalibration of the Student-t PIT (Kuleshov et al. 2018), piecewise-linear",
+    "symmetric": "symmetric quantile recalibration of the Student-t PIT: a piecewise-linear map of the two-sided "
+                 "tail probability 2 min(u, 1 - u) (Kuleshov et al. 2018, constrained to R(1 - u) = 1 - R(u))",
+}
 
 
 @dataclass
@@ -144,21 +160,39 @@ def pit_values(nig: NIG, target: Tensor) -> Tensor:
     return nig.predictive().cdf(target.double())
 
 
-def fit_calibration_to_pixels(pixels: CalibrationPixels, num_knots: int = DEFAULT_KNOTS,
-                              blend: float = DEFAULT_BLEND,
-                              outputs: tuple[str, ...] | None = None) -> OutputCalibration:
-    """One :class:`~evidential_fusion.calibration.QuantileRecalibration` per output of ``pixels`` (or
-    of ``outputs``); ``report`` records the method, the pixel count and each output's raw coverage
-    of its central 90 % interval on these pixels."""
-    names = tuple(pixels.nigs) if outputs is None else outputs
+def fit_calibration_to_pixels(
+    pixels: CalibrationPixels,
+    *,
+    family: str = DEFAULT_FAMILY,
+    num_knots: int = DEFAULT_KNOTS,
+    blend: float = DEFAULT_BLEND,
+    outputs: Sequence[str] | None = None,
+) -> OutputCalibration:
+    """One :class:`~evidential_fusion.calibration.QuantileRecalibration` of ``family`` per output of
+    ``pixels`` (or of ``outputs``); ``report`` records the method, the pixel count and each output's raw
+    coverage of its central 90 % interval on these pixels. ``family``, ``num_knots`` and ``blend`` as
+    in :func:`~evidential_fusion.calibration.fit_quantile_recalibration`.
+
+    Example:
+        >>> import torch
+        >>> nig = NIG(torch.zeros(4000), torch.ones(4000), torch.full((4000,), 3.0), torch.ones(4000))
+        >>> target = 3 * torch.randn(4000, generator=torch.Generator().manual_seed(0))  # intervals too narrow
+        >>> pixels = CalibrationPixels({"fused": nig}, target, torch.zeros(4000, dtype=torch.long))
+        >>> calibration = fit_calibration_to_pixels(pixels, family="symmetric")
+        >>> calibration.outputs, calibration.fused.family_name, calibration.report["family"]
+        (('fused',), 'symmetric', 'symmetric')
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
+    names = tuple(pixels.nigs) if outputs is None else tuple(outputs)
     maps, raw_coverage = {}, {}
     for name in names:
         pit = pit_values(pixels.nigs[name], pixels.target)
-        maps[name] = fit_quantile_recalibration(pit, num_knots, blend)
+        maps[name] = fit_quantile_recalibration(pit, num_knots, blend, family=family)
         raw_coverage[name] = float(((2 * pit - 1).abs() <= 0.9).double().mean())
     fused = maps.pop(FUSED, None)
     calibration = OutputCalibration(maps, fused)
-    calibration.report = {"method": METHOD, "num_knots": num_knots, "blend": blend,
+    calibration.report = {"method": METHODS[family], "family": family, "num_knots": num_knots, "blend": blend,
                           "num_pixels": pixels.num_pixels, "num_images": int(pixels.image.unique().numel()),
                           "raw_coverage_0.9_on_fit_pixels": raw_coverage}
     return calibration
@@ -168,8 +202,10 @@ def fit_calibration(
     model: nn.Module,
     dataset: Any,
     *,
+    family: str = DEFAULT_FAMILY,
     num_knots: int = DEFAULT_KNOTS,
     blend: float = DEFAULT_BLEND,
+    outputs: Sequence[str] | None = None,
     pixels_per_image: int | None = DEFAULT_PIXELS_PER_IMAGE,
     max_disparity: float | None = 192.0,
     preprocess: ImagePreprocess = imagenet_preprocess,
@@ -178,25 +214,23 @@ def fit_calibration(
     log: Log | None = print,
     describe: Mapping[str, Any] | None = None,
 ) -> OutputCalibration:
-    """Fit the calibration of every output of ``model`` (each branch and the fused NIG) on ``dataset``.
+    """Fit the calibration of every output of ``model`` (each branch and the fused NIG, or only
+    ``outputs``) on ``dataset``.
 
     The model is frozen (eval mode, no gradients) and run raw; it is not modified — attach the
-    result with ``model.calibration = fit_calibration(model, data)``. Arguments as in
-    :func:`collect_calibration_pixels`; ``num_knots`` and ``blend`` as in
-    :func:`~evidential_fusion.calibration.fit_quantile_recalibration`; ``describe`` (JSON-able, e.g. the
-    dataset's seed and size) is kept in ``report["data"]``.
+    result with ``model.calibration = fit_calibration(model, data)``. ``family``, ``num_knots``,
+    ``blend`` and ``outputs`` as in :func:`fit_calibration_to_pixels`; ``pixels_per_image`` …
+    ``log`` as in :func:`collect_calibration_pixels`; ``describe`` (JSON-able, e.g. the dataset's
+    seed and size) is kept in ``report["data"]``.
 
     Example:
         >>> import torch
         >>> from evidential_fusion import BranchOutput, EvidentialFusion, NIGHead
         >>> from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset
-        >>> class Tiny(torch.nn.Module):
-        ...     def __init__(self):
-        ...         super().__init__()
-        ...         self.head = NIGHead(6, num_layers=0)
-        ...     def forward(self, left, right, **kwargs):
-        ...         return BranchOutput(self.head(torch.cat([left, right], 1)))
-        >>> model = EvidentialFusion({"a": Tiny(), "b": Tiny()})
+        >>> class Stacked(torch.nn.Module):  # one evidential 1x1 head on the stacked pair
+        ...     def __init__(self): super().__init__(); self.head = NIGHead(6, num_layers=0)
+        ...     def forward(self, left, right, **kw): return BranchOutput(self.head(torch.cat([left, right], 1)))
+        >>> model = EvidentialFusion({"a": Stacked(), "b": Stacked()})
         >>> data = SyntheticStereoDataset(2, SyntheticSceneConfig(height=32, width=48), seed=5)
         >>> calibration = fit_calibration(model, data, device="cpu", log=None)
         >>> calibration.outputs
@@ -205,10 +239,114 @@ def fit_calibration(
     pixels = collect_calibration_pixels(model, dataset, pixels_per_image=pixels_per_image,
                                         max_disparity=max_disparity, preprocess=preprocess, device=device,
                                         seed=seed, log=log)
-    calibration = fit_calibration_to_pixels(pixels, num_knots, blend)
+    calibration = fit_calibration_to_pixels(pixels, family=family, num_knots=num_knots, blend=blend,
+                                            outputs=outputs)
     calibration.report.update(pixels_per_image=pixels_per_image, max_disparity=max_disparity, pixel_seed=seed,
                               data=dict(describe or {}))
     if log is not None:
         for name, coverage in calibration.report["raw_coverage_0.9_on_fit_pixels"].items():
             log(f"{name}: raw 90 % interval held {100 * coverage:.1f} % of the {pixels.num_pixels} fit pixels")
     return calibration
+
+
+@dataclass(frozen=True)
+class SyntheticScenes:
+    """Held-out synthetic calibration scenes: ``num_scenes`` scenes of ``seed`` (one the model was
+    never trained on), ``size`` (H, W) in px and disparities in ``disparity`` (low, high) px.
+
+    Example:
+        >>> scenes = SyntheticScenes(num_scenes=2, seed=7, size=(32, 48), disparity=(1.0, 8.0))
+        >>> len(scenes.dataset()), scenes.dataset()[0].left.shape, scenes.describe()["disparity_range"]
+        (2, (32, 48, 3), [1.0, 8.0])
+    """
+
+    num_scenes: int
+    seed: int
+    size: tuple[int, int]
+    disparity: tuple[float, float]
+
+    def dataset(self) -> SyntheticStereoDataset:
+        config = SyntheticSceneConfig(height=self.size[0], width=self.size[1],
+                                      disparity_range=(float(self.disparity[0]), float(self.disparity[1])))
+        return SyntheticStereoDataset(self.num_scenes, config, seed=self.seed)
+
+    def describe(self) -> dict[str, Any]:
+        """The JSON record of these scenes (``report["data"]`` of the fit)."""
+        return {"dataset": "SyntheticStereoDataset", "num_scenes": self.num_scenes, "seed": self.seed,
+                "size": list(self.size), "disparity_range": list(self.disparity)}
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).parent).stdout.strip() or None
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def fit_on_synthetic_scenes(
+    model: nn.Module,
+    scenes: SyntheticScenes,
+    *,
+    family: str = DEFAULT_FAMILY,
+    pixels_per_image: int | None = DEFAULT_PIXELS_PER_IMAGE,
+    preprocess: ImagePreprocess = imagenet_preprocess,
+    device: str | torch.device | None = "cpu",
+    command: str | None = None,
+    log: Log | None = print,
+) -> tuple[OutputCalibration, dict[str, Any]]:
+    """:func:`fit_calibration` of ``model`` on ``scenes``, and the record of the fit to store with it.
+
+    Returns ``(calibration, record)``: ``record`` is ``calibration.report`` (method, family, pixels,
+    ``data`` = ``scenes.describe()``) with the seconds taken, the ``command`` that ran it, the git
+    commit, the torch version and thread count. Arguments as in :func:`fit_calibration` (a runnable
+    example is there); a backbone's command is::
+
+        scenes = SyntheticScenes(num_scenes=48, seed=2104, size=(256, 320), disparity=(1.0, 64.0))
+        calibration, record = fit_on_synthetic_scenes(model, scenes, family="symmetric", command=command)
+    """
+    started = time.perf_counter()
+    calibration = fit_calibration(model, scenes.dataset(), family=family, pixels_per_image=pixels_per_image,
+                                  preprocess=preprocess, device=device, log=log, describe=scenes.describe())
+    seconds = time.perf_counter() - started
+    record = {**calibration.report, "seconds": round(seconds, 1), "command": command, "commit": _commit(),
+              "torch": torch.__version__, "threads": torch.get_num_threads()}
+    if log is not None:
+        log(f"calibration ({family}) fitted in {seconds:.0f} s on {record['num_pixels']} pixels of "
+            f"{scenes.num_scenes} scenes")
+    return calibration, record
+
+
+def _size(text: str) -> tuple[int, int]:
+    height, _, width = text.lower().partition("x")
+    return int(height), int(width)
+
+
+def add_synthetic_calibration_arguments(parser: argparse.ArgumentParser, defaults: SyntheticScenes,
+                                        family: str = DEFAULT_FAMILY) -> argparse.ArgumentParser:
+    """The options of a one-command calibration on synthetic scenes, with a backbone's ``defaults``:
+    ``--family``, ``--num-scenes``, ``--seed``, ``--size HxW``, ``--disparity LOW HIGH``,
+    ``--pixels-per-image``, ``--device``, ``--threads``; :func:`scenes_from_arguments` reads them back.
+
+    Example:
+        >>> parser = add_synthetic_calibration_arguments(argparse.ArgumentParser(), SyntheticScenes(8, 3, (64, 80),
+        ...                                              (1.0, 16.0)))
+        >>> scenes_from_arguments(parser.parse_args(["--size", "32x40", "--seed", "9"]))
+        SyntheticScenes(num_scenes=8, seed=9, size=(32, 40), disparity=(1.0, 16.0))
+    """
+    parser.add_argument("--family", choices=FAMILIES, default=family,
+                        help=f"family of the PIT map (default {family}; see evidential_fusion.calibration)")
+    parser.add_argument("--num-scenes", type=int, default=defaults.num_scenes)
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="synthetic scene seed (never one used in "
+                        "training)")
+    parser.add_argument("--size", type=_size, default=defaults.size, metavar="HxW")
+    parser.add_argument("--disparity", type=float, nargs=2, default=defaults.disparity, metavar=("LOW", "HIGH"))
+    parser.add_argument("--pixels-per-image", type=int, default=DEFAULT_PIXELS_PER_IMAGE)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    return parser
+
+
+def scenes_from_arguments(args: argparse.Namespace) -> SyntheticScenes:
+    """The :class:`SyntheticScenes` of options added by :func:`add_synthetic_calibration_arguments`."""
+    return SyntheticScenes(args.num_scenes, args.seed, tuple(args.size), tuple(args.disparity))

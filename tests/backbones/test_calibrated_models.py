@@ -51,6 +51,33 @@ def test_head_file_calibration_round_trips_and_the_bundled_head_has_one(tmp_path
     assert bundled.outputs == ("psmnet", "fused")
     assert record["data"]["seed"] not in TRAINING_SEEDS | {REPORT_SEED}
     assert record["command"].startswith("python -m backbones.psmnet.calibrate")
+    from backbones.psmnet import calibrate
+
+    # the bundled map is of the family its command fits by default, and says so in the file and the record
+    assert {bundled.map_for(name).family_name for name in bundled.outputs} == {record["family"], calibrate.FAMILY}
+    assert record["data"] == calibrate.SCENES.describe()
+
+
+def test_psmnet_calibrate_command_keeps_the_head_and_writes_the_chosen_family(tmp_path):
+    from backbones.psmnet import calibrate
+
+    output = tmp_path / "head.pt"
+    assert calibrate.main(["--output", str(output), "--num-scenes", "1", "--size", "64x128", "--disparity", "1", "16",
+                           "--pixels-per-image", "300", "--seed", "77", "--threads", str(torch.get_num_threads())]) == 0
+    before, after = (torch.load(path, map_location="cpu", weights_only=False) for path in (BUNDLED_HEAD_PATH, output))
+    assert set(before) == set(after)
+    for key, value in before.items():
+        if key in ("calibration", "calibration_json"):
+            continue
+        if isinstance(value, dict):
+            assert value.keys() == after[key].keys()
+            assert all(not torch.is_tensor(v) or torch.equal(v, after[key][k]) for k, v in value.items()), key
+        else:
+            assert value == after[key], key
+    calibration, record = load_head_calibration(output)
+    assert record["num_pixels"] == 300 and record["data"]["size"] == [64, 128] and record["data"]["seed"] == 77
+    assert record["family"] == calibrate.FAMILY == calibration.fused.family_name
+    assert record["command"].startswith("python -m backbones.psmnet.calibrate --output")
 
 
 def test_calibrate_command_writes_the_same_weights_and_a_calibration(tmp_path):

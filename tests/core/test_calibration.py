@@ -8,6 +8,7 @@ from torch import nn
 
 from evidential_fusion import NIG, BranchOutput, EvidentialFusion, NIGHead, StudentT
 from evidential_fusion.calibration import (
+    FAMILIES,
     OutputCalibration,
     QuantileRecalibration,
     RecalibratedStudentT,
@@ -150,8 +151,9 @@ def test_calibration_lives_in_the_state_dict_and_round_trips():
     plain_keys = set(model.state_dict())
     model.calibration = OutputCalibration({"b": some_map()}, fused=fit_quantile_recalibration(torch.rand(500)))
     state = model.state_dict()
-    expected = {f"calibration.{o}.{b}" for o in ("branches.b", "fused") for b in ("knots", "values")}
+    expected = {f"calibration.{o}.{b}" for o in ("branches.b", "fused") for b in ("knots", "values", "family")}
     assert set(state) - plain_keys == expected
+    assert state["calibration.fused.family"].dtype == torch.int64 and int(state["calibration.fused.family"]) == 0
     fresh = toy_model()
     fresh.calibration = calibration_from_state_dict(state)
     fresh.load_state_dict(state)
@@ -168,3 +170,95 @@ def test_calibration_lives_in_the_state_dict_and_round_trips():
         model.calibration.subset(["a"])
     with pytest.raises(ValueError, match="identifier"):
         EvidentialFusion({"calibration": Toy()})
+
+
+def symmetric_reference(u: np.ndarray, bias: float, scale: float) -> np.ndarray:
+    """The symmetric map in closed form when the predictive is N(0, 1) and the data are N(bias, scale²):
+    R(u) = P(τ <= 2u)/2 for u <= 1/2 (and 1 − R(1 − u) above), τ = 2·min(U, 1 − U) the two-sided tail
+    probability, P(τ <= t) = P(|Y| >= c) with c = Φ⁻¹(1 − t/2)."""
+    low = np.minimum(u, 1 - u)
+    c = stats.norm.ppf(1 - low)
+    tail = stats.norm.cdf((-c - bias) / scale) + stats.norm.sf((c - bias) / scale)
+    return np.where(u <= 0.5, tail / 2, 1 - tail / 2)
+
+
+@pytest.mark.parametrize("bias", [0.0, 0.8])
+def test_symmetric_fit_matches_the_closed_form_and_cannot_shift(bias):
+    g = torch.Generator().manual_seed(5)
+    y = bias + 2.0 * torch.randn(200000, generator=g, dtype=torch.float64)
+    pit = torch.from_numpy(stats.norm.cdf(y.numpy()))
+    r = fit_quantile_recalibration(pit, family="symmetric")
+    assert r.family_name == "symmetric"
+    grid = np.concatenate([np.linspace(0.001, 0.999, 999), [1e-4, 1 - 1e-4]])
+    np.testing.assert_allclose(r(torch.from_numpy(grid)).numpy(), symmetric_reference(grid, bias, 2.0), rtol=0,
+                               atol=0.005)
+    # point symmetry at every knot, and the median stays where it was (no shift learnt)
+    torch.testing.assert_close(r.values, 1 - r.values.flip(0), rtol=0, atol=1e-12)
+    assert float(r(torch.tensor(0.5, dtype=torch.float64))) == 0.5
+    # the quantile family does learn the bias: its median moves
+    quantile = fit_quantile_recalibration(pit)
+    shift = float(quantile(torch.tensor(0.5, dtype=torch.float64))) - 0.5
+    assert (abs(shift) < 0.01) if bias == 0 else (shift < -0.1)
+    # on fresh data from the same distribution every central interval holds its level, bias or not
+    fresh = torch.from_numpy(stats.norm.cdf((bias + 2.0 * torch.randn(50000, generator=g,
+                                                                     dtype=torch.float64)).numpy()))
+    inside = (2 * r(fresh) - 1).abs()
+    raw_inside = (2 * fresh - 1).abs()
+    for level in (0.1, 0.5, 0.9, 0.95):
+        assert abs(float((raw_inside <= level).double().mean()) - level) > 0.03  # raw: too narrow
+        assert abs(float((inside <= level).double().mean()) - level) < 0.01
+
+
+def test_symmetric_predictive_is_a_symmetric_distribution_about_delta():
+    pit = torch.rand(30000, generator=torch.Generator().manual_seed(2), dtype=torch.float64) ** 1.5
+    r = fit_quantile_recalibration(pit, family="symmetric")
+    base = StudentT(torch.full((5,), 3.0, dtype=torch.float64), torch.full((5,), 0.7, dtype=torch.float64),
+                    torch.full((5,), 6.0, dtype=torch.float64))
+    dist = RecalibratedStudentT(base, r)
+    offsets = torch.tensor([0.05, 0.3, 1.0, 2.5, 6.0], dtype=torch.float64)
+    torch.testing.assert_close(dist.cdf(3.0 + offsets), 1 - dist.cdf(3.0 - offsets), rtol=0, atol=1e-12)
+    torch.testing.assert_close(dist.log_prob(3.0 + offsets), dist.log_prob(3.0 - offsets), rtol=0, atol=1e-9)
+    low, high = dist.interval(0.9)
+    torch.testing.assert_close(high - 3.0, 3.0 - low, rtol=0, atol=1e-9)
+
+
+def test_family_field_is_checked_and_stored_and_old_states_still_load():
+    with pytest.raises(ValueError, match="family"):
+        QuantileRecalibration(some_map().knots, some_map().values, "beta")
+    with pytest.raises(ValueError, match="symmetric"):
+        QuantileRecalibration(some_map().knots, some_map().values, "symmetric")  # not mirrored
+    with pytest.raises(ValueError, match="family"):
+        fit_quantile_recalibration(torch.rand(10), family="conformal")
+    model = toy_model()
+    model.calibration = OutputCalibration({"a": fit_quantile_recalibration(torch.rand(800), family="symmetric")},
+                                          fused=fit_quantile_recalibration(torch.rand(800)))
+    state = model.state_dict()
+    assert int(state["calibration.branches.a.family"]) == FAMILIES.index("symmetric")
+    fresh = toy_model()
+    fresh.calibration = calibration_from_state_dict(state)
+    fresh.load_state_dict(state)
+    assert fresh.calibration.map_for("a").family_name == "symmetric"
+    assert fresh.calibration.fused.family_name == "quantile"
+    assert model.calibration.subset(["a"]).branches["a"].family_name == "symmetric"
+    # a state written before the family field existed (knots and values only) loads strictly, as the
+    # quantile family, and gives back the very state it was read from
+    old = {k: v for k, v in state.items() if not k.endswith(".family") and k.startswith("calibration.")}
+    old_model = toy_model()
+    old_model.calibration = calibration_from_state_dict(old)
+    old_model.load_state_dict({**{k: v for k, v in state.items() if not k.startswith("calibration.")}, **old})
+    assert {m.family_name for m in (old_model.calibration.map_for("a"), old_model.calibration.fused)} == {"quantile"}
+    assert set(old_model.calibration.state_dict()) == {k[len("calibration."):] for k in old}
+    assert set(old_model.calibration.subset(["fused"]).state_dict()) == {"fused.knots", "fused.values"}
+    with pytest.raises(ValueError, match="family code"):
+        calibration_from_state_dict({**old, "calibration.fused.family": torch.tensor(7)})
+
+
+def test_symmetric_fit_survives_pits_at_the_ends_of_float64():
+    # PITs of 0, 1 and closer to them than 1 − u can resolve (an overconfident output's far tails)
+    g = torch.Generator().manual_seed(8)
+    pit = torch.cat([torch.rand(3000, generator=g, dtype=torch.float64),
+                     torch.tensor([0.0, 1.0, 1e-300, 1e-18, 3e-17, 1 - 1e-16, 1 - 2e-16] * 60, dtype=torch.float64)])
+    r = fit_quantile_recalibration(pit, family="symmetric")
+    assert bool((r.knots[1:] > r.knots[:-1]).all()) and bool((r.values[1:] > r.values[:-1]).all())
+    u = torch.tensor([0.0, 1e-18, 0.25, 0.5, 1.0], dtype=torch.float64)
+    assert bool(torch.isfinite(r.log_slope(u)).all()) and float(r(u[3])) == 0.5
