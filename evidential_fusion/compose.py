@@ -46,10 +46,16 @@ def check_finite(source: str, nig: NIG) -> None:
         raise NonFiniteOutputError(source, counts)
 
 
+#: The extra under which a branch that predicts occlusion returns its occlusion probability.
+OCCLUSION_EXTRA = "occ_pred"
+
+
 @dataclass
 class BranchOutput:
     """What one branch returns: its final NIG at input resolution (fields (B, H, W)) and its extras
-    (branch-specific tensors or NIGs, e.g. occlusion, per-stage NIGs, attention)."""
+    (branch-specific tensors or NIGs, e.g. per-stage NIGs, attention). One extra has a meaning the
+    evaluation knows: :data:`OCCLUSION_EXTRA`, the branch's (B, H, W) probability that a pixel is
+    occluded, scored against the true occlusion mask."""
 
     nig: NIG
     extras: dict[str, Any] = field(default_factory=dict)

@@ -59,10 +59,18 @@ def save_model(model: nn.Module, path: str | os.PathLike, *, name: str | None = 
     if name is None:
         raise ValueError("save_model needs the zoo name of the model: build it with create_model or pass name=")
     config = dict(getattr(model, "model_config", {}) if config is None else config)
-    state = {key: value.detach().to("cpu", dtype) if _castable(key, value) else value.detach().cpu()
-             for key, value in model.state_dict().items()}
+    return write_model_file(path, name, config, model.state_dict(), metadata, dtype)
+
+
+def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, Any], state: Mapping[str, Tensor],
+                     metadata: Mapping[str, Any] | None = None, dtype: torch.dtype = torch.float16) -> Path:
+    """Write a model file from its parts (atomically): the zoo ``name`` (or ``package.module:function``)
+    and keyword ``config`` that rebuild the model, its ``state`` dict (floating weights in ``dtype``) and
+    JSON ``metadata``."""
+    stored = {key: value.detach().to("cpu", dtype) if _castable(key, value) else value.detach().cpu()
+              for key, value in state.items()}
     payload = {"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": name,
-               "config": _json_safe(config, "configuration"), "state_dict": state,
+               "config": _json_safe(dict(config), "configuration"), "state_dict": stored,
                "metadata": _json_safe(dict(metadata or {}), "metadata")}
     return save_atomic(payload, path)
 
@@ -108,12 +116,17 @@ def load_model_file(path: str | os.PathLike, payload: Any = None) -> tuple[nn.Mo
     """Rebuild the model a model file describes (eval mode, float32). Returns (model, metadata).
 
     ``payload``: the file's content when the caller has read it already (files are read once)."""
+    payload = check_model_file_payload(load_safely(path) if payload is None else payload, path)
+    return model_from_payload(payload, path), dict(payload.get("metadata", {}))
+
+
+def model_from_payload(payload: Mapping[str, Any], path: str | os.PathLike) -> nn.Module:
+    """The model of a checked model-file payload (see :func:`check_model_file_payload`), eval mode."""
     from .zoo import build_from_spec
 
-    payload = check_model_file_payload(load_safely(path) if payload is None else payload, path)
     model = build_from_spec(payload["model"], **payload["config"])
     _load_into(model, payload["state_dict"], f"model file {path}")
-    return model.eval(), dict(payload.get("metadata", {}))
+    return model.eval()
 
 
 def load_weights_file(model: nn.Module, path: str | os.PathLike) -> nn.Module:

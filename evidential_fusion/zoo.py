@@ -53,6 +53,11 @@ class ModelZooError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+class WeightsNotAvailableError(RuntimeError):
+    """A weight set cannot be loaded here: not in the local cache and not fetchable (offline, or a
+    checksum failed). Raised by a weight set's ``load``; the message says how to get the weights."""
+
+
 @dataclass(frozen=True)
 class WeightSet:
     """One set of weights of a model.
@@ -98,6 +103,7 @@ class ModelEntry:
 
 
 _models: dict[str, ModelEntry] = {}
+_default_model: list[str] = []  # at most one name: what the tool runs without --model
 
 
 def register_model(name: str | None = None, builder: Builder | None = None, *, description: str = "",
@@ -296,6 +302,29 @@ def list_models(pattern: str = "*", pretrained: bool = False) -> list[str]:
     return sorted(n for n in names if fnmatch.fnmatchcase(n, pattern))
 
 
+def set_default_model(name: str) -> None:
+    """Make ``name`` (``"name.tag"``) what :func:`default_model` returns, i.e. what the command-line tool
+    runs without ``--model``. A package sets it on import; the first one set stays (a second, different
+    name is an error, so two installed packages cannot silently disagree)."""
+    if _default_model and _default_model[0] != name:
+        raise ModelZooError(f"the default model is already {_default_model[0]!r}; cannot make it {name!r} too")
+    _default_model[:] = [name]
+
+
+def default_model() -> str:
+    """The name set by :func:`set_default_model`, after importing every model entry point (that is
+    where packages set it).
+
+    Raises:
+        ModelZooError: no package set one.
+    """
+    list_models(pretrained=True)
+    if not _default_model:
+        raise ModelZooError("no default model is registered; pass --model NAME[.TAG] (one of: "
+                            f"{', '.join(list_models(pretrained=True)) or 'none'})")
+    return _default_model[0]
+
+
 def describe_weights(pattern: str = "*") -> list[dict[str, str]]:
     """One row per weight set matching ``pattern``: name, kind, source, licence, trained_on."""
     rows = []
@@ -311,13 +340,16 @@ __all__ = [
     "ModelEntry",
     "ModelZooError",
     "WeightSet",
+    "WeightsNotAvailableError",
     "build_from_spec",
     "create_model",
+    "default_model",
     "describe_weights",
     "list_models",
     "register_model",
     "register_weights",
     "resolve_model",
+    "set_default_model",
     "split_name",
     "unregister_model",
     "weight_set",

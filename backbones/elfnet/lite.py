@@ -53,7 +53,7 @@ TRUNK_PREFIXES = tuple(f"feature_extraction.{name}." for name in ("firstconv", "
 def build_elfnet_lite(config: Mapping[str, Mapping[str, Any]] | None = None) -> EvidentialFusion:
     """ELFNet-lite with random weights (``config`` defaults to :data:`LITE_CONFIG`)."""
     config = LITE_CONFIG if config is None else config
-    return build_elfnet(pcwnet=dict(config["pcwnet"]), sttr=dict(config["sttr"]))
+    return build_elfnet(pcwnet=dict(config["pcwnet"]), sttr=dict(config["sttr"]), recipe="elfnet_lite")
 
 
 def psmnet_trunk_state_dict(psmnet_state: Mapping[str, Tensor]) -> dict[str, Tensor]:

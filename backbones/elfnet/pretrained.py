@@ -1,18 +1,16 @@
-"""Model files that carry their own configuration, and the default model shipped in the repository.
+"""ELFNet's model files and the default model shipped in the repository.
 
-A *model file* is a ``torch.save`` of plain data (read back with ``weights_only=True``)::
+An ELFNet model file is a model file of the core (:mod:`evidential_fusion.model_file`, read back with
+``weights_only=True``) whose model is ``elfnet`` or ``elfnet_lite`` and whose configuration is the
+branch configuration ``{"pcwnet": {...}, "sttr": {...}}``; floating weights are stored in float16. A
+model with a post-hoc calibration (``model.calibration``, :mod:`evidential_fusion.calibration`) keeps
+its ``calibration.*`` tensors at their own precision (float64), and loading attaches it again, so the
+commands apply it (``metadata["calibration"]`` records how it was fitted). Files of the format this
+project wrote before (``evidential_fusion.elfnet_model``) are still read.
 
-    {"format": MODEL_FORMAT, "config": {"pcwnet": {...}, "sttr": {...}},
-     "state_dict": {name: tensor (fp16 for floating tensors)}, "metadata": {...}}
-
-A model with a post-hoc calibration (``model.calibration``, :mod:`evidential_fusion.calibration`)
-keeps its ``calibration.*`` tensors at their own precision (float64) in the state dict, and
-:func:`load_model` attaches it again, so the commands apply it (``metadata["calibration"]`` records
-how it was fitted).
-
-:func:`export_model` writes one from a model or an ``elfnet train`` checkpoint, :func:`load_model`
-builds the ELFNet it describes and loads it in float32. :data:`DEFAULT_MODEL` is the ELFNet-lite
-trained by this project on synthetic scenes (see ``default/MODEL_CARD.md`` beside this file).
+:func:`export_model` writes one from a model or a state dict, :func:`load_model` builds the ELFNet it
+describes and loads it in float32. :data:`DEFAULT_MODEL` is the ELFNet-lite trained by this project
+on synthetic scenes (see ``default/MODEL_CARD.md`` beside this file).
 """
 
 from __future__ import annotations
@@ -26,20 +24,20 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from evidential_fusion.calibration import CALIBRATION_PREFIX, calibration_from_state_dict
-from evidential_fusion.checkpoint import (
-    CheckpointError,
-    compare_keys,
-    load_matching_state_dict,
-    load_safely,
-    save_atomic,
-)
+from evidential_fusion.checkpoint import CheckpointError, compare_keys, load_safely
 from evidential_fusion.compose import EvidentialFusion
+from evidential_fusion.model_file import (
+    MODEL_FILE_FORMAT,
+    MODEL_FILE_VERSION,
+    check_model_file_payload,
+    model_from_payload,
+    write_model_file,
+)
 
 from .model import build_elfnet
 
-MODEL_FORMAT = "evidential_fusion.elfnet_model"
-MODEL_VERSION = 1
+LEGACY_FORMAT = "evidential_fusion.elfnet_model"  # the format of files written before the core's
+ELFNET_MODELS = ("elfnet", "elfnet_lite")
 DEFAULT_DIR = Path(__file__).with_name("default")
 DEFAULT_MODEL = DEFAULT_DIR / "elfnet_lite_synthetic.pt"
 
@@ -49,6 +47,13 @@ def _json_safe(value: Any) -> Any:
     return json.loads(json.dumps(value))
 
 
+def zoo_name(config: Mapping[str, Mapping[str, Any]]) -> str:
+    """``elfnet_lite`` for the ELFNet-lite configuration, else ``elfnet`` (whose builder takes any)."""
+    from .lite import LITE_CONFIG
+
+    return "elfnet_lite" if _json_safe(dict(config)) == _json_safe(LITE_CONFIG) else "elfnet"
+
+
 def export_model(
     source: EvidentialFusion | Mapping[str, Tensor],
     config: Mapping[str, Mapping[str, Any]],
@@ -56,7 +61,7 @@ def export_model(
     metadata: Mapping[str, Any] | None = None,
     dtype: torch.dtype = torch.float16,
 ) -> Path:
-    """Write a model file (atomically): floating tensors stored as ``dtype``, the rest (and the
+    """Write an ELFNet model file (atomically): floating tensors stored as ``dtype``, the rest (and the
     ``calibration.*`` tensors of a post-hoc calibration) unchanged.
 
     Args:
@@ -66,40 +71,33 @@ def export_model(
         metadata: JSON-serialisable facts kept with the weights (recipe, command, seed, time, machine).
     """
     state = source.state_dict() if isinstance(source, torch.nn.Module) else dict(source)
-    stored = {
-        key: value.detach().to("cpu", dtype)
-        if value.is_floating_point() and not key.startswith(CALIBRATION_PREFIX) else value.detach().cpu()
-        for key, value in state.items()
-    }
-    payload = {
-        "format": MODEL_FORMAT,
-        "version": MODEL_VERSION,
-        "config": _json_safe(dict(config)),
-        "state_dict": stored,
-        "metadata": _json_safe(dict(metadata or {})),
-    }
-    return save_atomic(payload, path)
+    return write_model_file(path, zoo_name(config), config, state, metadata, dtype)
 
 
 def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
-    """The checked payload of a model file (see the module docstring)."""
+    """The checked payload of an ELFNet model file (see the module docstring)."""
     return _checked_model_payload(load_safely(path), path)
 
 
 def _checked_model_payload(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
-    if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT:
-        raise CheckpointError(f"{str(path)!r} is not an ELFNet model file of this project ({MODEL_FORMAT})")
-    if payload.get("version") != MODEL_VERSION:
-        raise CheckpointError(f"{str(path)!r} is model-file version {payload.get('version')!r}; "
-                              f"this version reads {MODEL_VERSION}")
-    for key in ("config", "state_dict"):
-        if not isinstance(payload.get(key), dict):
-            raise CheckpointError(f"model file {str(path)!r} has no {key!r}; the file is incomplete")
+    """The core payload of an ELFNet model file, a file of the earlier format converted to it."""
+    if isinstance(payload, dict) and payload.get("format") == LEGACY_FORMAT:
+        if payload.get("version") != 1:
+            raise CheckpointError(f"{str(path)!r} is ELFNet model-file version {payload.get('version')!r}; "
+                                  "this version reads 1")
+        config = payload.get("config")
+        if not isinstance(config, dict):
+            raise CheckpointError(f"model file {str(path)!r} has no 'config'; the file is incomplete")
+        payload = {**payload, "format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": zoo_name(config)}
+    payload = check_model_file_payload(payload, path)
+    if payload["model"] not in ELFNET_MODELS:
+        raise CheckpointError(f"{str(path)!r} is a model file of {payload['model']!r}, not of ELFNet; run it with "
+                              "--model FILE")
     return payload
 
 
 def is_model_file(path: str | os.PathLike) -> bool:
-    """Whether ``path`` is a model file (never raises)."""
+    """Whether ``path`` is an ELFNet model file (never raises)."""
     try:
         read_model_file(path)
     except CheckpointError:
@@ -112,7 +110,10 @@ def build_from_config(config: Mapping[str, Mapping[str, Any]]) -> EvidentialFusi
     unknown = set(config) - {"pcwnet", "sttr"}
     if unknown:
         raise CheckpointError(f"model configuration names unknown branches {sorted(unknown)}")
-    return build_elfnet(pcwnet=dict(config.get("pcwnet", {})), sttr=dict(config.get("sttr", {})))
+    from .lite import LITE_CONFIG
+
+    recipe = "elfnet_lite" if _json_safe(dict(config)) == _json_safe(LITE_CONFIG) else "elfnet"
+    return build_elfnet(pcwnet=dict(config.get("pcwnet", {})), sttr=dict(config.get("sttr", {})), recipe=recipe)
 
 
 def load_model(path: str | os.PathLike = DEFAULT_MODEL) -> tuple[EvidentialFusion, dict[str, Any]]:
@@ -123,12 +124,7 @@ def load_model(path: str | os.PathLike = DEFAULT_MODEL) -> tuple[EvidentialFusio
 
 
 def _model_from_payload(payload: dict[str, Any], path: str | os.PathLike) -> tuple[EvidentialFusion, dict[str, Any]]:
-    model = build_from_config(payload["config"])
-    state = {k: v.float() if v.is_floating_point() and not k.startswith(CALIBRATION_PREFIX) else v
-             for k, v in payload["state_dict"].items()}
-    model.calibration = calibration_from_state_dict(state)
-    load_matching_state_dict(model, state, what=f"model file {path}")
-    return model.eval(), dict(payload.get("metadata", {}))
+    return model_from_payload(payload, path), dict(payload.get("metadata", {}))
 
 
 def model_state_of_training_checkpoint(path: str | os.PathLike) -> dict[str, Tensor]:
@@ -161,7 +157,7 @@ def load_any(path: str | os.PathLike) -> EvidentialFusion:
     from .checkpoint import load_official_checkpoint
 
     payload = load_safely(path)
-    if isinstance(payload, dict) and payload.get("format") == MODEL_FORMAT:
+    if isinstance(payload, dict) and payload.get("format") in (LEGACY_FORMAT, MODEL_FILE_FORMAT):
         return _model_from_payload(_checked_model_payload(payload, path), path)[0]
     if isinstance(payload, dict) and payload.get("format") == STATE_FORMAT:
         return model_of_training_state(check_training_state(payload, path)["model"], path)

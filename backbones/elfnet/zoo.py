@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from evidential_fusion.compose import EvidentialFusion
-from evidential_fusion.zoo import WeightSet, register_model, register_weights
+from evidential_fusion.zoo import WeightSet, register_model, register_weights, set_default_model
 
 from .lite import LITE_CONFIG
 from .model import build_elfnet
@@ -35,7 +35,7 @@ def build_elfnet_lite_model(pcwnet: Mapping[str, Any] | None = None,
                             sttr: Mapping[str, Any] | None = None) -> EvidentialFusion:
     """ELFNet-lite (``backbones/elfnet/lite.py``): the reduced configuration, overridable per branch."""
     return build_elfnet(pcwnet={**LITE_CONFIG["pcwnet"], **dict(pcwnet or {})},
-                        sttr={**LITE_CONFIG["sttr"], **dict(sttr or {})})
+                        sttr={**LITE_CONFIG["sttr"], **dict(sttr or {})}, recipe="elfnet_lite")
 
 
 def load_elfnet_file(model: EvidentialFusion, path: str) -> EvidentialFusion:
@@ -51,6 +51,15 @@ def _load_reference(model: EvidentialFusion) -> None:
     from .checkpoint import load_official_checkpoint
 
     load_official_checkpoint(model, make_reference_state_dict(0))
+
+
+def _load_psmnet_trunk(model: EvidentialFusion) -> None:
+    """PSMNet's KITTI 2015 trunk into the PCWNet branch (the rest keeps its fresh initialisation)."""
+    from backbones.psmnet.weights import fetch_kitti2015_weights
+
+    from .lite import load_psmnet_trunk
+
+    load_psmnet_trunk(model, fetch_kitti2015_weights())
 
 
 def _load_default(model: EvidentialFusion) -> EvidentialFusion:
@@ -71,3 +80,10 @@ register_weights("elfnet_lite", WeightSet(
     licence=f"{PROJECT_LICENCE}; its frozen PCWNet trunk is PSMNet's KITTI 2015 release (MIT)",
     trained_on="800 synthetic scenes (128x256, disparities 1-44 px, seed 0), trunk from PSMNet's KITTI 2015 "
     "weights; see backbones/elfnet/default/MODEL_CARD.md", load=_load_default))
+register_weights("elfnet_lite", WeightSet(
+    "psmnet_trunk", source="the PCWNet trunk from PSMNet's KITTI 2015 release (the pinned, checksum-verified fetch "
+    "of `python -m backbones.psmnet`); every other weight freshly initialised", kind="download",
+    licence="PSMNet's public release, MIT (JiaRenChang/PSMNet)",
+    trained_on="trunk: Scene Flow, then KITTI 2015 (PSMNet's authors); the rest untrained: the starting point of "
+    "`make default-model`", load=_load_psmnet_trunk))
+set_default_model("elfnet_lite.synthetic")

@@ -22,6 +22,7 @@ from .trainer import (
     default_model_inputs,
     latest_checkpoint,
     list_checkpoints,
+    model_inputs_for,
     train,
 )
 
@@ -50,6 +51,7 @@ __all__ = [
     "list_recipes",
     "load_recipe",
     "load_training_state",
+    "model_inputs_for",
     "read_jsonl",
     "setup_distributed",
     "teardown_distributed",

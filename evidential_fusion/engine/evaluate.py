@@ -52,6 +52,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from evidential_fusion.compose import OCCLUSION_EXTRA
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.metrics import (
     DEFAULT_COVERAGE_LEVELS,
@@ -105,10 +106,12 @@ class EvaluationConfig:
         num_bins: sparsification removal fractions.
         coverage_levels: central predictive interval levels whose coverage is reported.
         interval_levels: the levels of the calibration metrics and the reliability diagram.
-        occlusion_threshold: ``occ_pred`` above it counts as occluded.
+        occlusion_threshold: an occlusion probability (:data:`~evidential_fusion.compose.OCCLUSION_EXTRA`)
+            above it counts as occluded.
         pooled_sparsification: compute the pooled AUSE/AURG (keeps every scored pixel on the CPU).
-        ground_truth_to_model: pass ``disp``/``occ_mask``/``occ_mask_right`` to the model, as the
-            official evaluation does (a branch's prediction may then depend on the true occlusion).
+        ground_truth_to_model: pass the ground truth the model declares in ``ground_truth_inputs``
+            (``disp``, ``occ_mask``, ``occ_mask_right``; all three when it declares none) to the model,
+            as some official evaluations do (a branch's prediction may then depend on the truth).
         batch_size: samples per forward pass (consecutive samples of one size only).
     """
 
@@ -155,7 +158,7 @@ def predictions_from_output(output: Any, fused_name: str = FUSED) -> dict[str, P
 
     predictions: dict[str, Prediction] = {}
     for name, branch in output.branches.items():
-        occlusion = branch.extras.get("occ_pred") if isinstance(branch.extras, Mapping) else None
+        occlusion = branch.extras.get(OCCLUSION_EXTRA) if isinstance(branch.extras, Mapping) else None
         predictions[name] = Prediction(branch.nig.delta, branch.nig, occlusion, recalibration(name))
     predictions[fused_name] = Prediction(output.fused.delta, output.fused, recalibration=recalibration("fused"))
     return predictions
@@ -528,6 +531,8 @@ def evaluate(
                 if all(s.occlusion_right is not None for s in samples):
                     occ_right = np.stack([s.occlusion_right for s in samples])
                     kwargs["occ_mask_right"] = torch.from_numpy(occ_right).to(torch_device)
+            declared = getattr(model, "ground_truth_inputs", None)
+            kwargs = {k: v for k, v in kwargs.items() if declared is None or k in declared}
         if torch_device.type == "cuda":
             torch.cuda.synchronize(torch_device)
         started = time.perf_counter()

@@ -1,9 +1,9 @@
 """The objective a composition trains with when it declares none of its own: the evidential loss on
 every branch and on the fused NIG, against the batch's disparity.
 
-A composition (any model) may instead declare ``training_objective()`` returning a callable
+A composition (any model) may instead declare ``training_objective(preset=None)`` returning a callable
 ``objective(output, batch)`` in the trainer's protocol (a scalar loss, or a mapping with ``"loss"`` and
-scalar metrics); :func:`objective_for` picks that first.
+scalar metrics), and name its presets in ``objective_presets``; :func:`objective_for` picks that first.
 
 Example:
     >>> import torch
@@ -60,7 +60,18 @@ class GenericEvidentialObjective:
         return f"GenericEvidentialObjective(tau={self.loss.tau}, fused_weight={self.fused_weight})"
 
 
-def objective_for(model: nn.Module, **generic: Any) -> Callable[[Any, Mapping[str, Any]], Any]:
-    """The model's declared ``training_objective()``, else :class:`GenericEvidentialObjective(**generic)`."""
+def objective_for(model: nn.Module, preset: str | None = None,
+                  **generic: Any) -> Callable[[Any, Mapping[str, Any]], Any]:
+    """The model's declared ``training_objective(preset)``, else :class:`GenericEvidentialObjective(**generic)`.
+
+    Raises:
+        ValueError: ``preset`` is not one of the model's ``objective_presets`` (or it declares none).
+    """
     declared = getattr(model, "training_objective", None)
-    return declared() if callable(declared) else GenericEvidentialObjective(**generic)
+    presets = tuple(getattr(model, "objective_presets", ()))
+    if preset is not None and preset not in presets:
+        offered = f"its presets are {', '.join(presets)}" if presets else "it declares no loss presets"
+        raise ValueError(f"unknown loss preset {preset!r} for this model; {offered}")
+    if not callable(declared):
+        return GenericEvidentialObjective(**generic)
+    return declared(preset) if preset is not None else declared()

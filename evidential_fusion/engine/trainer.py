@@ -3,7 +3,8 @@
     from evidential_fusion.engine import TrainConfig, train
     result = train(model, objective, dataset, TrainConfig(epochs=16, output_dir="runs/mine"))
 
-* ``model(left, right, **ground_truth)`` is called on each micro-batch (see :func:`default_model_inputs`).
+* ``model(left, right, **ground_truth)`` is called on each micro-batch, with the ground truth the model
+  declares in ``ground_truth_inputs`` (see :func:`model_inputs_for`).
 * ``objective(output, batch)`` returns a 0-dim loss tensor, or a mapping with the loss under
   ``"aggregated"`` (or ``"loss"``) and any other 0-dim values, which are logged as metrics.
 * One optimiser step = ``grad_accum_steps`` micro-batches (losses divided by that count, gradients
@@ -20,6 +21,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import random
@@ -53,6 +55,8 @@ from .state import (
     save_training_state,
 )
 
+#: The ground-truth entries of a batch of :class:`~evidential_fusion.data.StereoSample` s: disparity,
+#: left-view occlusion and right-view occlusion masks.
 GROUND_TRUTH_KEYS = ("disp", "occ_mask", "occ_mask_right")
 LOSS_KEYS = ("aggregated", "loss")
 CHECKPOINT_DIR = "checkpoints"
@@ -66,9 +70,10 @@ ModelInputs = Callable[[Mapping[str, Any]], tuple[tuple[Any, ...], dict[str, Any
 Objective = Callable[[Any, Mapping[str, Any]], "Tensor | Mapping[str, Any]"]
 
 
-def default_model_inputs(batch: Mapping[str, Any]) -> tuple[tuple[Any, ...], dict[str, Any]]:
-    """``(left, right)`` positionally and the ground truth present in ``batch`` (``disp``, ``occ_mask``,
-    ``occ_mask_right``) as keyword arguments — what evidential-fusion branches accept."""
+def default_model_inputs(batch: Mapping[str, Any], ground_truth: tuple[str, ...] = ()
+                         ) -> tuple[tuple[Any, ...], dict[str, Any]]:
+    """``(left, right)`` positionally, and the ``ground_truth`` entries present in ``batch`` as keyword
+    arguments (a model that needs the truth in its forward, e.g. to compute a training-only target)."""
     try:
         args = (batch["left"], batch["right"])
     except (KeyError, TypeError):
@@ -76,7 +81,14 @@ def default_model_inputs(batch: Mapping[str, Any]) -> tuple[tuple[Any, ...], dic
             "the default model inputs need batches with 'left' and 'right' entries; pass model_inputs= "
             "to map your batches to model arguments"
         ) from None
-    return args, {key: batch[key] for key in GROUND_TRUTH_KEYS if key in batch}
+    return args, {key: batch[key] for key in ground_truth if key in batch}
+
+
+def model_inputs_for(model: nn.Module) -> ModelInputs:
+    """:func:`default_model_inputs` with the ground truth ``model`` declares in ``ground_truth_inputs``
+    (a tuple of :data:`GROUND_TRUTH_KEYS`; none when it declares nothing)."""
+    keys = tuple(getattr(model, "ground_truth_inputs", ()))
+    return functools.partial(default_model_inputs, ground_truth=keys)
 
 
 def move_to_device(value: Any, device: torch.device, non_blocking: bool = False) -> Any:
@@ -153,7 +165,7 @@ class Trainer:
         transform: ``transform(sample, rng)`` applied to every loaded item with a per-(epoch, item)
             generator, e.g. the paper's augmentations.
         collate_fn: list of items → batch (default :func:`.sampling.collate_samples`).
-        model_inputs: batch → ``(args, kwargs)`` for the model (default :func:`default_model_inputs`).
+        model_inputs: batch → ``(args, kwargs)`` for the model (default :func:`model_inputs_for` the model).
         context: a :class:`.distributed.DistributedContext` (default: from the environment).
     """
 
@@ -180,7 +192,7 @@ class Trainer:
         self.dataset = dataset
         self.transform = transform
         self.collate_fn = collate_fn
-        self.model_inputs = model_inputs or default_model_inputs
+        self.model_inputs = model_inputs or model_inputs_for(model)
         self.optimizer = build_optimizer(self.model, self.config)
         self.scheduler = build_scheduler(self.optimizer, self.config)
         self.network = dist_utils.wrap_model(self.model, self.context, self.config.find_unused_parameters)
@@ -445,8 +457,8 @@ def use_deterministic_kernels() -> None:
 class BatchObjective:
     """Adapt a loss taking ``(output, *targets)`` to the trainer's ``(output, batch)`` protocol.
 
-    ``BatchObjective(my_loss)`` calls ``loss(output, batch["disp"],
-    batch.get("occ_mask"), batch.get("occ_mask_right"))``; entries missing from the batch are ``None``.
+    ``BatchObjective(my_loss, keys)`` calls ``loss(output, *(batch.get(key) for key in keys))``; entries
+    missing from the batch are ``None`` (by default the keys are :data:`GROUND_TRUTH_KEYS`).
     """
 
     def __init__(self, loss: Callable[..., Any], keys: tuple[str, ...] = GROUND_TRUTH_KEYS) -> None:
