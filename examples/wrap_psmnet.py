@@ -77,10 +77,11 @@ def build_model(args: argparse.Namespace) -> tuple[EvidentialFusion, dict]:
     # 4. Fusion through the core composition (any registered branches; ELFNet's two when available).
     branches: dict[str, torch.nn.Module] = {"psmnet": branch}
     if args.elfnet_checkpoint:
-        from backbones.elfnet.cli import build_model as build_elfnet_model
+        from backbones.elfnet.cli import PROFILE
+        from evidential_fusion.tool import load_model
 
         checkpoint = None if args.elfnet_checkpoint == "default" else args.elfnet_checkpoint
-        elfnet = build_elfnet_model(checkpoint)  # "default": the project's shipped ELFNet-lite
+        elfnet = load_model(PROFILE, None, checkpoint)  # "default": the project's shipped ELFNet-lite
         branches = {"pcwnet": elfnet.pcwnet, "sttr": elfnet.sttr, "psmnet": branch}
     # The shipped head file carries a calibration of PSMNet's predictive (fitted on synthetic scenes);
     # in a larger fusion only PSMNet's own map applies. A retrained head has none.

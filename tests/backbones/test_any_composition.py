@@ -1,6 +1,7 @@
 """Any composition through the tool: a module outside the package registers two tiny branches and a
-function that composes them; ``--model that_module:build`` trains, resumes, evaluates and predicts,
-and the trained composition saves and reloads through the one model-file format."""
+function that composes them; ``evidential-fusion ... --model that_module:build`` trains, resumes,
+evaluates, predicts and calibrates, and the trained composition saves and reloads through the one
+model-file format."""
 
 from __future__ import annotations
 
@@ -12,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from backbones.elfnet import cli
 from evidential_fusion.data.image_io import write_rgb
 from evidential_fusion.model_file import load_model_file, save_model
+from evidential_fusion.tool import main as tool
 from evidential_fusion.zoo import resolve_model
 
 OUTSIDE_MODULE = '''
@@ -63,14 +64,14 @@ def outside(tmp_path, monkeypatch):
 def test_any_composition_trains_resumes_evaluates_predicts_and_round_trips(outside, capsys):
     common = ["--model", "outside_pkg:build", "--dataset", "synthetic", "--num-samples", "3", "--synthetic-size",
               "48x64", "--output-dir", "run", "--checkpoint-every", "1", "--log-every", "1", "--device", "cpu"]
-    assert cli.main(["train", *common, "--max-steps", "2"]) == 0
-    assert cli.main(["train", *common, "--max-steps", "3", "--resume", "latest"]) == 0
+    assert tool(["train", *common, "--max-steps", "2"]) == 0
+    assert tool(["train", *common, "--max-steps", "3", "--resume", "latest"]) == 0
     records = [json.loads(line) for line in (outside / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2, 3]
     assert {"loss", "loss/a", "loss/b", "loss/fused", "epe"} <= set(records[-1])  # the generic objective
     checkpoint = sorted((outside / "run" / "checkpoints").glob("step_*.pt"))[-1]
 
-    assert cli.main(["evaluate", "--model", "outside_pkg:build", "--checkpoint", str(checkpoint), "--dataset",
+    assert tool(["evaluate", "--model", "outside_pkg:build", "--checkpoint", str(checkpoint), "--dataset",
                      "synthetic", "--num-samples", "2", "--synthetic-size", "48x64", "-o", "eval", "--no-plots",
                      "--device", "cpu"]) == 0
     report = json.loads((outside / "eval" / "metrics.json").read_text())
@@ -88,7 +89,7 @@ def test_any_composition_trains_resumes_evaluates_predicts_and_round_trips(outsi
     for key, value in trained.state_dict().items():
         assert torch.equal(again.state_dict()[key], value), key
     capsys.readouterr()
-    assert cli.main(["predict", "left.png", "right.png", "-o", "pred", "--model", str(path), "--device", "cpu"]) == 0
+    assert tool(["predict", "left.png", "right.png", "-o", "pred", "--model", str(path), "--device", "cpu"]) == 0
     assert (outside / "pred" / "left_disp.pfm").is_file()
     from evidential_fusion.data.image_io import read_rgb
     from evidential_fusion.data.normalize import normalize_images
@@ -99,6 +100,14 @@ def test_any_composition_trains_resumes_evaluates_predicts_and_round_trips(outsi
         expected = trained(*images).fused.delta[0].numpy()
     np.testing.assert_allclose(read_pfm(outside / "pred" / "left_disp.pfm")[0], expected, rtol=1e-6, atol=1e-5)
 
+    assert tool(["calibrate", "--model", str(path), "-o", "calibrated.pt", "--num-scenes", "2", "--size", "48x64",
+                 "--disparity", "1", "8", "--device", "cpu"]) == 0
+    calibrated, metadata = load_model_file(outside / "calibrated.pt")
+    assert calibrated.calibration is not None and calibrated.calibration.outputs == ("a", "b", "fused")
+    assert metadata["calibration"]["data"]["num_scenes"] == 2
+    with torch.inference_mode():  # the calibration leaves the disparity as it is
+        assert torch.equal(calibrated(*images).fused.delta[0], torch.from_numpy(expected))
+
 
 def test_bad_model_specs_are_one_line_errors(outside, capsys):
     rng = np.random.default_rng(1)
@@ -108,7 +117,7 @@ def test_bad_model_specs_are_one_line_errors(outside, capsys):
     cases = (("no_such_pkg:build", "cannot import 'no_such_pkg:build'"), ("nonexistent_model", "unknown model"),
              ("psmnet.nope", "has no weight set 'nope'"), ("weights.pt", "not a PyTorch checkpoint"))
     for spec, fragment in cases:
-        assert cli.main(["predict", "left.png", "right.png", "-o", "out", "--model", spec]) == 2, spec
+        assert tool(["predict", "left.png", "right.png", "-o", "out", "--model", spec]) == 2, spec
         errors = capsys.readouterr().err.splitlines()
         assert len(errors) == 1 and fragment in errors[0], (spec, errors)
     assert not (outside / "out").exists()

@@ -205,13 +205,14 @@ def test_the_huge_pair_is_refused_fast_and_small(workspace):
 @pytest.mark.parametrize("command", ["predict", "train"])
 def test_ctrl_c_exits_130_with_one_line(workspace, capsys, monkeypatch, command):
     from backbones.elfnet import cli
+    from evidential_fusion.tool import predict, train
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
     monkeypatch.chdir(workspace)
-    monkeypatch.setattr(cli, "predict_files", interrupted)
-    monkeypatch.setattr(cli, "_train_dataset", interrupted)
+    monkeypatch.setattr(predict, "predict_files", interrupted)
+    monkeypatch.setattr(train, "training_dataset", interrupted)
     argv = {"predict": ["predict", "left.png", "right.png", "-o", "out_ctrl_c"],
             "train": ["train", "--dataset", "synthetic", "--output-dir", "run_ctrl_c"]}[command]
     assert cli.main(argv) == 130
@@ -249,5 +250,5 @@ if __name__ == "__main__" and sys.argv[1:] == ["--write-readme"]:
 def test_help_says_which_weights_run_without_a_checkpoint(capsys):
     assert run_tool(["--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "Without --checkpoint the commands run the project's default model" in text
+    assert "Without --model or --checkpoint the commands run the project's default model" in text
     assert "untrained reference weights" in text and "Without --checkpoint the weights are the untrained" not in text

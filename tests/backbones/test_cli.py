@@ -13,13 +13,16 @@ import pytest
 import torch
 from torch import nn
 
-from backbones.elfnet import cli, normalize_images
-from evidential_fusion import NIG, BranchOutput, EvidentialFusion, EvidentialLoss
+from backbones.elfnet import cli
+from backbones.elfnet.lite import build_elfnet_lite
+from backbones.elfnet.model import ELFNet
+from evidential_fusion import NIG, BranchOutput, EvidentialFusion
 from evidential_fusion.baselines import fill_invalid_rows, sgbm_disparity
 from evidential_fusion.compose import set_gradient_checkpointing
 from evidential_fusion.data import load_sample, read_pfm, write_rgb
 from evidential_fusion.data.resize import centre_crop, rescale_sample
 from evidential_fusion.engine.predict import output_names
+from evidential_fusion.tool import models as tool_models
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -41,19 +44,21 @@ class TinyBranch(nn.Module):
 
 def tiny_elfnet(seed: int = 0) -> EvidentialFusion:
     torch.manual_seed(seed)
-    return EvidentialFusion({"pcwnet": TinyBranch(), "sttr": TinyBranch(occlusion=True)})
+    model = EvidentialFusion({"pcwnet": TinyBranch(), "sttr": TinyBranch(occlusion=True)})
+    model.output_labels = ELFNet.output_labels
+    return model
 
 
 @pytest.fixture
 def tiny(monkeypatch):
-    """Replace the (slow) ELFNet build by the tiny model; records each build."""
+    """Replace the (slow) ELFNet load by the tiny model; records what each load was asked for."""
     built = []
 
-    def fake_build_model(checkpoint, reference_seed=None, log=print, model=None, raw_uncertainty=False):
-        built.append((checkpoint, reference_seed))
-        return tiny_elfnet(0 if reference_seed is None else reference_seed)
+    def fake_load_model(profile, spec, checkpoint, raw_uncertainty=False, log=print):
+        built.append((profile.model_spec(spec), checkpoint))
+        return tiny_elfnet(0)
 
-    monkeypatch.setattr(cli, "build_model", fake_build_model)
+    monkeypatch.setattr(tool_models, "load_model", fake_load_model)
     return built
 
 
@@ -72,7 +77,7 @@ def test_predict_on_the_motorcycle_pair_writes_every_file(tiny, motorcycle_pair,
     left, right = motorcycle_pair
     assert cli.main(["predict", str(left), str(right), "-o", str(tmp_path / "out"), "--device", "cpu"]) == 0
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(output_names("im0").values())
-    assert tiny == [(None, None)]  # no --checkpoint, no --reference-seed: the shipped default model
+    assert tiny == [("elfnet_lite.synthetic", None)]  # no --model, no --checkpoint: the shipped default model
     out = capsys.readouterr().out
     assert "[1/1] im0: 500x741" in out and "predicted 1 pair(s) on cpu" in out
 
@@ -167,16 +172,11 @@ def test_demo_writes_the_picture_and_prints_the_table(tiny, tmp_path, capsys):
         assert row in out
     for column in ("EPE (px)", "D1-1px (%)", "D1-3px (%)", "AUSE al.", "AUSE ep.", "Pearson al.", "Pearson ep."):
         assert column in out
-    assert "ELFNet forward" in out and "total" in out
+    assert "model forward" in out and "total" in out
     assert cli.main(["demo", "-o", str(tmp_path / "demo.jpg")]) == 2
 
 
-@pytest.mark.filterwarnings("ignore:parameter group rule:UserWarning")  # the tiny model has no STTR head
-def test_train_runs_the_engine_and_writes_log_and_checkpoint(monkeypatch, tmp_path, capsys):
-    loss = EvidentialLoss(tau=0.5)
-    monkeypatch.setattr(cli, "build_untrained_model", lambda seed: tiny_elfnet(seed))
-    monkeypatch.setattr(cli, "build_objective",
-                        lambda preset: lambda output, batch: loss(output.fused, batch["disp"], batch["disp"] > 0))
+def test_train_runs_the_engine_and_writes_log_and_checkpoint(tiny, tmp_path, capsys):
     out = tmp_path / "run"
     assert cli.main(["train", "--dataset", "synthetic", "--num-samples", "4", "--synthetic-size", "40x80",
                      "--train-crop", "32", "64", "--output-dir", str(out), "--max-steps", "2", "--device", "cpu"]) == 0
@@ -184,6 +184,7 @@ def test_train_runs_the_engine_and_writes_log_and_checkpoint(monkeypatch, tmp_pa
     assert [r["step"] for r in records] == [1, 2] and all(np.isfinite(r["loss"]) for r in records)
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step_00000002.pt"]
     assert "trained to step 2" in capsys.readouterr().out
+    assert tiny == [("elfnet", None)]  # elfnet train: the official configuration by default
     assert cli.main(["train", "--dataset", "sceneflow", "--output-dir", str(out)]) == 2
     assert "--root" in error_lines(capsys.readouterr().err, "train")[0]
 
@@ -206,8 +207,15 @@ def test_gradient_checkpointing_option_switches_every_branch():
 
 
 def test_the_training_objective_is_the_elfnet_loss_on_batches():
-    objective = cli.build_objective("paper")
+    from evidential_fusion.engine.objective import objective_for
+
+    model = build_elfnet_lite()
+    objective = objective_for(model, preset="paper")
     assert objective.loss.weight_reg == 0.5 and objective.keys == ("disp", "occ_mask", "occ_mask_right")
+    assert objective_for(model).loss.weight_reg == 0.5  # official_pretrain, the default
+    assert model.ground_truth_inputs == objective.keys and model.training_recipe == "elfnet_lite"
+    with pytest.raises(ValueError, match="its presets are official, official_pretrain, paper"):
+        objective_for(model, preset="mine")
 
 
 def test_sgbm_recovers_a_constant_shift_and_holes_are_filled():
@@ -234,11 +242,6 @@ def test_rescale_and_crop_keep_ground_truth_consistent():
     np.testing.assert_array_equal(crop.left, small.left[30:94, 52:132])
 
 
-def test_elfnet_preprocess_is_the_official_normalisation():
-    images = np.random.default_rng(1).integers(0, 256, (2, 5, 7, 3), dtype=np.uint8)
-    assert torch.equal(cli.elfnet_preprocess(images), normalize_images(images))
-
-
 def test_help_through_the_example_script():
     result = subprocess.run([sys.executable, str(REPO / "examples" / "elfnet.py"), "--help"], capture_output=True,
                             text=True, timeout=120, check=False)
@@ -254,9 +257,9 @@ def test_real_elfnet_predicts_a_small_motorcycle_crop(tmp_path, capsys):
     write_rgb(tmp_path / "left.png", sample.left[window])
     write_rgb(tmp_path / "right.png", sample.right[window])
     assert cli.main(["predict", str(tmp_path / "left.png"), str(tmp_path / "right.png"), "-o",
-                     str(tmp_path / "out"), "--device", "cpu", "--reference-seed", "0"]) == 0
+                     str(tmp_path / "out"), "--device", "cpu", "--model", "elfnet.reference_seed0"]) == 0
     out = capsys.readouterr().out
-    assert "reference weights (seed 0), NOT trained" in out
+    assert "model: elfnet.reference_seed0; weights: generated" in out and "untrained" in out
     disparity, _ = read_pfm(tmp_path / "out" / "left_disp.pfm")
     aleatoric = np.load(tmp_path / "out" / "left_aleatoric.npy")
     epistemic = np.load(tmp_path / "out" / "left_epistemic.npy")

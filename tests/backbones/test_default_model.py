@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from backbones.elfnet import cli, train_default
+from backbones.elfnet import train_default
 from backbones.elfnet.lite import LITE_CONFIG
 from backbones.elfnet.pretrained import DEFAULT_DIR, DEFAULT_MODEL, load_model, read_model_file
+from evidential_fusion.tool import demo
 
 REPO = Path(__file__).resolve().parents[2]
 TABLE_START, TABLE_END = "<!-- demo-table:start -->", "<!-- demo-table:end -->"
@@ -38,8 +39,8 @@ def readme_demo_table() -> dict[str, dict[str, float | None]]:
 @pytest.fixture(scope="module")
 def demo_run():
     model, _ = load_model(DEFAULT_MODEL)
-    sample = cli.demo_sample(cli.DEMO_SCALE, None)
-    return cli.evaluate_demo(model, sample, torch.device("cpu"), cli.MAX_DISPARITY * cli.DEMO_SCALE)
+    sample = demo.demo_sample(demo.DEMO_SCALE, None)
+    return demo.evaluate_demo(model, sample, torch.device("cpu"), demo.MAX_DISPARITY * demo.DEMO_SCALE)
 
 
 def pooled(run, name: str) -> dict[str, float]:
@@ -60,11 +61,11 @@ def test_default_model_is_small_and_records_how_it_was_made():
 
 def test_demo_numbers_are_the_ones_the_readme_shows(demo_run):
     claimed = readme_demo_table()
-    computed = {cli.LABELS[name]: name for name in demo_run.result.summary}
+    computed = {demo_run.result.labels[name]: name for name in demo_run.result.summary}
     assert set(claimed) == set(computed)
     for label, row in claimed.items():
         values = pooled(demo_run, computed[label])
-        for column in cli.DEMO_COLUMNS:
+        for column in demo.DEMO_COLUMNS:
             shown, value = row[column.header], values.get(column.key)
             if shown is None:
                 assert value is None or not math.isfinite(value), (label, column.header)
@@ -74,7 +75,7 @@ def test_demo_numbers_are_the_ones_the_readme_shows(demo_run):
 
 
 def test_fused_uncertainty_tracks_the_error_better_than_a_random_ranking(demo_run):
-    fused = pooled(demo_run, cli.FUSED)
+    fused = pooled(demo_run, "fused")
     for kind in ("aleatoric", "epistemic"):
         assert fused[f"{kind}/pearson"] > 0
         assert fused[f"{kind}/aurg"] > 0  # AUSE below that of a random ranking
@@ -121,7 +122,7 @@ def test_the_example_assembles_elfnet_by_hand_and_gets_the_demo_numbers():
 
 def test_demo_applies_the_shipped_calibration_and_its_intervals_hold_on_motorcycle(demo_run):
     assert demo_run.output.calibration is not None
-    fused = pooled(demo_run, cli.FUSED)
+    fused = pooled(demo_run, "fused")
     # raw: the 90 % interval holds 74 % of the pixels; calibrated on synthetic scenes only
     assert fused["coverage_error"] <= 0.05 and fused["coverage_error"] <= fused["raw/coverage_error"] / 2
     assert 0.85 <= fused["coverage_0.9"] <= 0.95 and fused["raw/coverage_0.9"] < 0.8

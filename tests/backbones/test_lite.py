@@ -12,6 +12,7 @@ from backbones.elfnet.pretrained import export_model, is_model_file, load_model,
 from backbones.pcwnet import PCWNetBranch
 from backbones.psmnet.model import EvidentialPSMNet
 from evidential_fusion.checkpoint import CheckpointError
+from evidential_fusion.model_file import load_model_file, save_model
 
 
 def random_psmnet_state(seed: int = 0) -> dict[str, torch.Tensor]:
@@ -102,33 +103,49 @@ def test_model_file_round_trip_in_fp16_and_clear_errors(tmp_path):
             torch.testing.assert_close(loaded.state_dict()[key], value.half().float(), rtol=0, atol=0)
         else:
             assert torch.equal(loaded.state_dict()[key], value)
+    # the one format of the core: the same file rebuilds through the zoo, with the lite recipe
+    again, _ = load_model_file(path)
+    assert again.model_name == "elfnet_lite" and again.training_recipe == "elfnet_lite"
+    assert all(torch.equal(again.state_dict()[k], v) for k, v in loaded.state_dict().items())
+    # a file of the format written before the core's is still read, to the same tensors
+    legacy = {"format": "evidential_fusion.elfnet_model", "version": 1, "config": LITE_CONFIG,
+              "state_dict": stored, "metadata": {"seed": 1}}
+    torch.save(legacy, tmp_path / "legacy.pt")
+    from_legacy, metadata = load_model(tmp_path / "legacy.pt")
+    assert metadata == {"seed": 1} and all(torch.equal(from_legacy.state_dict()[k], v)
+                                           for k, v in loaded.state_dict().items())
     other = tmp_path / "other.pt"
     torch.save({"state_dict": {}}, other)
     assert not is_model_file(other)
-    with pytest.raises(CheckpointError, match="not an ELFNet model file"):
+    with pytest.raises(CheckpointError, match="is not a model file"):
         load_model(other)
+    foreign = save_model(torch.nn.Linear(2, 1), tmp_path / "linear.pt", name="some_net")
+    with pytest.raises(CheckpointError, match="model file of 'some_net', not of ELFNet"):
+        load_model(foreign)
     with pytest.raises(CheckpointError, match="not found"):
         load_model(tmp_path / "missing.pt")
 
 
 def test_elfnet_commands_load_model_files_and_lite_training_checkpoints(tmp_path):
-    from backbones.elfnet import cli
+    from backbones.elfnet.cli import PROFILE
     from evidential_fusion.engine.config import TrainConfig
     from evidential_fusion.engine.optim import build_optimizer, build_scheduler
     from evidential_fusion.engine.state import Progress, build_training_state, save_training_state
+    from evidential_fusion.tool import UsageError
+    from evidential_fusion.tool import load_model as load_model_for_tool
 
     torch.manual_seed(2)
     model = build_elfnet_lite().eval()
     model_file = export_model(model, LITE_CONFIG, tmp_path / "lite.pt")
-    from_file = cli.build_model(str(model_file), log=None)
+    from_file = load_model_for_tool(PROFILE, None, str(model_file), log=None)
     assert from_file.branch("pcwnet").max_disp == 48
 
     config = TrainConfig()
     optimizer = build_optimizer(model, config)
     payload = build_training_state(model, optimizer, build_scheduler(optimizer, config), Progress(), [{}])
     training = save_training_state(payload, tmp_path / "step.pt")
-    from_training = cli.build_model(str(training), log=None)
+    from_training = load_model_for_tool(PROFILE, None, str(training), log=None)
     for key, value in model.state_dict().items():
         assert torch.equal(from_training.state_dict()[key], value), key
-    with pytest.raises(cli.UsageError, match="not both"):
-        cli.build_model(str(training), reference_seed=0, log=None)
+    with pytest.raises(UsageError, match="carries its weights"):
+        load_model_for_tool(PROFILE, str(model_file), str(training), log=None)

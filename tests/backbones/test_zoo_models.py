@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import torch
 
-from backbones.elfnet import cli
 from backbones.elfnet.model import build_elfnet
 from backbones.elfnet.pretrained import DEFAULT_MODEL, load_model
 from evidential_fusion import create_model, list_models
+from evidential_fusion.tool import demo
 from evidential_fusion.zoo import describe_weights
 
 
@@ -33,8 +33,8 @@ def test_the_default_by_name_reproduces_the_demo_exactly():
     by_name = create_model("elfnet_lite.synthetic").eval()
     shipped, _ = load_model(DEFAULT_MODEL)
     _same_state(by_name, shipped)
-    sample = cli.demo_sample(cli.DEMO_SCALE, None)
-    runs = [cli.evaluate_demo(m, sample, torch.device("cpu"), cli.MAX_DISPARITY * cli.DEMO_SCALE)
+    sample = demo.demo_sample(demo.DEMO_SCALE, None)
+    runs = [demo.evaluate_demo(m, sample, torch.device("cpu"), demo.MAX_DISPARITY * demo.DEMO_SCALE)
             for m in (by_name, shipped)]
     for name in ("pcwnet", "sttr", "fused", "sgbm"):
         assert runs[0].result.summary[name]["pooled"] == runs[1].result.summary[name]["pooled"], name
@@ -45,3 +45,18 @@ def test_reference_weights_and_psmnet_by_name():
     from backbones.psmnet import build_psmnet
 
     _same_state(create_model("psmnet.kitti2015"), build_psmnet(pretrained=True))
+
+
+def test_the_models_command_lists_every_weight_set_with_source_and_licence(capsys):
+    import json
+
+    from evidential_fusion.tool import main as tool
+
+    assert tool(["models"]) == 0
+    text = capsys.readouterr().out
+    assert "elfnet_lite.synthetic  (default)" in text and "psmnet.kitti2015\n" in text
+    assert "without weight sets" in text and "pcwnet" in text.rsplit("without weight sets", 1)[1]
+    assert tool(["models", "psmnet*", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [row["name"] for row in rows] == ["psmnet.kitti2015"]
+    assert rows[0] == next(r for r in describe_weights() if r["name"] == "psmnet.kitti2015")

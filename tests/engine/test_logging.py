@@ -87,6 +87,17 @@ def test_tensorboard_is_optional(tmp_path, monkeypatch):
     board.close()
 
 
+def _read_all(fd: int) -> str:
+    """Everything written to a pseudo-terminal so far (one read may return only the first write)."""
+    import os
+    import select
+
+    chunks = []
+    while select.select([fd], [], [], 0.5)[0]:
+        chunks.append(os.read(fd, 65536))
+    return b"".join(chunks).decode(errors="replace")
+
+
 def test_progress_bar_draws_on_a_pseudo_terminal_that_reports_no_size():
     import os
     import pty
@@ -100,7 +111,7 @@ def test_progress_bar_draws_on_a_pseudo_terminal_that_reports_no_size():
         progress.update(3, {"loss": 0.5})
         progress.close()
         stream.flush()
-        drawn = os.read(master, 65536).decode(errors="replace")
+        drawn = _read_all(master)
     finally:
         stream.close()
         os.close(master)

@@ -1,0 +1,101 @@
+"""The parser and the entry point: one command per module, every user error one line and exit 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from ..checkpoint import CheckpointError
+from ..compose import NonFiniteOutputError
+from ..data.errors import DataFormatError
+from ..data.optional import MissingOptionalDependencyError
+from ..engine.evaluate import NoGroundTruthError
+from ..engine.memory import MemoryBudgetError
+from ..engine.predict import PredictionInputError
+from ..registry import BackboneRegistryError
+from ..validation import StereoInputError
+from . import calibrate, demo, evaluate, models_command, predict, train
+from .arguments import OneLineArgumentParser, UsageError
+from .models import Command, ToolProfile
+
+EXAMPLES = """examples:
+  {prog} predict LEFT RIGHT -o OUT          # two files, two folders or two quoted glob patterns
+  {prog} evaluate --dataset motorcycle -o eval/
+  {prog} demo                               # the bundled Motorcycle pair, one picture and a table
+  {prog} train --dataset synthetic --model NAME --output-dir runs/try --max-steps 10
+  {prog} calibrate --model NAME.TAG --output calibrated.pt
+  {prog} models                             # every model and weight set: source, licence, training data
+
+Without --model the commands run the default model of the zoo ({default})."""
+
+COMMANDS: dict[str, Command] = {
+    "predict": (predict.add_command, predict.run),
+    "evaluate": (evaluate.add_command, evaluate.run),
+    "demo": (demo.add_command, demo.run),
+    "train": (train.add_command, train.run),
+    "calibrate": (calibrate.add_command, calibrate.run),
+    "models": (models_command.add_command, models_command.run),
+}
+USER_ERRORS = (UsageError, CheckpointError, FileNotFoundError, DataFormatError, MissingOptionalDependencyError,
+               NotADirectoryError, PermissionError, MemoryBudgetError, NonFiniteOutputError, NoGroundTruthError,
+               StereoInputError, BackboneRegistryError)
+
+
+#: The tool's own profile (``evidential-fusion``).
+DEFAULT_PROFILE = ToolProfile()
+
+
+def _commands(profile: ToolProfile) -> dict[str, Command]:
+    """The tool's commands, each ``(add, run)`` with the profile bound, the profile's own over them."""
+    bound: dict[str, Command] = {
+        name: (lambda sub, add=add: add(sub, profile), lambda args, run=run: run(args, profile))
+        for name, (add, run) in COMMANDS.items()
+    }
+    return {**bound, **profile.commands}
+
+
+def build_parser(profile: ToolProfile = DEFAULT_PROFILE) -> argparse.ArgumentParser:
+    """The tool's argument parser for ``profile``."""
+    default = profile.default_model or "see list_models(pretrained=True)"
+    parser = OneLineArgumentParser(prog=profile.prog, description=profile.description,
+                                   formatter_class=argparse.RawDescriptionHelpFormatter,
+                                   epilog=profile.examples or EXAMPLES.format(prog=profile.prog, default=default))
+    commands = _commands(profile)
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join(commands) + "}")
+    for add, _ in commands.values():
+        add(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, profile: ToolProfile = DEFAULT_PROFILE) -> int:
+    """Run one command; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
+    args = build_parser(profile).parse_args(None if argv is None else list(argv))
+    try:
+        return _commands(profile)[args.command][1](args)
+    except PredictionInputError as err:
+        _report(profile.prog, args.command, err.problems)
+    except USER_ERRORS as err:
+        _report(profile.prog, args.command, [str(err)])
+    except KeyboardInterrupt:
+        print(f"{profile.prog} {args.command}: interrupted{_interrupted_detail(args)}", file=sys.stderr)
+        return 130
+    return 2
+
+
+def _report(prog: str, command: str, lines: Sequence[str]) -> None:
+    for line in lines:
+        print(f"{prog} {command}: error: {' '.join(str(line).split())}", file=sys.stderr)
+
+
+def _interrupted_detail(args: argparse.Namespace) -> str:
+    """What an interrupted command left: for ``train``, the checkpoint to resume from."""
+    if args.command != "train":
+        return "; files already written are complete, nothing else was written"
+    from ..engine import latest_checkpoint
+
+    last = latest_checkpoint(args.output_dir) if Path(args.output_dir).is_dir() else None
+    if last is None:
+        return "; no checkpoint was written yet"
+    return f"; last checkpoint written: {last} (continue with --resume latest)"

@@ -1,0 +1,89 @@
+"""Argument parsing of the tool: one-line errors, checked numbers and the option groups that several
+commands share (model, data)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from typing import Any
+
+#: Datasets the tool opens by name (``--dataset``).
+DATASETS = ("motorcycle", "synthetic", "sceneflow", "kitti2012", "kitti2015", "middlebury", "eth3d")
+
+
+class UsageError(ValueError):
+    """A problem with what the user asked for; printed as one line, exit status 2."""
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line (problem, then where to read more), exit 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
+def _number(kind: type, low: float, inclusive: bool) -> Callable[[str], Any]:
+    """An argparse type: a ``kind`` number ≥ ``low`` (or > ``low``), named in the error."""
+    bound = f"{'>=' if inclusive else '>'} {low:g}"
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {'whole ' if kind is int else ''}number {bound}, "
+                                             f"got {text!r}") from None
+        if not (math.isfinite(value) and (value >= low if inclusive else value > low)):
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
+positive_int = _number(int, 1, True)
+non_negative_int = _number(int, 0, True)
+positive_float = _number(float, 0, False)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"HxW"`` → (H, W)."""
+    try:
+        height, width = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW (e.g. 256x512), got {text!r}") from None
+    if height < 1 or width < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
+    return height, width
+
+
+def add_model_options(parser: argparse.ArgumentParser, model_help: str, inference: bool = True,
+                      device: bool = True) -> None:
+    """``--model``, ``--checkpoint``, ``--device`` (unless the command has its own), ``--no-memory-check``
+    (and, for the commands that run a model on images, ``--raw-uncertainty``)."""
+    group = parser.add_argument_group("model")
+    group.add_argument("--model", metavar="NAME[.TAG]|FILE|MODULE:FUNCTION", default=None, help=model_help)
+    group.add_argument("--checkpoint", help="weights to load into --model (a model file, a training checkpoint "
+                       "of `train`, or a format the model registers, e.g. an official release)")
+    if device:
+        group.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
+    if inference:
+        group.add_argument("--raw-uncertainty", action="store_true",
+                           help="ignore the model's post-hoc calibration: report the raw predictive intervals, "
+                           "coverage and NLL (disparities, variances and rankings are the same either way)")
+    group.add_argument("--no-memory-check", action="store_true",
+                       help="run even when the estimated peak memory exceeds the free memory")
+
+
+def add_dataset_options(parser: argparse.ArgumentParser, default: str | None) -> None:
+    """``--dataset`` and the options that locate or generate its samples."""
+    group = parser.add_argument_group("data")
+    group.add_argument("--dataset", choices=DATASETS, default=default, required=default is None)
+    group.add_argument("--root", help="dataset folder (all but motorcycle and synthetic)")
+    group.add_argument("--split", help="dataset split (default: test for sceneflow, train/training otherwise)")
+    group.add_argument("--sceneflow-pass", default="final", choices=("clean", "final"))
+    group.add_argument("--resolution", default="Q", choices=("Q", "H", "F"), help="Middlebury 2014 resolution")
+    group.add_argument("--num-samples", type=positive_int, default=8, help="synthetic: number of scenes")
+    group.add_argument("--synthetic-size", type=parse_size, default=(256, 512), metavar="HxW")
+    group.add_argument("--synthetic-disparity", type=float, nargs=2, default=(1.0, 64.0), metavar=("LOW", "HIGH"),
+                       help="synthetic: range of the scenes' disparities in pixels")
+    group.add_argument("--seed", type=int, default=0)

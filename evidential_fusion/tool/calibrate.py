@@ -1,0 +1,72 @@
+"""``calibrate``: fit the post-hoc calibration of a model on held-out synthetic scenes (the model
+frozen) and write the model with it as a model file (:mod:`evidential_fusion.model_file`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..calibration import CALIBRATION_PREFIX
+from ..engine.calibrate import (
+    SyntheticScenes,
+    add_synthetic_calibration_arguments,
+    fit_on_synthetic_scenes,
+    scenes_from_arguments,
+)
+from ..engine.predict import check_output_dir, destination_problems
+from ..model_file import save_model
+from . import models
+from .arguments import UsageError, add_model_options
+from .models import ToolProfile
+from .predict import MODEL_HELP
+
+#: The default scenes: a seed no shipped model was trained on, the demo's size and a 1-44 px range.
+SCENES = SyntheticScenes(num_scenes=64, seed=2104, size=(250, 370), disparity=(1.0, 44.0))
+
+
+def add_command(commands: Any, profile: ToolProfile) -> None:
+    """The ``calibrate`` sub-command and its options."""
+    command = commands.add_parser("calibrate", help="fit the post-hoc calibration of a model on held-out "
+                                  "synthetic scenes and write it with the model as a model file")
+    command.add_argument("-o", "--output", required=True, help="model file to write (.pt)")
+    add_synthetic_calibration_arguments(command, SCENES)
+    add_model_options(command, MODEL_HELP, inference=False, device=False)
+
+
+def _lossless_dtype(model: torch.nn.Module) -> torch.dtype:
+    """float16 when every floating weight survives it exactly (weights read from a float16 file), else
+    float32: the written weights are the model's, unchanged."""
+    weights = [value for key, value in model.state_dict().items()
+               if value.is_floating_point() and not key.startswith(CALIBRATION_PREFIX)]
+    lossless = all(torch.equal(value, value.half().to(value.dtype)) for value in weights)
+    return torch.float16 if lossless else torch.float32
+
+
+def run(args: argparse.Namespace, profile: ToolProfile) -> int:
+    """Fit on the scenes the options describe and write ``--output`` (the weights unchanged)."""
+    output = Path(args.output)
+    check_output_dir(output.parent)
+    problems = destination_problems([output])
+    if problems:
+        raise UsageError(problems[0])
+    try:
+        scenes = scenes_from_arguments(args)
+        scenes.dataset()  # checks the size and the disparity range before the model loads
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    torch.set_num_threads(args.threads)
+    model = models.load_model(profile, args.model, args.checkpoint)
+    if getattr(model, "model_name", None) is None:
+        raise UsageError("this model has no zoo name to rebuild it from, so it cannot be written as a model file; "
+                         "register it (register_model) or give --model package.module:function")
+    command = f"{profile.prog} calibrate " + " ".join(sys.argv[2:])
+    model.calibration, record = fit_on_synthetic_scenes(model, scenes, family=args.family, device=args.device,
+                                                        pixels_per_image=args.pixels_per_image, command=command)
+    save_model(model, output, metadata={"calibrated_from": args.model or profile.model_spec(None),
+                                        "calibration": record}, dtype=_lossless_dtype(model))
+    print(f"written to {output}")
+    return 0

@@ -1,0 +1,65 @@
+"""``evaluate``: the metrics table (JSON, Markdown) and plots of a model on a dataset."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from ..baselines import sgbm_disparity
+from ..engine.evaluate import EvaluationConfig, evaluate
+from ..engine.predict import check_output_dir, imagenet_preprocess, resolve_device
+from . import models
+from .arguments import UsageError, add_dataset_options, add_model_options, parse_size, positive_float, positive_int
+from .datasets import PreparedDataset, dataset_name, open_dataset
+from .models import ToolProfile, output_labels
+from .predict import MODEL_HELP
+
+#: Pixels with a true disparity at or above this are not scored (the Scene Flow convention).
+MAX_DISPARITY = 192
+SGBM_LABEL = "OpenCV SGBM"
+
+
+def add_command(commands: Any, profile: ToolProfile) -> None:
+    """The ``evaluate`` sub-command and its options."""
+    command = commands.add_parser("evaluate", help="metrics table, JSON, Markdown and plots on a dataset")
+    add_dataset_options(command, default="motorcycle")
+    command.add_argument("-o", "--output", default=f"{profile.prog}_eval", help="output folder")
+    command.add_argument("--limit", type=positive_int, default=None, help="only the first N samples")
+    command.add_argument("--scale", type=positive_float, default=1.0, help="resize every sample by this factor")
+    command.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop")
+    command.add_argument("--batch-size", type=positive_int, default=1)
+    command.add_argument("--max-disp", type=positive_float, default=MAX_DISPARITY, help="score only d < this")
+    command.add_argument("--exclude-occluded", action="store_true", help="do not score occluded pixels")
+    command.add_argument("--ground-truth-to-model", action="store_true",
+                         help="pass the ground truth to the model, as some official evaluations do")
+    command.add_argument("--no-pooled-sparsification", action="store_true",
+                         help="skip pooled AUSE/AURG (they keep every pixel in memory)")
+    command.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM as a reference")
+    command.add_argument("--no-plots", action="store_true")
+    command.add_argument("--plot-backend", choices=("auto", "matplotlib", "opencv"), default="auto")
+    add_model_options(command, MODEL_HELP)
+
+
+def run(args: argparse.Namespace, profile: ToolProfile) -> int:
+    """Score the model (and SGBM with ``--sgbm``) and write the table, JSON, Markdown and plots."""
+    try:
+        device = resolve_device(args.device)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    check_output_dir(args.output)
+    dataset = PreparedDataset(open_dataset(args), args.scale, args.crop, args.limit)
+    if len(dataset) == 0:
+        raise UsageError(f"dataset {args.dataset} holds no sample")
+    model = models.load_model(profile, args.model, args.checkpoint, raw_uncertainty=args.raw_uncertainty)
+    scale = args.scale
+    references = {"sgbm": lambda s: sgbm_disparity(s.left, s.right, MAX_DISPARITY * scale)} if args.sgbm else None
+    config = EvaluationConfig(max_disparity=args.max_disp, exclude_occluded=args.exclude_occluded,
+                              pooled_sparsification=not args.no_pooled_sparsification,
+                              ground_truth_to_model=args.ground_truth_to_model, batch_size=args.batch_size)
+    result = evaluate(model, dataset, config, preprocess=imagenet_preprocess, device=device,
+                      labels=output_labels(model, sgbm=SGBM_LABEL), dataset_name=dataset_name(args),
+                      extra_outputs=references, memory_check=not args.no_memory_check)
+    files = result.write(args.output, plots=not args.no_plots, backend=args.plot_backend)
+    print(result.table())
+    print("wrote " + ", ".join(str(p) for p in files.values()))
+    return 0

@@ -1,0 +1,147 @@
+"""Which model a command runs: ``--model`` (a zoo name, a model file or ``package.module:function``),
+``--checkpoint`` (weights for it), or the default model, always as an :class:`EvidentialFusion`.
+
+A :class:`ToolProfile` is what a package that ships its own console script (an alias of this tool)
+changes: the program name, the default model, short names for models, and how a ``--checkpoint``
+given without ``--model`` is read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from torch import nn
+
+from ..calibration import set_calibration_enabled
+from ..compose import EvidentialFusion
+from ..engine.predict import Log
+from ..zoo import (
+    ModelZooError,
+    WeightsNotAvailableError,
+    create_model,
+    default_model,
+    is_callable_spec,
+    resolve_model,
+    split_name,
+    weight_set,
+)
+from .arguments import UsageError
+
+#: ``add(subparsers)`` and ``run(args) -> exit status`` of a command a profile adds or replaces.
+Command = tuple[Callable[[Any], None], Callable[[argparse.Namespace], int]]
+
+
+@dataclass(frozen=True)
+class ToolProfile:
+    """What distinguishes one console script of the tool from another.
+
+    Attributes:
+        prog: program name, used in help and in every error line.
+        description: one sentence for ``--help``.
+        default_model: ``--model`` when none is given (``None``: the zoo's :func:`default_model`).
+        train_model: ``train``'s default ``--model`` (``None``: ``train`` needs one).
+        model_aliases: short names accepted by ``--model`` (e.g. ``{"lite": "mynet_lite.trunk"}``).
+        load_checkpoint: reads a ``--checkpoint`` given without ``--model`` (it knows which model the
+            file is for); ``None``: only model files are accepted alone.
+        commands: commands added, or replacing the tool's own, by name.
+        examples: the examples of ``--help`` (``None``: the tool's, with ``prog``).
+    """
+
+    prog: str = "evidential-fusion"
+    description: str = "Stereo matching with evidential uncertainty, for any model of the zoo."
+    default_model: str | None = None
+    train_model: str | None = None
+    model_aliases: Mapping[str, str] = field(default_factory=dict)
+    load_checkpoint: Callable[[str], nn.Module] | None = None
+    commands: Mapping[str, Command] = field(default_factory=dict)
+    examples: str | None = None
+
+    def model_spec(self, spec: str | None) -> str:
+        """``--model`` with the aliases resolved and the default filled in."""
+        if spec is None:
+            try:
+                return self.default_model or default_model()
+            except ModelZooError as err:
+                raise UsageError(str(err)) from None
+        return self.model_aliases.get(spec, spec)
+
+
+def load_model(profile: ToolProfile, spec: str | None, checkpoint: str | None, *, raw_uncertainty: bool = False,
+               log: Log | None = print) -> EvidentialFusion:
+    """The model a command runs (eval mode), its calibration off for ``raw_uncertainty``; logs one line
+    saying which model and weights, and how long loading took."""
+    started = time.perf_counter()
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise UsageError(f"checkpoint file not found: {checkpoint}")
+    try:
+        if spec is None and checkpoint is not None:
+            model, note = _checkpoint_alone(profile, checkpoint), f"weights: {checkpoint}"
+        else:
+            spec = profile.model_spec(spec)
+            model, note = _model_from_spec(spec, checkpoint), describe_model(spec, checkpoint)
+    except (ModelZooError, WeightsNotAvailableError) as err:
+        raise UsageError(str(err)) from None
+    model = as_composition(model).eval()
+    if log is not None:
+        log(f"{note} (model ready in {time.perf_counter() - started:.1f} s)")
+    if raw_uncertainty and set_calibration_enabled(model, False) and log is not None:
+        log("calibration: off (--raw-uncertainty), the raw predictive intervals are reported")
+    return model
+
+
+def describe_model(spec: str, checkpoint: str | None) -> str:
+    """One line: the model and where its weights come from (a weight set's record, or the file)."""
+    if checkpoint is not None:
+        return f"model: {spec}, weights: {checkpoint}"
+    if Path(spec).is_file() or is_callable_spec(spec):
+        return f"model: {spec}"
+    base, tag = split_name(spec)
+    if tag is None:
+        return f"model: {base}, freshly initialised (no weights loaded; give NAME.TAG or --checkpoint for trained ones)"
+    weights = weight_set(spec)
+    return f"model: {spec}; weights: {weights.source}; trained on {weights.trained_on}"
+
+
+def _checkpoint_alone(profile: ToolProfile, checkpoint: str) -> nn.Module:
+    if profile.load_checkpoint is not None:
+        return profile.load_checkpoint(checkpoint)
+    try:
+        return resolve_model(checkpoint)
+    except ModelZooError:
+        raise UsageError(f"{checkpoint} is not a model file; give --model NAME as well, the model whose weights "
+                         "it holds") from None
+
+
+def _model_from_spec(spec: str, checkpoint: str | None) -> nn.Module:
+    """``--model SPEC [--checkpoint FILE]`` → the model."""
+    if checkpoint is None:
+        return resolve_model(spec)
+    if Path(spec).is_file():
+        raise UsageError("a model file carries its weights; give it as --model alone, without --checkpoint")
+    if is_callable_spec(spec):
+        from ..model_file import load_weights_file
+
+        return load_weights_file(resolve_model(spec), checkpoint)
+    return create_model(spec, checkpoint_path=checkpoint)  # a tag's configuration applies, its weights do not
+
+
+def as_composition(model: nn.Module) -> EvidentialFusion:
+    """``model`` itself when it is a composition; a single branch runs as a one-branch fusion."""
+    if isinstance(model, EvidentialFusion):
+        return model
+    name = getattr(model, "model_name", "branch")
+    name = name if name.isidentifier() else "branch"
+    return EvidentialFusion({name: model}, calibration=getattr(model, "composition_calibration", None))
+
+
+def output_labels(model: nn.Module, **extra: str) -> dict[str, str]:
+    """Display names of the model's outputs (what it declares in ``output_labels``, else the names),
+    plus ``extra`` ones (e.g. a classical baseline scored beside it)."""
+    declared = dict(getattr(model, "output_labels", {}))
+    names = [*getattr(model, "branch_names", ()), "fused"]
+    return {**{name: declared.get(name, name) for name in names}, **extra}

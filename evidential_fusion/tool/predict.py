@@ -1,0 +1,46 @@
+"""``predict``: disparity and uncertainty maps of stereo pairs (files, folders or glob patterns)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from ..engine.predict import UNCERTAINTY_KINDS, imagenet_preprocess, predict_files
+from . import models
+from .arguments import add_model_options, positive_float, positive_int
+from .models import ToolProfile
+
+MODEL_HELP = "the model: a zoo name (NAME or NAME.TAG, see list_models), a model file, or package.module:function"
+
+
+def add_command(commands: Any, profile: ToolProfile) -> None:
+    """The ``predict`` sub-command and its options."""
+    predict = commands.add_parser("predict", help="disparity and uncertainty maps of stereo pairs")
+    predict.add_argument("left", help="left image, folder of left images, or quoted glob pattern")
+    predict.add_argument("right", help="right image, folder or pattern (folders pair files by name)")
+    predict.add_argument("-o", "--output", required=True, help="output folder (created if missing)")
+    predict.add_argument("--batch-size", type=positive_int, default=1, help="pairs of one size per forward pass")
+    predict.add_argument("--scale", type=positive_float, default=1.0,
+                         help="run the model on each pair resized by this factor (outputs at the input size)")
+    predict.add_argument("--max-uncertainty", type=float, default=None, metavar="PX2",  # checked with the inputs
+                         help="confidence filter: pixels whose uncertainty is above this are marked invalid")
+    predict.add_argument("--uncertainty", choices=UNCERTAINTY_KINDS, default="variance",
+                         help="uncertainty the filter uses (variance = aleatoric + epistemic)")
+    predict.add_argument("--interval", type=float, default=None, metavar="LEVEL",  # checked with the inputs
+                         help="also write the bounds of the central predictive interval of this probability "
+                         "(e.g. 0.9), calibrated when the model carries a calibration")
+    predict.add_argument("--max-disparity-color", type=float, default=None, metavar="PX",
+                         help="top of the disparity colour scale (default: each map's maximum)")
+    add_model_options(predict, MODEL_HELP)
+
+
+def run(args: argparse.Namespace, profile: ToolProfile) -> int:
+    """Predict every pair; the model is loaded only once the inputs have been checked."""
+    def model() -> Any:
+        return models.load_model(profile, args.model, args.checkpoint, raw_uncertainty=args.raw_uncertainty)
+
+    predict_files(model, args.left, args.right, args.output, batch_size=args.batch_size, device=args.device,
+                  preprocess=imagenet_preprocess, max_uncertainty=args.max_uncertainty,
+                  uncertainty_kind=args.uncertainty, max_disparity=args.max_disparity_color, scale=args.scale,
+                  interval=args.interval, memory_check=not args.no_memory_check)
+    return 0

@@ -1,0 +1,124 @@
+"""``train``: train any composition with the engine (one process, or each process of ``torchrun``),
+with the objective, recipe and ground-truth inputs the model declares, or the generic ones."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing
+from ..engine.predict import check_output_dir, resolve_device
+from . import models
+from .arguments import UsageError, add_dataset_options, add_model_options, non_negative_int, positive_int
+from .datasets import training_dataset
+from .models import ToolProfile
+
+_CONFIG_OPTIONS = ("epochs", "max_steps", "batch_size", "grad_accum_steps", "checkpoint_every", "log_every")
+
+
+def add_command(commands: Any, profile: ToolProfile) -> None:
+    """The ``train`` sub-command and its options."""
+    command = commands.add_parser("train", help="train a model (torchrun for several processes)")
+    add_dataset_options(command, default=None)
+    command.add_argument("--output-dir", required=True, help="log.jsonl and checkpoints/ go here")
+    command.add_argument("--recipe", default=None, help="training recipe: a registered name or a .json file; "
+                         "default: the model's own (training_recipe), else the engine's defaults")
+    command.add_argument("--loss", default=None, help="a loss preset the model declares (objective_presets); "
+                         "default: its default objective, or the generic evidential one")
+    for option in _CONFIG_OPTIONS:
+        command.add_argument(f"--{option.replace('_', '-')}", type=positive_int)
+    command.add_argument("--train-crop", type=positive_int, nargs=2, metavar=("H", "W"),
+                         help="random crop of the augmentation (default 360 640; KITTI 256 512; synthetic: none)")
+    command.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    command.add_argument("--num-workers", type=non_negative_int, default=0)
+    command.add_argument("--resume", help="a training checkpoint, or 'latest' in --output-dir")
+    command.add_argument("--gradient-checkpointing", choices=CHECKPOINTING_CHOICES, default="default",
+                         help="recompute activations in backward: default (each part's own setting), all (lowest "
+                         "memory, slower), none (fastest, most memory)")
+    aliases = "".join(f"; {short}: {full}" for short, full in profile.model_aliases.items())
+    add_model_options(command, f"the model to train: NAME (fresh weights drawn from --seed), NAME.TAG (start from "
+                      f"those weights), a model file or package.module:function (default: "
+                      f"{profile.train_model or 'none, required'}{aliases})", inference=False)
+
+
+def _config(args: argparse.Namespace, model: nn.Module) -> Any:
+    """The recipe (``--recipe``, else the model's own) with the command-line overrides."""
+    from ..engine import TrainConfig, load_recipe
+
+    overrides: dict[str, Any] = {"output_dir": args.output_dir, "seed": args.seed, "bf16": args.bf16,
+                                 "num_workers": args.num_workers}
+    try:
+        overrides["device"] = None if args.device == "auto" else str(resolve_device(args.device))
+        overrides |= {key: getattr(args, key) for key in _CONFIG_OPTIONS if getattr(args, key) is not None}
+        recipe = args.recipe or getattr(model, "training_recipe", None)
+        return load_recipe(recipe, **overrides) if recipe else TrainConfig(**overrides)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _model(args: argparse.Namespace, profile: ToolProfile) -> nn.Module:
+    """The model to train, its initialisation drawn from ``--seed``; a post-hoc calibration is dropped
+    (training invalidates it)."""
+    spec = args.model
+    if spec is None and args.checkpoint is None:
+        if profile.train_model is None:
+            raise UsageError("train needs --model NAME[.TAG]|FILE|package.module:function, the model to train")
+        spec = profile.train_model
+    torch.manual_seed(args.seed)
+    model = models.load_model(profile, spec, args.checkpoint, log=None).train()
+    if getattr(model, "calibration", None) is not None:
+        model.calibration = None
+    set_gradient_checkpointing(model, args.gradient_checkpointing)
+    return model
+
+
+def _check_destination(args: argparse.Namespace) -> None:
+    if args.resume not in (None, "latest") and not Path(args.resume).is_file():
+        raise UsageError(f"training checkpoint to resume from not found: {args.resume}")
+    output_dir = Path(args.output_dir)
+    if output_dir.exists() and not output_dir.is_dir():
+        raise UsageError(f"--output-dir {output_dir} exists and is not a folder; name a folder (created if missing)")
+    check_output_dir(output_dir)
+
+
+def run(args: argparse.Namespace, profile: ToolProfile) -> int:
+    """Build the model, its recipe and objective, then train (resuming with ``--resume``)."""
+    from ..engine import train
+    from ..engine.objective import objective_for
+
+    _check_destination(args)
+    dataset, augmentation = training_dataset(args)
+    model = _model(args, profile)
+    config = _config(args, model)
+    try:
+        objective = objective_for(model, preset=args.loss)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    transform = _pad_small_samples(args, model, augmentation)
+    result = train(model, objective, dataset, config, resume=args.resume, transform=transform)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
+              f"log: {Path(args.output_dir) / 'log.jsonl'}")
+    return 0
+
+
+def _pad_small_samples(args: argparse.Namespace, model: nn.Module, augmentation: Callable | None) -> Callable:
+    """The augmentation followed by padding to the model's minimum input (padding is invalid ground
+    truth, so the loss ignores it); says so when the configured scenes or crops are that small."""
+    from ..data.transforms import Compose, PadTo
+
+    min_h, min_w = getattr(model, "min_input_size", (1, 1))
+    sizes = [tuple(args.train_crop)] if args.train_crop else []
+    if args.dataset == "synthetic":
+        sizes.append(tuple(args.synthetic_size))
+    small = [size for size in sizes if size[0] < min_h or size[1] < min_w]
+    if small and int(os.environ.get("RANK", "0")) == 0:
+        print(f"note: training samples of {small[0][0]}x{small[0][1]} are smaller than the model's minimum input "
+              f"{min_h}x{min_w}; they are padded and the padding is left out of the loss")
+    return Compose([*([augmentation] if augmentation is not None else []), PadTo(min_h, min_w)])
