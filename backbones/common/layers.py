@@ -22,7 +22,47 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 ActivationFactory = Callable[[], nn.Module]
-ACTIVATIONS: dict[str, ActivationFactory] = {"mish": nn.Mish, "relu": nn.ReLU}
+
+# Above it x·tanh(softplus(x)) equals x in float32; below the floor exp(x) would be subnormal, and
+# subnormals run the CPU's slow microcode path in every later operation.
+_MISH_LINEAR_ABOVE = 20.0
+_MISH_EXP_FLOOR = -80.0
+
+
+def mish(x: Tensor) -> Tensor:
+    """Mish, x·tanh(softplus(x)) (Misra 2019), elementwise; same shape and dtype as ``x``.
+
+    When no gradient is needed and ``x`` is float32 or float64, it is computed as x·n/(n+2) with
+    n = eˣ(eˣ+2) (the same function: tanh(log(1+eˣ)) = ((1+eˣ)² − 1)/((1+eˣ)² + 1)): one exponential
+    instead of ``torch.nn.functional.mish``'s exp, log1p and tanh, in four in-place passes over two
+    buffers. It agrees with it to a few float32 ulp (relative error below 1e-6) and never produces a
+    subnormal (|mish(x)| for x < −80 is at most 1.5e-33 either way). Under autograd, or in half
+    precision, it is ``torch.nn.functional.mish`` itself.
+
+    Example:
+        >>> x = torch.linspace(-100, 100, 2001)
+        >>> bool(torch.allclose(mish(x), torch.nn.functional.mish(x), rtol=1e-6, atol=1e-30))
+        True
+    """
+    if x.dtype not in (torch.float32, torch.float64) or (x.requires_grad and torch.is_grad_enabled()):
+        return F.mish(x)
+    exp = x.clamp(_MISH_EXP_FLOOR, _MISH_LINEAR_ABOVE).exp_()
+    ratio = exp.add(2.0).mul_(exp)  # n = eˣ(eˣ+2)
+    torch.add(ratio, 2.0, out=exp)
+    return torch.mul(x, ratio.div_(exp), out=exp)
+
+
+class Mish(nn.Module):
+    """:func:`mish` as a module (no parameters; a drop-in for ``nn.Mish`` in checkpoint layouts).
+
+    Shape: any; the output has the shape of the input.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        return mish(x)
+
+
+ACTIVATIONS: dict[str, ActivationFactory] = {"mish": Mish, "relu": nn.ReLU}
 
 
 def activation_factory(name: str) -> ActivationFactory:
@@ -39,7 +79,7 @@ def same_padding(kernel_size: int, dilation: int = 1) -> int:
 
 
 def with_activation(
-    *blocks: nn.Module, activate_last: bool = True, activation: ActivationFactory = nn.Mish
+    *blocks: nn.Module, activate_last: bool = True, activation: ActivationFactory = Mish
 ) -> nn.Sequential:
     """``Sequential(block, act, block, act, ...)``: an activation (Mish unless ``activation`` says
     otherwise) after every block (but the last when ``activate_last=False``). Blocks then sit at the
@@ -147,7 +187,7 @@ class BasicBlock(nn.Module):
         out_channels: int,
         stride: int = 1,
         dilation: int = 1,
-        activation: ActivationFactory = nn.Mish,
+        activation: ActivationFactory = Mish,
         fold: bool = True,
     ) -> None:
         super().__init__()
@@ -169,7 +209,7 @@ def residual_stage(
     num_blocks: int,
     stride: int = 1,
     dilation: int = 1,
-    activation: ActivationFactory = nn.Mish,
+    activation: ActivationFactory = Mish,
     fold: bool = True,
 ) -> nn.Sequential:
     """``num_blocks`` :class:`BasicBlock` in a row; only the first one strides and changes the width.

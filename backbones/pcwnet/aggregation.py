@@ -10,9 +10,9 @@ import torch
 from torch import Tensor, nn
 
 from backbones.common.hourglass import hourglass_3d
-from backbones.common.layers import conv_bn_3d, upconv_bn_3d, with_activation
+from backbones.common.layers import Mish, conv_bn_3d, mish, upconv_bn_3d, with_activation
 
-from .layers import conv_bn_mish_3d, mish
+from .layers import conv_bn_mish_3d
 
 
 class Hourglass(nn.Module):
@@ -94,5 +94,5 @@ def stage_classifier(channels: int) -> nn.Sequential:
     """conv-BN-Mish then a plain 3×3×3 conv to 4 channels, the (cost, γ, α, β) logits that
     ``CostVolumeNIGHead`` turns into a NIG: (B, channels, D, h, w) → (B, 4, D, h, w)."""
     return nn.Sequential(
-        conv_bn_3d(channels, channels), nn.Mish(), nn.Conv3d(channels, 4, 3, padding=1, bias=False)
+        conv_bn_3d(channels, channels), Mish(), nn.Conv3d(channels, 4, 3, padding=1, bias=False)
     )

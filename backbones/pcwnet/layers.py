@@ -9,11 +9,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from backbones.common.layers import conv_bn_2d, conv_bn_3d, with_activation
+from backbones.common.layers import Mish, conv_bn_2d, conv_bn_3d, with_activation
 
 
 def use_channels_last(training: bool, x: Tensor) -> bool:
-    """Whether to run the following 2-D convolutions channels-last: in eval mode in float32 only.
+    """Whether to run the following convolutions channels-last (2-D) or channels-last-3d (the cost
+    aggregation): in eval mode in float32 only.
 
     Measured faster for the folded conv-BN layers in eval; under autocast (bf16 on a CPU without
     native bf16 instructions in particular) oneDNN's channels-last path was far slower, so it is off.
@@ -36,11 +37,7 @@ def projection_head_2d(in_channels: int, hidden_channels: int, out_channels: int
     """
     return nn.Sequential(
         conv_bn_2d(in_channels, hidden_channels, 3),
-        nn.Mish(),
+        Mish(),
         nn.Conv2d(hidden_channels, out_channels, 1, bias=False),
     )
 
-
-def mish(x: Tensor) -> Tensor:
-    """Mish activation x·tanh(softplus(x)) as a function (for sums inside a block's forward)."""
-    return nn.functional.mish(x)

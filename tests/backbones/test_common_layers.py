@@ -1,0 +1,60 @@
+"""The shared Mish: the inference formula against torch's Mish, and the autograd path unchanged."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from backbones.common.layers import Mish, mish
+
+SMALLEST_NORMAL = torch.finfo(torch.float32).tiny
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_inference_mish_matches_torch_across_the_range(dtype: torch.dtype) -> None:
+    # Every regime: deep negative (exp underflows), the curved middle, the linear tail (x > 20).
+    x = torch.cat([torch.linspace(-150, 150, 30001, dtype=dtype), torch.randn(10000, dtype=dtype) * 3])
+    with torch.no_grad():
+        ours, reference = mish(x), F.mish(x)
+    tiny = 1e-30 if dtype == torch.float32 else 1e-300
+    relative = ((ours - reference).abs() / reference.abs().clamp(min=tiny))[reference.abs() > 1e-30]
+    assert relative.max() < 2e-6
+    assert (ours - reference).abs().max() < 1e-5  # x ≈ 150: 2e-6 relative of 150 at most
+    assert torch.equal(ours[x > 20], x[x > 20])
+
+
+def test_inference_mish_never_returns_subnormals() -> None:
+    x = torch.linspace(-110, -60, 5001)
+    with torch.no_grad():
+        out = mish(x)
+    subnormal = (out != 0) & (out.abs() < SMALLEST_NORMAL)
+    assert not subnormal.any()
+    reference = F.mish(x)
+    below = x < -80  # where torch's exp(x) is subnormal or zero: the two differ by a subnormal at most
+    assert (out - reference)[below].abs().max() < 2e-33
+    assert ((out - reference).abs() / reference.abs())[~below].max() < 2e-6
+
+
+def test_inference_mish_leaves_its_input_and_follows_its_memory_format() -> None:
+    x = torch.randn(2, 8, 5, 7).contiguous(memory_format=torch.channels_last) * 30
+    before = x.clone()
+    with torch.no_grad():
+        out = Mish()(x)
+    assert torch.equal(x, before)
+    assert out.shape == x.shape and out.is_contiguous(memory_format=torch.channels_last)
+    assert torch.allclose(out, F.mish(x), rtol=2e-6, atol=1e-30)
+
+
+def test_training_mish_is_torch_mish_with_its_gradient() -> None:
+    x = (torch.randn(64, dtype=torch.float64) * 10).requires_grad_()
+    out = mish(x)
+    assert torch.equal(out, F.mish(x))
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    (reference,) = torch.autograd.grad(F.mish(x).sum(), x)
+    assert torch.equal(grad, reference)
+    assert torch.autograd.gradcheck(mish, (x[:8].detach().requires_grad_(),))
+
+
+def test_half_precision_mish_is_torch_mish() -> None:
+    x = (torch.randn(256) * 20).to(torch.bfloat16)
+    with torch.no_grad():
+        assert torch.equal(mish(x), F.mish(x))
