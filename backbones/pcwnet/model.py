@@ -130,7 +130,13 @@ class PCWNetBranch(nn.Module):
 
         modules = [self.dres0, self.dres1, self.combine1, self.dres2, self.dres3,
                    self.classif0, self.classif1, self.classif2]
-        return self._checkpointed(aggregate, *volumes, modules=modules)
+        if not use_channels_last(self.training, volumes[0]):
+            return self._checkpointed(aggregate, *volumes, modules=modules)
+        # Channels-last 3-D convolutions avoid oneDNN's layout reorders around every call; the
+        # 4-channel classifier outputs go back to the default layout for the NIG head.
+        volumes = [volume.contiguous(memory_format=torch.channels_last_3d) for volume in volumes]
+        stage_volumes = self._checkpointed(aggregate, *volumes, modules=modules)
+        return tuple(volume.contiguous() for volume in stage_volumes)
 
     def _stage_nigs(self, stage_volumes: tuple[Tensor, ...], size: tuple[int, int]) -> list[NIG]:
         """Classifier outputs (B, 4, D/4, H/4, W/4) → stage NIGs with fields (B, H, W)."""
