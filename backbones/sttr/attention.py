@@ -8,8 +8,9 @@ where q = s·(W_q x + b_q), k = W_k y + b_k, s = head_dim^-½, and the positiona
 projections of the encoding of the offset between i and j: q^r[i, j] = s·(W_q e_ij + b_q),
 k^r[i, j] = W_k e_ij + b_k. They depend on i and j only through that offset, so they are projected once
 per distinct offset (2W−1 of them) instead of once per pair, and the two positional terms are
-read out of the products ``q @ k^r_tableᵀ`` and ``k @ q^r_tableᵀ`` (W × 2W−1 per row) by a skewed view
-(the "relative shift"), never gathering a (W, W, C) encoding.
+read out of the products ``q @ k^r_tableᵀ`` and ``k @ q^r_tableᵀ`` by a skewed view (the "relative
+shift"), never gathering a (W, W, C) encoding. The products are taken for bands of b query (key)
+positions, each against only the W+b−1 offsets those positions use, not all 2W−1.
 
 The positional terms are an exact additive bias (not a q/k augmentation: that would need the
 trigonometric expansion of the encoding, 129 extra dimensions per side and head, and would change
@@ -33,16 +34,27 @@ from torch import Tensor, nn
 CHUNK_ELEMENTS = 1 << 22
 
 
-def skew_to_pairs(by_offset: Tensor) -> Tensor:
-    """Relative shift: (..., W, 2W−1) indexed [i, t] → (..., W, W) indexed [i, j] = by_offset[i, W−1−i+j].
+def skew_to_pairs(by_offset: Tensor, width: int | None = None) -> Tensor:
+    """Relative shift of a band of query (or key) rows: (..., b, W+b−1) indexed [r, u] → (..., b, W)
+    indexed [r, j] = by_offset[r, b−1−r+j], where ``width`` is W (default: b, i.e. the full
+    (..., W, 2W−1) → (..., W, W) shift).
 
-    Implemented with a flatten, a slice and a view (no gather): element (i, j) sits at flat position
-    i·(2W−2) + j after dropping the first W−1 elements.
+    Implemented with a flatten, a slice and a view (no gather): element (r, j) sits at flat position
+    r·(W+b−2) + j after dropping the first b−1 elements.
     """
-    width = by_offset.shape[-2]
-    span = 2 * width - 2
-    flat = by_offset.flatten(-2)[..., width - 1 : width - 1 + width * span]
-    return flat.unflatten(-1, (width, span))[..., :width]
+    rows = by_offset.shape[-2]
+    width = rows if width is None else width
+    span = width + rows - 2
+    flat = by_offset.flatten(-2)[..., rows - 1 : rows - 1 + rows * span]
+    return flat.unflatten(-1, (rows, span))[..., :width]
+
+
+def _band_bounds(width: int) -> list[tuple[int, int]]:
+    """Blocks [start, stop) of query (key) positions: a block of b positions needs W+b−1 of the 2W−1
+    offsets, so four blocks do 62 % of the full product's work (one block when W is small)."""
+    blocks = 4 if width >= 32 else 1
+    step = -(-width // blocks)
+    return [(start, min(start + step, width)) for start in range(0, width, step)]
 
 
 def relative_position_bias(q: Tensor, k: Tensor, q_table: Tensor, k_table: Tensor) -> Tensor:
@@ -58,14 +70,23 @@ def relative_position_bias(q: Tensor, k: Tensor, q_table: Tensor, k_table: Tenso
     heads, rows, width, dim = q.shape
 
     def by_offset(x: Tensor, table: Tensor) -> Tensor:
-        """(heads, rows, W, d) × (2W−1, heads, d) → (heads, rows, W, 2W−1), one matmul per head."""
-        return torch.bmm(x.reshape(heads, rows * width, dim), table.permute(1, 2, 0)).view(heads, rows, width, -1)
+        """(heads, rows, b, d) × (n, heads, d) → (heads, rows, b, n), one matmul per head."""
+        band = x.shape[2]
+        return torch.bmm(x.reshape(heads, rows * band, dim), table.permute(1, 2, 0)).view(heads, rows, band, -1)
 
-    query_term = skew_to_pairs(by_offset(q, k_table))
-    # With the table reversed, row 2W−2−t, key j's products are indexed [j, W−1+i−j]: the same skew
-    # gives them as [j, i].
-    key_term = skew_to_pairs(by_offset(k, q_table.flip(0)))
-    return query_term + key_term.transpose(-1, -2)
+    bias = q.new_empty(heads, rows, width, width)
+    reversed_q_table = q_table.flip(0)
+    for start, stop in _band_bounds(width):
+        # Queries start..stop−1 use the offsets W−stop .. 2W−2−start.
+        offsets = slice(width - stop, 2 * width - 1 - start)
+        bias[:, :, start:stop] = skew_to_pairs(by_offset(q[:, :, start:stop], k_table[offsets]), width)
+    for start, stop in _band_bounds(width):
+        # With the table reversed, key j's products are indexed [j, W−1+i−j]: the same shift gives
+        # them as [j, i], added to the columns of keys start..stop−1.
+        offsets = slice(width - stop, 2 * width - 1 - start)
+        key_term = skew_to_pairs(by_offset(k[:, :, start:stop], reversed_q_table[offsets]), width)
+        bias[:, :, :, start:stop] += key_term.transpose(-1, -2)
+    return bias
 
 
 def causal_mask(width: int, device: torch.device, dtype: torch.dtype) -> Tensor:

@@ -15,7 +15,7 @@ import backbones.sttr.model as sttr_model
 import backbones.sttr.transformer as sttr_transformer
 from backbones.elfnet.reference_weights import load_manifest, reference_tensor
 from backbones.sttr import STTRBranch, build_sttr
-from backbones.sttr.attention import RelativeMultiheadAttention, skew_to_pairs
+from backbones.sttr.attention import RelativeMultiheadAttention, relative_position_bias, skew_to_pairs
 from backbones.sttr.backbone import MIN_INPUT_SIZE
 from backbones.sttr.layers import PairBatchNorm2d, SubpixelConvTranspose2d, WeightNormConv2d
 from backbones.sttr.optimal_transport import optimal_transport
@@ -269,6 +269,26 @@ def test_skew_reads_the_relative_offset():
     i, j = torch.meshgrid(torch.arange(width), torch.arange(width), indexing="ij")
     expected = by_offset[:, i, width - 1 - i + j]
     assert torch.equal(skew_to_pairs(by_offset), expected)
+
+
+def test_skew_of_a_band_reads_its_offsets():
+    width, band = 9, 4  # rows r of the band use columns b−1−r+j of its W+b−1 offsets
+    by_offset = torch.randn(3, band, width + band - 1)
+    r, j = torch.meshgrid(torch.arange(band), torch.arange(width), indexing="ij")
+    assert torch.equal(skew_to_pairs(by_offset, width), by_offset[:, r, band - 1 - r + j])
+
+
+@pytest.mark.parametrize("width", [5, 37, 64])  # one band; four uneven bands (10, 10, 10, 7); four of 16
+def test_relative_position_bias_matches_the_gathered_pairs(width):
+    torch.manual_seed(3)
+    heads, rows, dim = 2, 3, 4
+    q, k = torch.randn(heads, rows, width, dim), torch.randn(heads, rows, width, dim)
+    q_table, k_table = torch.randn(2 * width - 1, heads, dim), torch.randn(2 * width - 1, heads, dim)
+    i, j = torch.meshgrid(torch.arange(width), torch.arange(width), indexing="ij")
+    offset = width - 1 - i + j
+    expected = (torch.einsum("hrid,ijhd->hrij", q, k_table[offset])
+                + torch.einsum("hrjd,ijhd->hrij", k, q_table[offset]))
+    torch.testing.assert_close(relative_position_bias(q, k, q_table, k_table), expected, rtol=1e-5, atol=1e-5)
 
 
 def _dense_relative_attention(attn: RelativeMultiheadAttention, query, key, table, causal):
