@@ -32,12 +32,12 @@ _MISH_EXP_FLOOR = -80.0
 def mish(x: Tensor) -> Tensor:
     """Mish, x·tanh(softplus(x)) (Misra 2019), elementwise; same shape and dtype as ``x``.
 
-    When no gradient is needed and ``x`` is float32 or float64, it is computed as x·n/(n+2) with
-    n = eˣ(eˣ+2) (the same function: tanh(log(1+eˣ)) = ((1+eˣ)² − 1)/((1+eˣ)² + 1)): one exponential
-    instead of ``torch.nn.functional.mish``'s exp, log1p and tanh, in four in-place passes over two
-    buffers. It agrees with it to a few float32 ulp (relative error below 1e-6) and never produces a
-    subnormal (|mish(x)| for x < −80 is at most 1.5e-33 either way). Under autograd, or in half
-    precision, it is ``torch.nn.functional.mish`` itself.
+    When no gradient is needed and ``x`` is float32 or float64, it is computed as x / (1 + 2/n) with
+    n = eˣ(eˣ+2) (the same function: tanh(log(1+eˣ)) = ((1+eˣ)² − 1)/((1+eˣ)² + 1) = n/(n+2)): one
+    exponential instead of ``torch.nn.functional.mish``'s exp, log1p and tanh, in place in the one
+    output buffer. It is as close to the float64 Mish as torch's (relative error about 2e-7) and never
+    produces a subnormal (|mish(x)| for x < −80 is at most 1.5e-33 either way). Under autograd, or in
+    half precision, it is ``torch.nn.functional.mish`` itself.
 
     Example:
         >>> x = torch.linspace(-100, 100, 2001)
@@ -46,10 +46,9 @@ def mish(x: Tensor) -> Tensor:
     """
     if x.dtype not in (torch.float32, torch.float64) or (x.requires_grad and torch.is_grad_enabled()):
         return F.mish(x)
-    exp = x.clamp(_MISH_EXP_FLOOR, _MISH_LINEAR_ABOVE).exp_()
-    ratio = exp.add(2.0).mul_(exp)  # n = eˣ(eˣ+2)
-    torch.add(ratio, 2.0, out=exp)
-    return torch.mul(x, ratio.div_(exp), out=exp)
+    out = x.clamp(_MISH_EXP_FLOOR, _MISH_LINEAR_ABOVE).exp_()
+    out.addcmul_(out, out, value=0.5).reciprocal_().add_(1.0)  # n/2 = eˣ + e²ˣ/2, then 1 + 2/n
+    return torch.div(x, out, out=out)
 
 
 class Mish(nn.Module):
