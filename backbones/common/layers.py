@@ -29,6 +29,21 @@ _MISH_LINEAR_ABOVE = 20.0
 _MISH_EXP_FLOOR = -80.0
 
 
+# In place, the inference Mish works through the tensor in blocks of this many elements (1 MiB of
+# float32), so that its passes run in cache and it needs no tensor-sized buffer.
+_MISH_BLOCK = 1 << 18
+
+
+def _mish_ratio_(x: Tensor, out: Tensor) -> Tensor:
+    """``out`` ← 1 + 2/n with n = eˣ(eˣ+2), the divisor that turns x into mish(x)."""
+    torch.clamp(x, _MISH_EXP_FLOOR, _MISH_LINEAR_ABOVE, out=out).exp_()
+    return out.addcmul_(out, out, value=0.5).reciprocal_().add_(1.0)  # n/2 = eˣ + e²ˣ/2, then 1 + 2/n
+
+
+def _inference_form(x: Tensor) -> bool:
+    return x.dtype in (torch.float32, torch.float64) and not (x.requires_grad and torch.is_grad_enabled())
+
+
 def mish(x: Tensor) -> Tensor:
     """Mish, x·tanh(softplus(x)) (Misra 2019), elementwise; same shape and dtype as ``x``.
 
@@ -44,24 +59,72 @@ def mish(x: Tensor) -> Tensor:
         >>> bool(torch.allclose(mish(x), torch.nn.functional.mish(x), rtol=1e-6, atol=1e-30))
         True
     """
-    if x.dtype not in (torch.float32, torch.float64) or (x.requires_grad and torch.is_grad_enabled()):
+    if not _inference_form(x):
         return F.mish(x)
-    out = x.clamp(_MISH_EXP_FLOOR, _MISH_LINEAR_ABOVE).exp_()
-    out.addcmul_(out, out, value=0.5).reciprocal_().add_(1.0)  # n/2 = eˣ + e²ˣ/2, then 1 + 2/n
+    out = _mish_ratio_(x, torch.empty_like(x))
     return torch.div(x, out, out=out)
+
+
+def _dense_flat(x: Tensor) -> Tensor | None:
+    """A 1-D view of all of ``x``'s elements in memory order, if its layout is dense (any memory
+    format), else None."""
+    order = sorted(range(x.dim()), key=lambda dim: -x.stride(dim))
+    permuted = x.permute(order)
+    return permuted.view(-1) if permuted.is_contiguous() else None
+
+
+def mish_(x: Tensor) -> Tensor:
+    """:func:`mish` in place on ``x`` (returns ``x``). In its inference form it runs block by block
+    through ``x``'s memory (one small buffer, cache-resident passes); in half precision it is
+    ``torch.nn.functional.mish`` written back into ``x``. Under autograd it leaves ``x`` alone and
+    returns ``torch.nn.functional.mish(x)``: the gradient needs the input.
+
+    Example:
+        >>> x = torch.linspace(-100, 100, 2001)
+        >>> expected = torch.nn.functional.mish(x)
+        >>> bool(torch.allclose(mish_(x), expected, rtol=1e-6, atol=1e-30))
+        True
+    """
+    if x.requires_grad and torch.is_grad_enabled():
+        return F.mish(x)
+    flat = _dense_flat(x) if _inference_form(x) else None
+    if flat is None:
+        return x.copy_(F.mish(x))
+    buffer = torch.empty(min(_MISH_BLOCK, flat.numel()), dtype=x.dtype, device=x.device)
+    for start in range(0, flat.numel(), _MISH_BLOCK):
+        part = flat[start:start + _MISH_BLOCK]
+        part.div_(_mish_ratio_(part, buffer[: part.numel()]))
+    return x
 
 
 class Mish(nn.Module):
     """:func:`mish` as a module (no parameters; a drop-in for ``nn.Mish`` in checkpoint layouts).
 
+    Args:
+        inplace: overwrite the input with the result (:func:`mish_`; not under autograd, where the
+            gradient needs the input); the activations after convolution units here do, since nothing
+            else reads their input.
+
     Shape: any; the output has the shape of the input.
     """
 
+    def __init__(self, inplace: bool = False) -> None:
+        super().__init__()
+        self.inplace = inplace
+
     def forward(self, x: Tensor) -> Tensor:
-        return mish(x)
+        return mish_(x) if self.inplace else mish(x)
+
+    def extra_repr(self) -> str:
+        return "inplace=True" if self.inplace else ""
 
 
-ACTIVATIONS: dict[str, ActivationFactory] = {"mish": Mish, "relu": nn.ReLU}
+def in_place_mish() -> Mish:
+    """The activation constructor of PCWNet's convolution units: ``Mish(inplace=True)``."""
+    return Mish(inplace=True)
+
+
+ACTIVATIONS: dict[str, ActivationFactory] = {"mish": in_place_mish, "relu": nn.ReLU}
 
 
 def activation_factory(name: str) -> ActivationFactory:
@@ -78,7 +141,7 @@ def same_padding(kernel_size: int, dilation: int = 1) -> int:
 
 
 def with_activation(
-    *blocks: nn.Module, activate_last: bool = True, activation: ActivationFactory = Mish
+    *blocks: nn.Module, activate_last: bool = True, activation: ActivationFactory = in_place_mish
 ) -> nn.Sequential:
     """``Sequential(block, act, block, act, ...)``: an activation (Mish unless ``activation`` says
     otherwise) after every block (but the last when ``activate_last=False``). Blocks then sit at the
@@ -186,7 +249,7 @@ class BasicBlock(nn.Module):
         out_channels: int,
         stride: int = 1,
         dilation: int = 1,
-        activation: ActivationFactory = Mish,
+        activation: ActivationFactory = in_place_mish,
         fold: bool = True,
     ) -> None:
         super().__init__()
@@ -208,7 +271,7 @@ def residual_stage(
     num_blocks: int,
     stride: int = 1,
     dilation: int = 1,
-    activation: ActivationFactory = Mish,
+    activation: ActivationFactory = in_place_mish,
     fold: bool = True,
 ) -> nn.Sequential:
     """``num_blocks`` :class:`BasicBlock` in a row; only the first one strides and changes the width.

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from backbones.common.hourglass import hourglass_3d
-from backbones.common.layers import Mish, conv_bn_3d, mish, upconv_bn_3d, with_activation
+from backbones.common.layers import Mish, conv_bn_3d, mish_, upconv_bn_3d, with_activation
 
 from .layers import conv_bn_mish_3d
 
@@ -36,7 +36,7 @@ class Hourglass(nn.Module):
     def forward(self, volume: Tensor) -> Tensor:
         return hourglass_3d(
             volume, lambda v: self.conv2(self.conv1(v)), lambda h: self.conv4(self.conv3(h)), self.conv5,
-            self.conv6, self.redir2, mish, skip_full=self.redir1,
+            self.conv6, self.redir2, mish_, skip_full=self.redir1,
         )[0]
 
 
@@ -73,10 +73,10 @@ class PyramidHourglass(nn.Module):
             return self.conv2(self.combine1(torch.cat((self.conv1(full), eighth), dim=1)))
 
         def down_quarter(half: Tensor) -> Tensor:
-            return mish(self.redir3(self.conv4(self.combine2(torch.cat((self.conv3(half), sixteenth), dim=1)))))
+            return mish_(self.redir3(self.conv4(self.combine2(torch.cat((self.conv3(half), sixteenth), dim=1)))))
 
         return hourglass_3d(
-            volume, down_half, down_quarter, self.conv8, self.conv9, self.redir2, mish, skip_full=self.redir1
+            volume, down_half, down_quarter, self.conv8, self.conv9, self.redir2, mish_, skip_full=self.redir1
         )[0]
 
 
@@ -94,5 +94,5 @@ def stage_classifier(channels: int) -> nn.Sequential:
     """conv-BN-Mish then a plain 3×3×3 conv to 4 channels, the (cost, γ, α, β) logits that
     ``CostVolumeNIGHead`` turns into a NIG: (B, channels, D, h, w) → (B, 4, D, h, w)."""
     return nn.Sequential(
-        conv_bn_3d(channels, channels), Mish(), nn.Conv3d(channels, 4, 3, padding=1, bias=False)
+        conv_bn_3d(channels, channels), Mish(inplace=True), nn.Conv3d(channels, 4, 3, padding=1, bias=False)
     )

@@ -37,7 +37,7 @@ def projection_head_2d(in_channels: int, hidden_channels: int, out_channels: int
     """
     return nn.Sequential(
         conv_bn_2d(in_channels, hidden_channels, 3),
-        Mish(),
+        Mish(inplace=True),
         nn.Conv2d(hidden_channels, out_channels, 1, bias=False),
     )
 

@@ -4,7 +4,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from backbones.common.layers import Mish, mish
+from backbones.common import layers
+from backbones.common.layers import Mish, mish, mish_
 
 SMALLEST_NORMAL = torch.finfo(torch.float32).tiny
 
@@ -58,3 +59,28 @@ def test_half_precision_mish_is_torch_mish() -> None:
     x = (torch.randn(256) * 20).to(torch.bfloat16)
     with torch.no_grad():
         assert torch.equal(mish(x), F.mish(x))
+
+
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last_3d])
+def test_in_place_mish_in_blocks_matches_torch(memory_format: torch.memory_format, monkeypatch) -> None:
+    monkeypatch.setattr(layers, "_MISH_BLOCK", 1000)  # several blocks and a short last one
+    x = (torch.randn(2, 3, 4, 5, 21) * 40).contiguous(memory_format=memory_format)
+    expected = F.mish(x)
+    with torch.no_grad():
+        out = Mish(inplace=True)(x)
+    assert out is x and x.is_contiguous(memory_format=memory_format)
+    torch.testing.assert_close(x, expected, rtol=2e-6, atol=1e-30)
+
+
+def test_in_place_mish_of_a_strided_view_and_under_autograd() -> None:
+    base = torch.randn(6, 8) * 30
+    view = base[:, ::2]  # not dense: written back through torch's Mish
+    expected = F.mish(view)
+    with torch.no_grad():
+        assert mish_(view) is view
+    assert torch.equal(view, expected)
+    x = (torch.randn(16, dtype=torch.float64) * 5).requires_grad_()
+    out = Mish(inplace=True)(x * 1.0)  # under autograd the input is kept for the gradient
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    (reference,) = torch.autograd.grad(F.mish(x).sum(), x)
+    assert torch.equal(grad, reference)
