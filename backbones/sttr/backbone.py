@@ -30,7 +30,8 @@ MIN_INPUT_SIZE = 121  # smallest H (and W) whose 1/8 map, ⌈H/8⌉, still holds
 
 def conv_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> list[nn.Module]:
     """3×3 conv (no bias) → pair BatchNorm → ReLU, as a list to splice into a Sequential."""
-    return [conv3x3(in_channels, out_channels, stride), PairBatchNorm2d(out_channels), nn.ReLU(inplace=True)]
+    return [conv3x3(in_channels, out_channels, stride), PairBatchNorm2d(out_channels, inplace=True),
+            nn.ReLU(inplace=True)]
 
 
 class BasicBlock(nn.Module):
@@ -41,15 +42,15 @@ class BasicBlock(nn.Module):
     def __init__(self, in_channels: int, channels: int, stride: int = 1) -> None:
         super().__init__()
         self.conv1 = conv3x3(in_channels, channels, stride)
-        self.bn1 = PairBatchNorm2d(channels)
+        self.bn1 = PairBatchNorm2d(channels, inplace=True)
         self.relu = nn.ReLU(inplace=True)
         self.conv2 = conv3x3(channels, channels)
-        self.bn2 = PairBatchNorm2d(channels)
+        self.bn2 = PairBatchNorm2d(channels, inplace=True)
         self.downsample: nn.Module | None = None
         if stride != 1 or in_channels != channels:
             self.downsample = nn.Sequential(
                 nn.Conv2d(in_channels, channels, kernel_size=1, stride=stride, bias=False),
-                PairBatchNorm2d(channels),
+                PairBatchNorm2d(channels, inplace=True),
             )
 
     def forward(self, x: Tensor) -> Tensor:
@@ -71,7 +72,7 @@ def spp_branch(pool: int, in_channels: int = 128, out_channels: int = 32) -> nn.
     return nn.Sequential(
         nn.AvgPool2d(pool, stride=pool),
         nn.Conv2d(in_channels, out_channels, kernel_size=1, bias=False),
-        PairBatchNorm2d(out_channels),
+        PairBatchNorm2d(out_channels, inplace=True),
         nn.ReLU(inplace=True),
     )
 

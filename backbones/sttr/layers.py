@@ -28,12 +28,17 @@ class PairBatchNorm2d(nn.Module):
 
     State: ``weight`` (C), ``bias`` (C) and a ``num_batches_tracked`` buffer that is kept only for
     checkpoint compatibility (it is never updated, as in the official model).
+
+    Args:
+        inplace: without autograd, normalise a contiguous input in place (the layers after a
+            convolution do: nothing else reads a convolution's output), which saves a buffer.
     """
 
-    def __init__(self, num_features: int, eps: float = BATCHNORM_EPS) -> None:
+    def __init__(self, num_features: int, eps: float = BATCHNORM_EPS, inplace: bool = False) -> None:
         super().__init__()
         self.num_features = num_features
         self.eps = eps
+        self.inplace = inplace
         self.weight = nn.Parameter(torch.ones(num_features))
         self.bias = nn.Parameter(torch.zeros(num_features))
         self.register_buffer("num_batches_tracked", torch.tensor(0, dtype=torch.long))
@@ -44,6 +49,8 @@ class PairBatchNorm2d(nn.Module):
         if stacked % 2:
             raise ValueError(f"PairBatchNorm2d expects stacked left/right images (2B, C, H, W), got {tuple(x.shape)}")
         pairs = stacked // 2
+        if self.inplace and x.is_contiguous() and not (x.requires_grad and torch.is_grad_enabled()):
+            return self._normalise_in_place(x, pairs)
         if pairs == 1:
             return F.batch_norm(x, None, None, self.weight, self.bias, True, 0.0, self.eps)
         # (2B, C, H, W) viewed as (2, B·C, H, W): one "channel" per (sample, channel), reduced over the
@@ -54,8 +61,19 @@ class PairBatchNorm2d(nn.Module):
         )
         return out.view(x.shape)
 
+    def _normalise_in_place(self, x: Tensor, pairs: int) -> Tensor:
+        """x·s + t in place, s = weight/√(var+ε) and t = bias − mean·s from each pair's statistics
+        (batch norm's own statistics kernel, on the same (2, B·C, H, W) view as :meth:`forward`)."""
+        per_pair = x.view(2, pairs * self.num_features, *x.shape[2:])
+        mean, var = torch.batch_norm_update_stats(per_pair, None, None, 0.0)
+        scale = self.weight.repeat(pairs) * torch.rsqrt(var + self.eps)
+        shift = self.bias.repeat(pairs) - mean * scale
+        torch.addcmul(shift.view(1, -1, 1, 1), per_pair, scale.view(1, -1, 1, 1), out=per_pair)
+        return x
+
     def extra_repr(self) -> str:
-        return f"{self.num_features}, eps={self.eps}, statistics=per stereo pair"
+        inplace = ", inplace=True" if self.inplace else ""
+        return f"{self.num_features}, eps={self.eps}, statistics=per stereo pair{inplace}"
 
 
 class WeightNormConv2d(nn.Module):

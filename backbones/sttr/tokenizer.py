@@ -32,7 +32,7 @@ class DenseLayer(nn.Module):
         self.norm1 = PairBatchNorm2d(in_channels)
         self.relu1 = nn.ReLU(inplace=True)
         self.conv1 = nn.Conv2d(in_channels, width, kernel_size=1, bias=False)
-        self.norm2 = PairBatchNorm2d(width)
+        self.norm2 = PairBatchNorm2d(width, inplace=True)  # after conv1: nothing else reads it
         self.relu2 = nn.ReLU(inplace=True)
         self.conv2 = conv3x3(width, growth_rate)
 
@@ -77,7 +77,7 @@ class TransitionUp(nn.Module):
         elif scale == 4:
             self.convTrans = nn.Sequential(
                 SubpixelConvTranspose2d(in_channels, out_channels, bias=False),
-                PairBatchNorm2d(out_channels),
+                PairBatchNorm2d(out_channels, inplace=True),
                 SubpixelConvTranspose2d(out_channels, out_channels),
             )
         else:
@@ -95,10 +95,10 @@ class DoubleConv(nn.Module):
         super().__init__()
         self.double_conv = nn.Sequential(
             conv3x3(in_channels, out_channels),
-            PairBatchNorm2d(out_channels),
+            PairBatchNorm2d(out_channels, inplace=True),
             nn.ReLU(inplace=True),
             conv3x3(out_channels, out_channels),
-            PairBatchNorm2d(out_channels),
+            PairBatchNorm2d(out_channels, inplace=True),
             nn.ReLU(inplace=True),
         )
 
