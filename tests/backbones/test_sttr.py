@@ -289,6 +289,14 @@ def test_relative_position_bias_matches_the_gathered_pairs(width):
     expected = (torch.einsum("hrid,ijhd->hrij", q, k_table[offset])
                 + torch.einsum("hrjd,ijhd->hrij", k, q_table[offset]))
     torch.testing.assert_close(relative_position_bias(q, k, q_table, k_table), expected, rtol=1e-5, atol=1e-5)
+    inputs = [t.clone().requires_grad_() for t in (q, k, q_table, k_table)]  # the bands under autograd
+    weights = torch.randn(heads, rows, width, width)
+    grads = torch.autograd.grad((relative_position_bias(*inputs) * weights).sum(), inputs)
+    dense = [t.clone().requires_grad_() for t in (q, k, q_table, k_table)]
+    dense_bias = (torch.einsum("hrid,ijhd->hrij", dense[0], dense[3][offset])
+                  + torch.einsum("hrjd,ijhd->hrij", dense[1], dense[2][offset]))
+    for grad, want in zip(grads, torch.autograd.grad((dense_bias * weights).sum(), dense)):
+        torch.testing.assert_close(grad, want, rtol=1e-4, atol=1e-4)
 
 
 def _dense_relative_attention(attn: RelativeMultiheadAttention, query, key, table, causal):
@@ -379,3 +387,25 @@ def test_low_res_disparity_window_and_occlusion():
     occluded[0, 0, 4] = True
     disparity, mass = low_res_disparity(plan, occluded)
     assert mass[0, 0, 0, 0] == pytest.approx(0.05) and mass[0, 0, 4, 0] == 1.0
+
+
+@pytest.mark.parametrize("pairs", [1, 3])
+def test_in_place_pair_batch_norm_matches_the_batch_norm(pairs):
+    torch.manual_seed(4)
+    reference, in_place = PairBatchNorm2d(6), PairBatchNorm2d(6, inplace=True)
+    with torch.no_grad():
+        reference.weight.normal_()
+        reference.bias.normal_()
+    in_place.load_state_dict(reference.state_dict())
+    x = torch.randn(2 * pairs, 6, 9, 13) * 4 + 2
+    with torch.no_grad():
+        expected = reference(x)
+        overwritten = x.clone()
+        assert in_place(overwritten) is overwritten
+        cropped = x.clone()[..., 1:, 2:]  # not contiguous: normalised out of place, input untouched
+        before = cropped.clone()
+        torch.testing.assert_close(in_place(cropped), reference(before), rtol=1e-5, atol=1e-5)
+        assert torch.equal(cropped, before)
+    torch.testing.assert_close(overwritten, expected, rtol=1e-5, atol=1e-5)
+    x.requires_grad_(True)  # under autograd the input is left alone (the gradient needs it)
+    torch.testing.assert_close(in_place(x), expected, rtol=1e-5, atol=1e-5)
