@@ -17,6 +17,9 @@ Every configuration runs in a fresh subprocess, so its peak RSS is its own. Each
   after the timed ones and the memory reading (a multiply-add
   is 2 FLOPs; convolutions, matmuls and attention only); ``gflops``: gflop / median_s;
   ``sgemm_fraction``: gflops over this machine's sgemm rate, measured first with the same threads;
+  ``bound_s``: the compute bound, gflop / sgemm rate (the time if every FLOP ran at the sgemm rate);
+  ``bound_ratio``: median_s / bound_s (1.0 would be compute-bound); the sgemm rate is read again after
+  the last configuration (``"kind": "sgemm"`` lines, first and last) to show how far the machine drifted;
 * ``checkpointing``: which branches recompute activations in backward during a training step
   (``default``: STTR only, the library default; ``all``: PCWNet too; ``none``);
 * ``evidential_share``: fraction of the forward spent in the evidential parts (NIG heads, ⊕, and for
@@ -211,7 +214,7 @@ def configurations(args: argparse.Namespace) -> list[list[str]]:
 def print_table(rows: list[dict[str, Any]], sgemm: float) -> None:
     header = (
         f"{'mode':10s} {'size':>8s} {'B':>2s} {'dtype':>13s} {'median s':>9s} {'per pair':>9s} {'cpu s':>7s} "
-        f"{'peak GB':>8s} {'GFLOP':>8s} {'GFLOP/s':>8s} {'% sgemm':>8s} {'evid %':>7s}"
+        f"{'peak GB':>8s} {'GFLOP':>8s} {'GFLOP/s':>8s} {'% sgemm':>8s} {'x bound':>8s} {'evid %':>7s}"
     )
     cpu = platform.processor() or platform.machine()
     print(f"\nsgemm: {sgemm:.1f} GFLOP/s; load average {os.getloadavg()[0]:.2f}; {cpu}")
@@ -225,7 +228,8 @@ def print_table(rows: list[dict[str, Any]], sgemm: float) -> None:
         print(
             f"{mode:10s} {r['size']:>8s} {r['batch']:>2d} {r['dtype']:>13s} {r['median_s']:9.3f} "
             f"{r['per_pair_s']:9.3f} {r['cpu_s']:7.2f} {r['peak_rss_gb']:8.3f} {r['gflop']:8.1f} "
-            f"{r['gflops']:8.1f} {100 * r['sgemm_fraction']:8.1f} {100 * r['evidential_share_total']:7.2f}"
+            f"{r['gflops']:8.1f} {100 * r['sgemm_fraction']:8.1f} {r['bound_ratio']:8.2f} "
+            f"{100 * r['evidential_share_total']:7.2f}"
         )
 
 
@@ -264,12 +268,16 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             done = subprocess.run(full, capture_output=True, text=True, timeout=args.timeout, check=True)
             row = json.loads(done.stdout.strip().splitlines()[-1])
             row["sgemm_fraction"] = round(row["gflops"] / sgemm, 4)
+            row["bound_s"] = round(row["gflop"] / sgemm, 3)
+            row["bound_ratio"] = round(row["median_s"] / row["bound_s"], 3)
         except subprocess.TimeoutExpired:
             row = {"kind": "skipped", "command": " ".join(command), "error": f"over {args.timeout:.0f} s"}
         except subprocess.CalledProcessError as error:
             row = {"kind": "failed", "command": " ".join(command), "error": error.stderr.strip()[-500:]}
         print(json.dumps(row), flush=True)
         rows.append(row)
+    print(json.dumps({"kind": "sgemm", "threads": args.threads, "gflops": round(sgemm_gflops(args.threads), 1),
+                      "when": "after"}), flush=True)
     print_table(rows, sgemm)
     return rows
 
