@@ -119,7 +119,10 @@ class PCWNetBranch(nn.Module):
         return self._checkpointed(extractor, image, modules=[extractor])
 
     def _stage_volumes(self, volumes: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        """Matching volumes at 1/4, 1/8, 1/16 → the three (B, 4, D/4, H/4, W/4) classifier outputs."""
+        """Matching volumes at 1/4, 1/8, 1/16 → the three (B, 4, D/4, H/4, W/4) classifier outputs.
+
+        In float32 eval it consumes ``volumes`` (the list is emptied) so that no volume outlives the
+        aggregation."""
 
         def aggregate(quarter: Tensor, eighth: Tensor, sixteenth: Tensor) -> tuple[Tensor, Tensor, Tensor]:
             cost0 = self.dres0(quarter)
@@ -132,10 +135,13 @@ class PCWNetBranch(nn.Module):
                    self.classif0, self.classif1, self.classif2]
         if not use_channels_last(self.training, volumes[0]):
             return self._checkpointed(aggregate, *volumes, modules=modules)
-        # Channels-last 3-D convolutions avoid oneDNN's layout reorders around every call; the
-        # 4-channel classifier outputs go back to the default layout for the NIG head.
-        volumes = [volume.contiguous(memory_format=torch.channels_last_3d) for volume in volumes]
+        # Channels-last 3-D convolutions avoid oneDNN's layout reorders around every call (replacing
+        # each volume in the list frees its default-layout copy at once); the 4-channel classifier
+        # outputs go back to the default layout for the NIG head.
+        for index, volume in enumerate(volumes):
+            volumes[index] = volume.contiguous(memory_format=torch.channels_last_3d)
         stage_volumes = self._checkpointed(aggregate, *volumes, modules=modules)
+        volumes.clear()
         return tuple(volume.contiguous() for volume in stage_volumes)
 
     def _stage_nigs(self, stage_volumes: tuple[Tensor, ...], size: tuple[int, int]) -> list[NIG]:

@@ -9,8 +9,8 @@ projections of the encoding of the offset between i and j: q^r[i, j] = s·(W_q e
 k^r[i, j] = W_k e_ij + b_k. They depend on i and j only through that offset, so they are projected once
 per distinct offset (2W−1 of them) instead of once per pair, and the two positional terms are
 read out of the products ``q @ k^r_tableᵀ`` and ``k @ q^r_tableᵀ`` by a skewed view (the "relative
-shift"), never gathering a (W, W, C) encoding. The products are taken for bands of b query (key)
-positions, each against only the W+b−1 offsets those positions use, not all 2W−1.
+shift"), never gathering a (W, W, C) encoding. Without autograd the products are taken for bands of
+b query (key) positions, each against only the W+b−1 offsets those positions use, not all 2W−1.
 
 The positional terms are an exact additive bias (not a q/k augmentation: that would need the
 trigonometric expansion of the encoding, 129 extra dimensions per side and head, and would change
@@ -74,8 +74,13 @@ def relative_position_bias(q: Tensor, k: Tensor, q_table: Tensor, k_table: Tenso
         band = x.shape[2]
         return torch.bmm(x.reshape(heads, rows * band, dim), table.permute(1, 2, 0)).view(heads, rows, band, -1)
 
-    bias = q.new_empty(heads, rows, width, width)
     reversed_q_table = q_table.flip(0)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, q_table, k_table)):
+        # Under autograd the whole products in one expression: the bands' slice writes and in-place
+        # sums made the training step slower (measured), whatever they saved in the forward.
+        key_term = skew_to_pairs(by_offset(k, reversed_q_table))
+        return skew_to_pairs(by_offset(q, k_table)) + key_term.transpose(-1, -2)
+    bias = q.new_empty(heads, rows, width, width)
     for start, stop in _band_bounds(width):
         # Queries start..stop−1 use the offsets W−stop .. 2W−2−start.
         offsets = slice(width - stop, 2 * width - 1 - start)

@@ -289,7 +289,7 @@ def test_relative_position_bias_matches_the_gathered_pairs(width):
     expected = (torch.einsum("hrid,ijhd->hrij", q, k_table[offset])
                 + torch.einsum("hrjd,ijhd->hrij", k, q_table[offset]))
     torch.testing.assert_close(relative_position_bias(q, k, q_table, k_table), expected, rtol=1e-5, atol=1e-5)
-    inputs = [t.clone().requires_grad_() for t in (q, k, q_table, k_table)]  # the bands under autograd
+    inputs = [t.clone().requires_grad_() for t in (q, k, q_table, k_table)]  # autograd: the whole products
     weights = torch.randn(heads, rows, width, width)
     grads = torch.autograd.grad((relative_position_bias(*inputs) * weights).sum(), inputs)
     dense = [t.clone().requires_grad_() for t in (q, k, q_table, k_table)]
