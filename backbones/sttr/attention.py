@@ -80,17 +80,16 @@ def relative_position_bias(q: Tensor, k: Tensor, q_table: Tensor, k_table: Tenso
         # sums made the training step slower (measured), whatever they saved in the forward.
         key_term = skew_to_pairs(by_offset(k, reversed_q_table))
         return skew_to_pairs(by_offset(q, k_table)) + key_term.transpose(-1, -2)
+    # Positions start..stop−1 (queries, or keys) use the offsets W−stop .. 2W−2−start.
+    bands = [(slice(start, stop), slice(width - stop, 2 * width - 1 - start)) for start, stop in _band_bounds(width)]
     bias = q.new_empty(heads, rows, width, width)
-    for start, stop in _band_bounds(width):
-        # Queries start..stop−1 use the offsets W−stop .. 2W−2−start.
-        offsets = slice(width - stop, 2 * width - 1 - start)
-        bias[:, :, start:stop] = skew_to_pairs(by_offset(q[:, :, start:stop], k_table[offsets]), width)
-    for start, stop in _band_bounds(width):
+    for positions, offsets in bands:
+        bias[:, :, positions] = skew_to_pairs(by_offset(q[:, :, positions], k_table[offsets]), width)
+    for positions, offsets in bands:  # after every row is written: these sums go down whole columns
         # With the table reversed, key j's products are indexed [j, W−1+i−j]: the same shift gives
-        # them as [j, i], added to the columns of keys start..stop−1.
-        offsets = slice(width - stop, 2 * width - 1 - start)
-        key_term = skew_to_pairs(by_offset(k[:, :, start:stop], reversed_q_table[offsets]), width)
-        bias[:, :, :, start:stop] += key_term.transpose(-1, -2)
+        # them as [j, i], added to the columns of these keys.
+        key_term = skew_to_pairs(by_offset(k[:, :, positions], reversed_q_table[offsets]), width)
+        bias[:, :, :, positions] += key_term.transpose(-1, -2)
     return bias
 
 
