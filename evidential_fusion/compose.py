@@ -99,7 +99,7 @@ class FusionOutput:
 
 
 BranchSpec = nn.Module | str | Mapping[str, Any]
-_RESERVED = {"fusion", "branch_names", "calibration"}
+_RESERVED = {"fusion", "branch_names", "calibration", "shared"}
 
 
 def _build_branch(name: str, spec: BranchSpec) -> nn.Module:
@@ -131,6 +131,9 @@ class EvidentialFusion(nn.Module):
             ``calibration.*``; none when it is None), settable later (``model.calibration =
             fit_calibration(model, data)``) and switched off by ``model.calibration.enabled = False``.
             It never changes a NIG: δ, the uncertainty maps and the ⊕ are the raw model's.
+        shared: ``{keyword: module}`` computations several branches use (e.g. a shared feature
+            trunk): each ``module(left, right)`` runs once per forward and its result is passed to
+            every branch as ``keyword=``. Under ``shared.<keyword>`` in the module tree.
 
     ``forward(left, right, **kwargs)`` takes (B, 3, H, W) images and passes ``kwargs`` (e.g. ground
     truth some branches use) to every branch; it returns a :class:`FusionOutput`.
@@ -157,7 +160,8 @@ class EvidentialFusion(nn.Module):
     """
 
     def __init__(self, branches: Mapping[str, BranchSpec], fusion: MoNIG | None = None,
-                 check_outputs: bool = True, *, calibration: OutputCalibration | None = None) -> None:
+                 check_outputs: bool = True, *, calibration: OutputCalibration | None = None,
+                 shared: Mapping[str, nn.Module] | None = None) -> None:
         super().__init__()
         if not branches:
             raise ValueError("EvidentialFusion needs at least one branch")
@@ -169,6 +173,7 @@ class EvidentialFusion(nn.Module):
         self.branch_names: tuple[str, ...] = tuple(names)
         self.fusion = fusion if fusion is not None else MoNIG()
         self.register_module("calibration", calibration)
+        self.shared = nn.ModuleDict(dict(shared or {}))
         self.check_outputs = check_outputs
 
     def branch(self, name: str) -> nn.Module:
@@ -189,6 +194,8 @@ class EvidentialFusion(nn.Module):
         if padded != size:
             left, right = pad_spatial(left, padded, "replicate"), pad_spatial(right, padded, "replicate")
             kwargs = {k: pad_spatial(v, padded) if _has_size(v, size) else v for k, v in kwargs.items()}
+        for keyword, module in self.shared.items():
+            kwargs[keyword] = module(left, right)
         with pair_values_checked():  # checked once above, not again by every branch
             outputs = {name: self.branch(name)(left, right, **kwargs) for name in self.branch_names}
         for name, out in outputs.items():

@@ -84,21 +84,46 @@ class EvidentialPSMNet(nn.Module):
             self.psmnet.eval()
         return self
 
-    def forward(self, left: Tensor, right: Tensor, **_: Any) -> BranchOutput:
+    def forward(self, left: Tensor, right: Tensor, features: tuple[Tensor, Tensor] | None = None,
+                **_: Any) -> BranchOutput:
         """Normalised images (B, 3, H, W) → ``BranchOutput(nig, extras)``.
 
         ``nig`` has fields (B, H, W). ``extras["cost"]`` is PSMNet's final matching-score volume
         (B, 1, max_disp/4, Hp/4, Wp/4) at the padded size (Hp, Wp), the padding being at the top and
-        on the right. Keyword arguments meant for other branches (ground truth) are ignored.
+        on the right. ``features`` are PSMNet's ``feature_extraction`` outputs for the padded pair when
+        the caller already computed them (see :class:`PSMNetFeatures`). Keyword arguments meant for
+        other branches (ground truth) are ignored.
         """
         validate_stereo_pair(left, right, min_size=self.min_input_size)
         height, width = left.shape[-2:]
         left, top, _ = pad_top_right(left)
         right, _, _ = pad_top_right(right)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_psmnet):
-            volumes = self.psmnet(left, right)
+            volumes = self.psmnet(left, right, features)
         cost = volumes.final_cost
         logits = self.evidence_head(volumes.aggregated, cost)
         nig = self.regression(torch.cat([cost, logits], dim=1), output_size=tuple(left.shape[-2:]))
         nig = nig[:, top : top + height, :width]
         return BranchOutput(nig=nig, extras={"cost": cost})
+
+
+class PSMNetFeatures(nn.Module):
+    """PSMNet's feature tower as a trunk that other branches share: (left, right) (B, 3, H, W) →
+    the features of the pair padded like :class:`EvidentialPSMNet` pads it, each (B, 32, Hp/4, Wp/4).
+
+    It holds no parameters of its own: ``extractor`` is the PSMNet branch's ``feature_extraction``.
+    Pass its output to the branches as ``features=`` (``EvidentialFusion(..., shared=PSMNetFeatures(...))``
+    does that once per pair).
+    """
+
+    def __init__(self, extractor: nn.Module) -> None:
+        super().__init__()
+        self.__dict__["extractor"] = extractor  # owned (and saved) by the PSMNet branch
+
+    def forward(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
+        left, _, _ = pad_top_right(left)
+        right, _, _ = pad_top_right(right)
+        trainable = any(p.requires_grad for p in self.extractor.parameters())
+        with torch.set_grad_enabled(torch.is_grad_enabled() and trainable):
+            both = self.extractor(torch.cat([left, right], dim=0))
+        return both.chunk(2, dim=0)

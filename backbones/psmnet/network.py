@@ -83,14 +83,16 @@ class PSMNet(nn.Module):
         """PSMNet's published initialisation (:func:`backbones.initialization.fan_out_normal_init_`)."""
         fan_out_normal_init_(self)
 
-    def forward(self, left: Tensor, right: Tensor) -> PSMNetVolumes:
+    def forward(self, left: Tensor, right: Tensor, features: tuple[Tensor, Tensor] | None = None) -> PSMNetVolumes:
+        """``features``: the pair's ``feature_extraction`` outputs when the caller already has them."""
         if left.shape[-2] % SIZE_MULTIPLE or left.shape[-1] % SIZE_MULTIPLE:
             raise ValueError(
                 f"PSMNet needs height and width that are multiples of {SIZE_MULTIPLE}, got "
                 f"{tuple(left.shape[-2:])}; pad the images (EvidentialPSMNet does it for you)"
             )
-        left_features = self.feature_extraction(left)
-        right_features = self.feature_extraction(right)
+        if features is None:
+            features = (self.feature_extraction(left), self.feature_extraction(right))
+        left_features, right_features = features
         volume = concatenation_volume(left_features, right_features, self.num_disparities)
 
         cost0 = self.dres0(volume)

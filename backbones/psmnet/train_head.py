@@ -77,7 +77,8 @@ class CachedScene:
     """PSMNet's frozen outputs for one scene and the targets at its sampled pixels.
 
     ``aggregated`` (1, 32, D, h, w) float16, ``cost`` (1, 1, D, h, w) float32, ``grid`` the P sampled
-    pixels (padded coordinates), ``delta`` (P,), ``weights`` (P, D), ``target`` (P,).
+    pixels (padded coordinates), ``delta`` (P,), ``weights`` (P, D), ``target`` (P,), ``pixels`` (P,) their
+    flat indices in the unpadded H×W image.
     """
 
     aggregated: Tensor
@@ -86,6 +87,7 @@ class CachedScene:
     delta: Tensor
     weights: Tensor
     target: Tensor
+    pixels: Tensor
 
 
 @torch.no_grad()
@@ -104,7 +106,8 @@ def cache_scene(branch: EvidentialPSMNet, left: Tensor, right: Tensor, disparity
     cost = volumes.final_cost
     grid = PixelGrid.build((rows + top)[None], cols[None], tuple(cost.shape[-2:]), tuple(padded_left.shape[-2:]))
     delta, weights = matching_weights(cost, grid, branch.max_disp)
-    return CachedScene(volumes.aggregated.half(), cost.float(), grid, delta, weights, disparity.reshape(-1)[pick])
+    return CachedScene(volumes.aggregated.half(), cost.float(), grid, delta, weights, disparity.reshape(-1)[pick],
+                       pick)
 
 
 def scene_nig(branch: EvidentialPSMNet, scene: CachedScene):

@@ -29,13 +29,18 @@ NORMALISATION_EPS = 1e-6
 
 @dataclass(frozen=True)
 class Sampling:
-    """Every ``step``-th row and column from ``offset`` on (STTR's ``downsample``)."""
+    """Every ``step``-th row and column from ``offset`` on (STTR's ``downsample``).
+
+    ``start`` sets the offset; by default it is STTR's ``step // 2``. Features that a strided network
+    computed (token ``j`` centred on pixel ``step·j``) use ``start=0``.
+    """
 
     step: int = 3
+    start: int | None = None
 
     @property
     def offset(self) -> int:
-        return self.step // 2
+        return self.step // 2 if self.start is None else self.start
 
     def count(self, size: int) -> int:
         """Number of sampled positions out of ``size``."""

@@ -1,0 +1,140 @@
+"""ELFNet-PSM's second stage: the evidence heads of both branches trained together, under the fused
+objective.
+
+After the attention branch has been trained (``train_psm``, its evidence against PSMNet's fixed head),
+this stage freezes every disparity (δ of both branches) and trains only the evidence heads: PSMNet's
+evidence head and, with ``attention_heads``, the attention branch's three evidential heads, on
+
+    L = L_U(psmnet) + L_U(sttr) + 2 · L_U(psmnet ⊕ sttr),    L_U = NLL + τ·|y − δ|·(2γ + α)
+
+(ELFNet's weights of the local, global and fused terms; the sttr term only when its heads train), so
+that each branch's γ is high exactly where it is right and the other is not. The disparities are fixed
+functions of the scene here, so per scene the stage renders it, runs the whole model once and keeps,
+at ``pixels_per_scene`` random pixels with ground truth, what PSMNet's head regression needs (its
+volumes, δ and matching weights: :mod:`backbones.psmnet.pixel_regression`), the attention branch's δ
+there and its final tokens; each step is then only the heads on one scene.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from backbones.psmnet.model import pad_top_right
+from backbones.psmnet.train_head import CachedScene, cache_scene, scene_nig
+from evidential_fusion.compose import EvidentialFusion
+from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
+from evidential_fusion.losses import EvidentialLoss
+from evidential_fusion.nig import NIG
+
+from .psm import GLOBAL, LOCAL
+
+
+@dataclass(frozen=True)
+class FusionStageRecipe:
+    """What determines the stage (its scenes are the first ``scenes`` of the training stream)."""
+
+    scenes: int = 160
+    pixels_per_scene: int = 8192
+    epochs: int = 4
+    learning_rate: float = 1e-3
+    tau: float = 0.5
+    fused_weight: float = 2.0
+    attention_heads: bool = True
+    seed: int = 0
+
+
+@dataclass
+class FusionScene:
+    """One scene for the stage: PSMNet's cached volumes and pixels; the attention branch's NIG there
+    (δ, γ, α, β each (P,)), its final tokens (1, 2C, h, w) and the token of each pixel (P,) ×2."""
+
+    local: CachedScene
+    attention: tuple[Tensor, Tensor, Tensor, Tensor]
+    tokens: Tensor
+    token_rows: Tensor
+    token_cols: Tensor
+
+
+@torch.no_grad()
+def cache_fusion_scenes(model: EvidentialFusion, config: SyntheticSceneConfig, scene_seed: int,
+                        recipe: FusionStageRecipe, augmentation: Callable | None,
+                        log: Callable[[str], None] = print) -> list[FusionScene]:
+    """Render the stage's scenes and run both (frozen) branches once on each."""
+    generator = torch.Generator().manual_seed(recipe.seed)
+    scenes, started = [], time.time()
+    for index in range(recipe.scenes):
+        view = synthetic_item(config, scene_seed, index, augmentation).to_tensors()
+        left, right = view["left"][None], view["right"][None]
+        local = cache_scene(model.branch(LOCAL), left, right, view["disp"], view["valid"], recipe.pixels_per_scene,
+                            generator)
+        attention = model.branch(GLOBAL)(left, right, features=model.shared["features"](left, right))
+        nig = attention.nig
+        at_pixels = tuple(field.reshape(-1)[local.pixels] for field in (nig.delta, nig.gamma, nig.alpha, nig.beta))
+        _, top, _ = pad_top_right(left)
+        width, stride = left.shape[-1], model.branch(GLOBAL).stride
+        token_rows, token_cols = (local.pixels // width + top) // stride, (local.pixels % width) // stride
+        scenes.append(FusionScene(local, at_pixels, attention.extras["tokens"], token_rows, token_cols))
+        if (index + 1) % 20 == 0:
+            log(f"fusion stage: cached {index + 1}/{recipe.scenes} scenes ({time.time() - started:.0f} s)")
+    return scenes
+
+
+def _nigs_at_pixels(model: EvidentialFusion, scene: FusionScene, attention_heads: bool) -> tuple[NIG, NIG, NIG]:
+    """(psmnet, sttr, fused) NIGs at the scene's pixels, from the heads as they are now."""
+    local = scene_nig(model.branch(LOCAL), scene.local)
+    if attention_heads:
+        gamma, alpha, beta = model.branch(GLOBAL).evidence_at(scene.tokens, scene.token_rows, scene.token_cols)
+        attention = NIG(scene.attention[0], gamma, alpha, beta, validate_values=False)
+    else:
+        attention = NIG(*scene.attention, validate_values=False)
+    return local, attention, model.fusion([local, attention])
+
+
+def evidence_parameters(model: EvidentialFusion, recipe: FusionStageRecipe) -> list[torch.nn.Parameter]:
+    """What the stage trains: PSMNet's evidence head, and the attention branch's evidential heads."""
+    modules = [model.branch(LOCAL).evidence_head]
+    if recipe.attention_heads:
+        attention = model.branch(GLOBAL)
+        modules += [attention.uncertainty_head_1, attention.uncertainty_head_2, attention.uncertainty_head_3]
+    return [p for module in modules for p in module.parameters()]
+
+
+def train_fusion_stage(model: EvidentialFusion, scenes: list[FusionScene], recipe: FusionStageRecipe,
+                       log: Callable[[str], None] = print) -> list[dict[str, float]]:
+    """Train ``model``'s PSMNet evidence head in place on ``scenes``; returns one record per epoch."""
+    torch.manual_seed(recipe.seed)
+    loss_fn = EvidentialLoss(tau=recipe.tau)
+    parameters = evidence_parameters(model, recipe)
+    optimizer = torch.optim.Adam(parameters, lr=recipe.learning_rate)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=recipe.epochs * len(scenes))
+    order = np.random.default_rng(recipe.seed)
+    history = []
+    for epoch in range(recipe.epochs):
+        losses, started = [], time.time()
+        for index in order.permutation(len(scenes)):
+            scene = scenes[index]
+            local, attention, fused = _nigs_at_pixels(model, scene, recipe.attention_heads)
+            target = scene.local.target
+            loss = loss_fn(local, target) + recipe.fused_weight * loss_fn(fused, target)
+            if recipe.attention_heads:
+                loss = loss + loss_fn(attention, target)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            schedule.step()
+            losses.append(float(loss.detach()))
+        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "time_s": round(time.time() - started, 1)})
+        log(f"fusion stage: epoch {epoch + 1}/{recipe.epochs}, loss {history[-1]['loss']:.4f}")
+    return history
+
+
+def fusion_stage_record(recipe: FusionStageRecipe, history: list[dict[str, float]], cache_seconds: float) -> dict:
+    """The JSON record of the stage, for the model file's metadata."""
+    return {"recipe": dataclasses.asdict(recipe), "epochs": history, "cache_seconds": round(cache_seconds, 1)}

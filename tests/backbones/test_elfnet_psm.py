@@ -1,0 +1,151 @@
+"""ELFNet-PSM: the attention branch on given features, the trunk shared by both branches, and the
+cached-feature training recipe (exact resume, the short-run cache equal to the full one)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from backbones.elfnet.psm import build_elfnet_psm
+from backbones.elfnet.train_psm import PSMRecipe, read_log, scenes_of_steps, train, training_batch
+from backbones.psmnet import build_psmnet
+from backbones.sttr.feature_branch import FeatureSTTRBranch
+from backbones.sttr.regression import Sampling
+from evidential_fusion.validation import StereoInputError
+
+TINY = {"psmnet": {"max_disp": 32}, "sttr": {"hidden_dim": 16, "num_heads": 2, "num_attn_layers": 1,
+                                             "cal_num_blocks": 1, "uncertainty_dim": 8}}
+
+
+def tiny_branch(**kwargs) -> FeatureSTTRBranch:
+    torch.manual_seed(0)
+    return FeatureSTTRBranch(feature_channels=8, hidden_dim=16, num_heads=2, num_attn_layers=1, cal_num_blocks=1,
+                             uncertainty_dim=8, **kwargs).eval()
+
+
+def test_sampling_start_zero_picks_the_token_centres_of_a_stride_four_network():
+    x = torch.arange(16.0).view(1, 16)
+    assert Sampling(4, start=0)(x[None]).flatten().tolist() == [0.0, 4.0, 8.0, 12.0]
+    assert Sampling(4).offset == 2 and Sampling(4, start=0).count(16) == 4
+
+
+def test_feature_branch_gives_each_sample_of_a_batch_its_own_result():
+    branch = tiny_branch()
+    torch.manual_seed(1)
+    left, right = torch.rand(2, 3, 32, 48), torch.rand(2, 3, 32, 48)
+    features = (torch.rand(2, 8, 8, 12), torch.rand(2, 8, 8, 12))
+    with torch.no_grad():
+        both = branch(left, right, features=features).nig
+        for index in range(2):
+            alone = branch(left[index:index + 1], right[index:index + 1],
+                           features=tuple(f[index:index + 1] for f in features)).nig
+            for field in ("delta", "gamma", "alpha", "beta"):
+                torch.testing.assert_close(getattr(both, field)[index], getattr(alone, field)[0], rtol=1e-5, atol=1e-5)
+
+
+def test_feature_branch_pads_like_psmnet_and_crops_back():
+    branch = tiny_branch()
+    left, right = torch.rand(1, 3, 30, 45), torch.rand(1, 3, 30, 45)
+    features = (torch.rand(1, 8, 8, 12), torch.rand(1, 8, 8, 12))  # of the pair padded to 32x48
+    with torch.no_grad():
+        out = branch(left, right, features=features)
+    assert out.nig.delta.shape == (1, 30, 45) and out.extras["occ_pred"].shape == (1, 30, 45)
+    assert torch.isfinite(out.nig.delta).all() and (out.nig.alpha > 1).all()
+
+
+def test_feature_branch_names_the_problem_with_wrong_features_or_padded_ground_truth():
+    branch = tiny_branch()
+    left = torch.rand(1, 3, 32, 48)
+    with pytest.raises(StereoInputError, match="features must be"):
+        branch(left, left, features=(torch.rand(1, 8, 4, 12), torch.rand(1, 8, 4, 12)))
+    odd = torch.rand(1, 3, 30, 48)
+    with pytest.raises(StereoInputError, match="multiples of 16"):
+        branch(odd, odd, disp=torch.rand(1, 30, 48), features=(torch.rand(1, 8, 8, 12),) * 2)
+    with pytest.raises(ValueError, match="without a feature function"):
+        branch(left, left)
+
+
+def test_composition_computes_the_shared_features_once_and_matches_each_branch_alone():
+    torch.manual_seed(0)
+    model = build_elfnet_psm(TINY).eval()
+    calls = []
+    extractor = model.branch("psmnet").psmnet.feature_extraction
+    handle = extractor.register_forward_hook(lambda module, args, output: calls.append(args[0].shape[0]))
+    left, right = torch.rand(1, 3, 40, 60), torch.rand(1, 3, 40, 60)
+    with torch.no_grad():
+        out = model(left, right)
+        assert calls == [2]  # one batched call on (left, right)
+        psm_alone = model.branch("psmnet")(left, right).nig  # computes its own features
+        sttr_alone = model.branch("sttr")(left, right).nig  # with the function it was built with
+    handle.remove()
+    torch.testing.assert_close(out.branches["psmnet"].nig.delta, psm_alone.delta)
+    torch.testing.assert_close(out.branches["sttr"].nig.delta, sttr_alone.delta)
+    assert set(model.state_dict()) == {f"psmnet.{k}" for k in model.branch("psmnet").state_dict()} | \
+        {f"sttr.{k}" for k in model.branch("sttr").state_dict()}
+
+
+def test_psmnet_given_its_own_features_is_unchanged():
+    torch.manual_seed(0)
+    branch = build_psmnet(max_disp=32).eval()
+    left, right = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
+    with torch.no_grad():
+        features = (branch.psmnet.feature_extraction(left), branch.psmnet.feature_extraction(right))
+        torch.testing.assert_close(branch(left, right, features=features).nig.gamma, branch(left, right).nig.gamma)
+
+
+RECIPE = PSMRecipe(scenes=6, height=64, width=128, crop_height=32, steps=4, batch_size=2, shard_size=3,
+                   checkpoint_every=2, warmup_steps=2)
+
+
+def _train(folder, recipe: PSMRecipe, max_steps=None):
+    return train(folder, recipe, max_steps=max_steps, log=lambda _: None, psmnet_weights=True, config=TINY)
+
+
+def test_training_resumes_exactly_and_a_short_run_caches_only_the_scenes_it_draws(tmp_path):
+    whole = _train(tmp_path / "whole", RECIPE)
+    _train(tmp_path / "cut", RECIPE, max_steps=2)
+    assert not list((tmp_path / "cut" / "cache").glob("*.pt"))  # the short run cached only what it drew
+    resumed = _train(tmp_path / "cut", RECIPE)
+    assert read_log(tmp_path / "cut" / "log.jsonl") == [
+        {**r, "time_s": c["time_s"]} for r, c in zip(read_log(tmp_path / "whole" / "log.jsonl"),
+                                                      read_log(tmp_path / "cut" / "log.jsonl"))]
+    for (key, a), (_, b) in zip(whole.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), key
+
+
+def test_training_batches_are_a_function_of_the_step_and_stay_aligned():
+    from backbones.elfnet.train_psm import SceneCache
+
+    recipe = dataclasses.replace(RECIPE, scenes=3)
+    fields = {"left": torch.arange(3 * 64 * 128, dtype=torch.float32).view(3, 1, 64, 128),
+              "feat_left": torch.arange(3 * 16 * 32, dtype=torch.float32).view(3, 1, 16, 32)}
+    cache = SceneCache.of(fields, range(3), 3)
+    first, again = training_batch(cache, recipe, 5), training_batch(cache, recipe, 5)
+    assert torch.equal(first["left"], again["left"])
+    top = int(first["left"][0, 0, 0, 0]) % (64 * 128) // 128
+    assert top % 16 == 0 and first["left"].shape[-2] == 32 and first["feat_left"].shape[-2] == 8
+    assert int(first["feat_left"][0, 0, 0, 0]) % (16 * 32) // 32 == top // 4
+    assert set(scenes_of_steps(recipe, 0, 50)) <= {0, 1, 2}
+
+
+def test_fusion_stage_trains_only_the_evidence_heads_and_its_pixels_match_the_full_maps(tmp_path):
+    from backbones.elfnet.psm_fusion_stage import FusionStageRecipe, cache_fusion_scenes, train_fusion_stage
+    from evidential_fusion.data.synthetic import SyntheticSceneConfig
+
+    torch.manual_seed(0)
+    model = build_elfnet_psm(TINY, psmnet_weights=True).eval()
+    config = SyntheticSceneConfig(height=60, width=100, disparity_range=(1.0, 20.0))  # padded to 64x112
+    stage = FusionStageRecipe(scenes=2, pixels_per_scene=500, epochs=2)
+    scenes = cache_fusion_scenes(model, config, 0, stage, None, log=lambda _: None)
+    for scene in scenes:  # the heads at the cached tokens give the full-resolution maps' values
+        gamma, alpha, beta = model.branch("sttr").evidence_at(scene.tokens, scene.token_rows, scene.token_cols)
+        torch.testing.assert_close(torch.stack([gamma, alpha, beta]), torch.stack(scene.attention[1:]))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    history = train_fusion_stage(model, scenes, stage, log=lambda _: None)
+    assert len(history) == 2 and all(torch.isfinite(torch.tensor(h["loss"])) for h in history)
+    heads = ("psmnet.evidence_head.", "sttr.uncertainty_head_")
+    changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith(heads) for k in changed)
+    assert any(k.startswith(heads[0]) for k in changed) and any(k.startswith(heads[1]) for k in changed)
