@@ -11,7 +11,7 @@ STAMP  := $(VENV)/.installed
 TIMM_VENV  ?= .venv-timm
 TIMM_STAMP := $(TIMM_VENV)/.installed
 
-.PHONY: demo test test-main test-timm weights default-model lint format bench clean
+.PHONY: demo test test-main test-timm weights default-model psm-model lint format bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,13 @@ weights: $(STAMP)
 RUN ?= runs/default
 default-model: weights
 	$(PY) -m backbones.elfnet.train_default --output-dir $(RUN) --export
+
+# Train ELFNet-PSM (backbones/elfnet/psm.py: PSMNet's public weights ⊕ STTR-lite on its features) by
+# its recipe, about 85 minutes on 2 CPU cores; the model file lands in $(PSM_RUN)/export/ (resumable:
+# run again). Its measured run is recorded in backbones/elfnet/psm_run/.
+PSM_RUN ?= runs/psm
+psm-model: weights
+	$(PY) -m backbones.elfnet.train_psm --output-dir $(PSM_RUN) --export
 
 $(TIMM_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(TIMM_VENV)

@@ -1,7 +1,7 @@
 """Score a composition on held-out synthetic scenes: each output's EPE and how its uncertainty follows
 the error (Pearson r and AURG of the aleatoric and epistemic maps), pooled over every scored pixel.
 
-    python -m backbones.elfnet.psm_report --model backbones/elfnet/psm_default/elfnet_psm_synthetic.pt
+    python -m backbones.elfnet.psm_report --model runs/psm/export/elfnet_psm_synthetic.pt
 
 The scenes default to :data:`HELD_OUT`: 16 scenes of seed 3002, which no shipped model was trained,
 calibrated or selected on, at the demo's size (250×370) and the training disparity range.

@@ -47,8 +47,9 @@ from .psm_fusion_stage import FusionStageRecipe, cache_fusion_scenes, fusion_sta
 
 LOG_NAME = "log.jsonl"
 MODEL_NAME = "elfnet_psm"
-DEFAULT_DIR = Path(__file__).with_name("psm_default")
-DEFAULT_FILE = DEFAULT_DIR / "elfnet_psm_synthetic.pt"
+MODEL_FILE_NAME = "elfnet_psm_synthetic.pt"
+#: The record of the measured run of the recipe (its card and training log; the weights are not shipped).
+RECORD_DIR = Path(__file__).with_name("psm_run")
 COMMAND = "python -m backbones.elfnet.train_psm --output-dir RUN --export"
 FUSION_STAGE_FILE = "fusion_stage.pt"
 CACHE_FIELDS = ("left", "right", "feat_left", "feat_right", "psm", "disp", "occ", "occ_right")
@@ -64,7 +65,7 @@ class PSMRecipe:
     width: int = 256
     disparity_low: float = 1.0
     disparity_high: float = 44.0
-    steps: int = 3000
+    steps: int = 2500
     batch_size: int = 4
     crop_height: int = 64
     learning_rate: float = 4e-4
@@ -327,11 +328,11 @@ def read_log(path: str | os.PathLike) -> list[dict[str, Any]]:
         return [json.loads(line) for line in handle if line.strip()]
 
 
-def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike = DEFAULT_DIR,
+def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None = None,
                log: Callable[[str], None] = print) -> Path:
-    """Turn a finished run into the shipped files: the model file (float16 weights, the post-hoc
-    calibration fitted on held-out synthetic scenes, the held-out report and how it was all made), its
-    training log and MODEL_CARD.md."""
+    """Turn a finished run into ``destination`` (default ``run_dir``/export): the model file (float16
+    weights, the post-hoc calibration fitted on held-out synthetic scenes, the held-out report and how
+    it was all made), its training log and MODEL_CARD.md. Run it with ``--model FILE``."""
     from backbones.psmnet.weights import WEIGHTS_SHA256
     from evidential_fusion.engine.calibrate import fit_on_synthetic_scenes
     from evidential_fusion.model_file import load_model_file, write_model_file
@@ -340,7 +341,8 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike = DEFA
     from .psm_report import HELD_OUT, held_out_report
     from .train_default import git_commit, machine_description
 
-    run_dir, destination = Path(run_dir), Path(destination)
+    run_dir = Path(run_dir)
+    destination = run_dir / "export" if destination is None else Path(destination)
     state = load_safely(run_dir / "checkpoint.pt")
     recipe = PSMRecipe(**state["recipe"])
     records = read_log(run_dir / LOG_NAME)
@@ -371,7 +373,7 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike = DEFA
     log("scoring the held-out synthetic scenes")
     metadata["held_out"] = {"scenes": HELD_OUT.describe(), "report": held_out_report(model, HELD_OUT)}
     destination.mkdir(parents=True, exist_ok=True)
-    written = write_model_file(destination / DEFAULT_FILE.name, MODEL_NAME, PSM_CONFIG, model.state_dict(), metadata)
+    written = write_model_file(destination / MODEL_FILE_NAME, MODEL_NAME, PSM_CONFIG, model.state_dict(), metadata)
     save_atomic_text(destination / "training_log.jsonl", "".join(json.dumps(r) + "\n" for r in records))
     save_atomic_text(destination / "MODEL_CARD.md", model_card(metadata, records))
     return written
@@ -408,7 +410,7 @@ def model_card(metadata: dict[str, Any], records: list[dict[str, Any]]) -> str:
     calibration_scenes = (f"{calibration['num_scenes']} synthetic scenes of seed {calibration['seed']} "
                           f"({calibration['size'][0]}x{calibration['size'][1]})")
     rows = [
-        ("file", f"`{DEFAULT_FILE.name}` (float16 weights, calibration maps float64, "
+        ("file", f"`{MODEL_FILE_NAME}` (float16 weights, calibration maps float64, "
                  "`torch.load(..., weights_only=True)`)"),
         ("configuration", f"`{json.dumps(PSM_CONFIG)}`"),
         ("initialisation", f"{metadata['psmnet_weights']}; the attention branch from its fresh initialisation, "
@@ -417,14 +419,14 @@ def model_card(metadata: dict[str, Any], records: list[dict[str, Any]]) -> str:
                  "scikit-image's photographs (not Motorcycle)"),
         ("recipe", f"`PSMRecipe` in `backbones/elfnet/train_psm.py`: `{json.dumps(recipe)}`; ELFNet's loss preset "
                    f"`{recipe['loss_preset']}` with PSMNet as the local branch"),
-        ("command", f"`make default-model` (= `{metadata['command']}`)"),
+        ("command", f"`make psm-model` (= `{metadata['command']}`)"),
         ("training time", f"{metadata['training_seconds'] / 60:.0f} min of optimiser steps (plus one PSMNet forward "
                           "per scene, cached once)"),
         ("machine", where),
         ("exported at commit", f"`{metadata['commit']}`"),
     ]
     table = "\n".join(f"| {name} | {value} |" for name, value in rows)
-    return f"""# {metadata['name']}: the default model of this project
+    return f"""# {metadata['name']}
 
 **Not the paper's model.** ELFNet's composition (a cost-volume branch ⊕ an attention branch, each
 predicting a Normal-Inverse-Gamma, fused by MoNIG) built on the one real-image stereo network whose
@@ -454,7 +456,7 @@ Training curve (means of the 50 steps up to each mark, on the training crops; th
 ## Held-out synthetic scenes
 
 {held_scenes}, pooled over the pixels with ground truth
-(`python -m backbones.elfnet.psm_report --model {DEFAULT_FILE}`):
+(`python -m backbones.elfnet.psm_report --model {MODEL_FILE_NAME}`):
 
 {report_table(held['report'])}
 
@@ -472,18 +474,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--output-dir", required=True, help="the run folder (cache/, checkpoint.pt, log.jsonl)")
     parser.add_argument("--max-steps", type=int, help="stop after this step (the first steps of the same run)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
-    parser.add_argument("--export", nargs="?", const=str(DEFAULT_DIR), metavar="DIR",
-                        help=f"after the last step, write the model file, log and card to DIR (default {DEFAULT_DIR})")
+    parser.add_argument("--fusion-stage", action="store_true",
+                        help="then train both evidence heads under the fused objective (psm_fusion_stage; not part "
+                        "of the shipped recipe: it did not lower the fused EPE on held-out synthetic scenes)")
+    parser.add_argument("--export", nargs="?", const="", metavar="DIR",
+                        help="after the last step, write the model file, log and card to DIR (default RUN/export)")
     for field in dataclasses.fields(PSMRecipe):
         parser.add_argument(f"--{field.name.replace('_', '-')}", type=type(field.default), default=field.default)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     recipe = PSMRecipe(**{f.name: getattr(args, f.name) for f in dataclasses.fields(PSMRecipe)})
     model = train(args.output_dir, recipe, args.max_steps)
-    if args.max_steps is None or args.max_steps >= recipe.steps:
+    if args.fusion_stage and (args.max_steps is None or args.max_steps >= recipe.steps):
         run_fusion_stage(args.output_dir, model, recipe)
-    if args.export:
-        print(f"exported {export_run(args.output_dir, args.export)}")
+    if args.export is not None:
+        print(f"exported {export_run(args.output_dir, args.export or None)}")
     return 0
 
 

@@ -1,11 +1,13 @@
-"""ELFNet's entries in the model zoo: ``elfnet`` (the official configuration) and ``elfnet_lite``.
+"""ELFNet's entries in the model zoo: ``elfnet`` (the official configuration), ``elfnet_lite`` and
+``elfnet_psm`` (PSMNet ⊕ STTR-lite on PSMNet's features; no weight set: train one with
+``backbones/elfnet/train_psm.py`` and pass its file).
 
     from evidential_fusion import create_model
     model = create_model("elfnet_lite.synthetic")                          # the shipped default
     model = create_model("elfnet.reference_seed0")                         # untrained parity weights
     model = create_model("elfnet", checkpoint_path="elfnet_pretrain.tar")  # an official checkpoint
 
-Importing this module registers both (the entry points of the group ``evidential_fusion.models`` do
+Importing this module registers them (the entry points of the group ``evidential_fusion.models`` do
 it on first use).
 """
 
@@ -36,6 +38,16 @@ def build_elfnet_lite_model(pcwnet: Mapping[str, Any] | None = None,
     """ELFNet-lite (``backbones/elfnet/lite.py``): the reduced configuration, overridable per branch."""
     return build_elfnet(pcwnet={**LITE_CONFIG["pcwnet"], **dict(pcwnet or {})},
                         sttr={**LITE_CONFIG["sttr"], **dict(sttr or {})}, recipe="elfnet_lite")
+
+
+def build_elfnet_psm_model(psmnet: Mapping[str, Any] | None = None,
+                           sttr: Mapping[str, Any] | None = None) -> EvidentialFusion:
+    """ELFNet-PSM (``backbones/elfnet/psm.py``) with random weights, each branch's configuration
+    overriding :data:`~.psm.PSM_CONFIG`."""
+    from .psm import PSM_CONFIG, build_elfnet_psm
+
+    return build_elfnet_psm({"psmnet": {**PSM_CONFIG["psmnet"], **dict(psmnet or {})},
+                             "sttr": {**PSM_CONFIG["sttr"], **dict(sttr or {})}})
 
 
 def load_elfnet_file(model: EvidentialFusion, path: str) -> EvidentialFusion:
@@ -86,4 +98,6 @@ register_weights("elfnet_lite", WeightSet(
     licence="PSMNet's public release, MIT (JiaRenChang/PSMNet)",
     trained_on="trunk: Scene Flow, then KITTI 2015 (PSMNet's authors); the rest untrained: the starting point of "
     "`make default-model`", load=_load_psmnet_trunk))
+register_model("elfnet_psm", build_elfnet_psm_model,
+               description="ELFNet-PSM: PSMNet (public KITTI 2015 weights) ⊕ STTR-lite on PSMNet's features")
 set_default_model("elfnet_lite.synthetic")

@@ -4,6 +4,8 @@ cached-feature training recipe (exact resume, the short-run cache equal to the f
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 
 import pytest
 import torch
@@ -149,3 +151,34 @@ def test_fusion_stage_trains_only_the_evidence_heads_and_its_pixels_match_the_fu
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith(heads) for k in changed)
     assert any(k.startswith(heads[0]) for k in changed) and any(k.startswith(heads[1]) for k in changed)
+
+
+def test_the_recorded_run_is_the_whole_recipe():
+    from backbones.elfnet.train_psm import RECORD_DIR
+
+    log = read_log(RECORD_DIR / "training_log.jsonl")
+    assert [record["step"] for record in log] == list(range(1, PSMRecipe().steps + 1))
+    assert all(math.isfinite(record["loss"]) for record in log)
+    card = (RECORD_DIR / "MODEL_CARD.md").read_text(encoding="utf-8")
+    assert json.dumps(dataclasses.asdict(PSMRecipe())) in card
+
+
+def test_the_recipe_reproduces_the_recorded_curve(tmp_path):
+    """The first steps of the recipe from the same seed (only the scenes they draw are rendered and run
+    through PSMNet): equal to float32 rounding (kernels differ slightly across CPUs); another seed or
+    learning rate misses by far."""
+    from backbones.elfnet.train_psm import RECORD_DIR
+
+    steps = 6
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # the recorded run's thread count
+    try:
+        train(tmp_path, PSMRecipe(), max_steps=steps, log=lambda _: None)
+    finally:
+        torch.set_num_threads(threads)
+    rerun = read_log(tmp_path / "log.jsonl")
+    recorded = read_log(RECORD_DIR / "training_log.jsonl")[:steps]
+    assert [r["step"] for r in rerun] == list(range(1, steps + 1))
+    for mine, theirs in zip(rerun, recorded):
+        for key in ("loss", "epe_local", "epe_global", "epe_fused"):
+            assert mine[key] == pytest.approx(theirs[key], rel=1e-3, abs=1e-3), (mine["step"], key)
