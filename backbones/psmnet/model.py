@@ -20,9 +20,9 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.padding import pad_top_right as pad_pair_image
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, CostVolumeNIGHead
 from evidential_fusion.validation import validate_stereo_pair
@@ -32,15 +32,8 @@ from .network import SIZE_MULTIPLE, PSMNet
 
 
 def pad_top_right(image: Tensor, multiple: int = SIZE_MULTIPLE) -> tuple[Tensor, int, int]:
-    """Zero-pad (B, C, H, W) at the top and on the right to multiples of ``multiple``.
-
-    Returns (padded, top, right). Padding on the left would shift every disparity, so it never is.
-    """
-    height, width = image.shape[-2:]
-    top, right = -height % multiple, -width % multiple
-    if top or right:
-        image = F.pad(image, (0, right, top, 0))
-    return image, top, right
+    """PSMNet's test-time padding: :func:`backbones.common.padding.pad_top_right` to multiples of 16."""
+    return pad_pair_image(image, multiple)
 
 
 class EvidentialPSMNet(nn.Module):

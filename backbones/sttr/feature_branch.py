@@ -23,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.padding import pad_top_right
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, NIGActivation
 from evidential_fusion.nig import NIG
@@ -60,15 +61,6 @@ class FeatureTokenizer(nn.Sequential):
             ResidualConvBlock(hidden_dim), ResidualConvBlock(hidden_dim),
             nn.Conv2d(hidden_dim, hidden_dim, 1),
         )
-
-
-def pad_top_right(image: Tensor, multiple: int) -> tuple[Tensor, int, int]:
-    """Zero-pad (..., H, W) at the top and on the right to multiples of ``multiple`` → (padded, top, right)."""
-    height, width = image.shape[-2:]
-    top, right = -height % multiple, -width % multiple
-    if top or right:
-        image = F.pad(image, (0, right, top, 0))
-    return image, top, right
 
 
 class FeatureSTTRBranch(nn.Module):
