@@ -36,6 +36,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from backbones.psmnet.train_head import photometric_augmentation
 from evidential_fusion.checkpoint import load_safely, save_atomic
 from evidential_fusion.compose import BranchOutput, EvidentialFusion, FusionOutput
 from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
@@ -90,13 +91,6 @@ class PSMRecipe:
 
 
 # ----------------------------------------------------------------------------- the scene cache
-def photometric_augmentation():
-    """The colour, noise and contrast changes of PSMNet's head recipe (asymmetric between the views)."""
-    from backbones.psmnet.train_head import photometric_augmentation as augmentation
-
-    return augmentation()
-
-
 @torch.no_grad()
 def cache_scenes(model: EvidentialFusion, recipe: PSMRecipe, indices: Sequence[int]) -> dict[str, Tensor]:
     """Render scenes ``indices`` and run the frozen PSMNet once on each → stacked fields (N, ...).
