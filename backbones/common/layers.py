@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from . import native
+
 ActivationFactory = Callable[[], nn.Module]
 
 # Above it x·tanh(softplus(x)) equals x in float32; below the floor exp(x) would be subnormal, and
@@ -51,8 +53,9 @@ def mish(x: Tensor) -> Tensor:
     n = eˣ(eˣ+2) (the same function: tanh(log(1+eˣ)) = ((1+eˣ)² − 1)/((1+eˣ)² + 1) = n/(n+2)): one
     exponential instead of ``torch.nn.functional.mish``'s exp, log1p and tanh, in place in the one
     output buffer. It is as close to the float64 Mish as torch's (relative error about 2e-7) and never
-    produces a subnormal (|mish(x)| for x < −80 is at most 1.5e-33 either way). Under autograd, or in
-    half precision, it is ``torch.nn.functional.mish`` itself.
+    produces a subnormal (|mish(x)| for x < −80 is at most 1.5e-33 either way). For float32 CPU tensors
+    the same formula runs as one fused pass (:mod:`backbones.common.native`) when that is available.
+    Under autograd, or in half precision, it is ``torch.nn.functional.mish`` itself.
 
     Example:
         >>> x = torch.linspace(-100, 100, 2001)
@@ -61,23 +64,20 @@ def mish(x: Tensor) -> Tensor:
     """
     if not _inference_form(x):
         return F.mish(x)
+    if x.dtype == torch.float32 and native.available():
+        out = x.clone()
+        if native.mish_(out):
+            return out
     out = _mish_ratio_(x, torch.empty_like(x))
     return torch.div(x, out, out=out)
 
 
-def _dense_flat(x: Tensor) -> Tensor | None:
-    """A 1-D view of all of ``x``'s elements in memory order, if its layout is dense (any memory
-    format), else None."""
-    order = sorted(range(x.dim()), key=lambda dim: -x.stride(dim))
-    permuted = x.permute(order)
-    return permuted.view(-1) if permuted.is_contiguous() else None
-
-
 def mish_(x: Tensor) -> Tensor:
-    """:func:`mish` in place on ``x`` (returns ``x``). In its inference form it runs block by block
-    through ``x``'s memory (one small buffer, cache-resident passes); in half precision it is
-    ``torch.nn.functional.mish`` written back into ``x``. Under autograd it leaves ``x`` alone and
-    returns ``torch.nn.functional.mish(x)``: the gradient needs the input.
+    """:func:`mish` in place on ``x`` (returns ``x``). In its inference form it is the fused kernel for
+    float32 CPU tensors, and otherwise runs block by block through ``x``'s memory (one small buffer,
+    cache-resident passes); in half precision it is ``torch.nn.functional.mish`` written back into ``x``.
+    Under autograd it leaves ``x`` alone and returns ``torch.nn.functional.mish(x)``: the gradient needs
+    the input.
 
     Example:
         >>> x = torch.linspace(-100, 100, 2001)
@@ -87,7 +87,9 @@ def mish_(x: Tensor) -> Tensor:
     """
     if x.requires_grad and torch.is_grad_enabled():
         return F.mish(x)
-    flat = _dense_flat(x) if _inference_form(x) else None
+    if native.mish_(x):  # float32 on the CPU: the same formula in one fused pass
+        return x
+    flat = native.dense_flat(x) if _inference_form(x) else None
     if flat is None:
         return x.copy_(F.mish(x))
     buffer = torch.empty(min(_MISH_BLOCK, flat.numel()), dtype=x.dtype, device=x.device)

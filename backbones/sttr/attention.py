@@ -19,6 +19,10 @@ the float32 rounding of the official encoding). So the softmax and the value pro
 attention) forms them explicitly. Every step works on all heads at once ((heads, rows, W, ·) batches):
 a few large kernels, which also keeps a busy 2-core CPU efficient.
 
+Float32 inference on the CPU runs all of this (positional terms, softmax, value product) as one fused
+kernel per (head, row) sequence (:func:`backbones.common.native.row_attention`), without forming the
+bias; the code below is its reference and the path for CUDA, half precision and autograd.
+
 Layout: sequences are batch-first, (rows, W, C); heads are split heads-first, (heads, rows, W, d).
 """
 
@@ -27,6 +31,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from ..common import native
 
 # Rows are processed in chunks whose (heads, rows, W, 2W−1) positional products hold at most this many
 # elements (float32: 16 MiB): it bounds the memory of large images, and on CPU it measured faster than
@@ -45,6 +51,8 @@ def skew_to_pairs(by_offset: Tensor, width: int | None = None) -> Tensor:
     rows = by_offset.shape[-2]
     width = rows if width is None else width
     span = width + rows - 2
+    if span == 0:  # one query, one key: the single offset is the pair
+        return by_offset
     flat = by_offset.flatten(-2)[..., rows - 1 : rows - 1 + rows * span]
     return flat.unflatten(-1, (rows, span))[..., :width]
 
@@ -173,6 +181,10 @@ class RelativeMultiheadAttention(nn.Module):
         """
         q, k, v = self._project(query, key)
         tables = None if pos_table is None else self._project_table(pos_table, q.dtype)
+        if not need_raw:
+            fused = native.row_attention(q, k, v, tables, causal)  # float32 CPU inference: one fused pass
+            if fused is not None:
+                return self.out_proj(fused.flatten(-2)), None
         heads, rows, width, _ = q.shape
         mask = causal_mask(width, q.device, q.dtype) if causal else None
         rows_per_chunk = max(1, CHUNK_ELEMENTS // (heads * width * (2 * width - 1)))

@@ -1,0 +1,115 @@
+"""Compile ``kernels.c`` once per machine and load it with ctypes.
+
+The library is built with the system C compiler (``$CC``, else ``cc`` or ``gcc``) for this CPU
+(``-march=native``) and cached under ``$EVIDENTIAL_FUSION_CACHE`` (default
+``~/.cache/evidential_fusion``)/``native``, keyed by the source, the flags, the compiler and the CPU,
+so a changed kernel or another machine gets its own build. The first build prints one line on stderr
+and takes about a second; a build that cannot run (no compiler, a read-only cache) prints one line and
+leaves the PyTorch kernels in use. ``EVIDENTIAL_FUSION_NATIVE=0`` turns the native kernels off.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from functools import cache
+from pathlib import Path
+
+SOURCE = Path(__file__).with_name("kernels.c")
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared")
+DISABLE_VARIABLE = "EVIDENTIAL_FUSION_NATIVE"
+
+
+def cache_dir() -> Path:
+    root = os.environ.get("EVIDENTIAL_FUSION_CACHE")
+    base = Path(root) if root else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "evidential_fusion"
+    return base / "native"
+
+
+def _compiler() -> str | None:
+    for candidate in (os.environ.get("CC"), "cc", "gcc"):
+        if candidate and shutil.which(candidate):
+            return candidate
+    return None
+
+
+def _cpu_identity() -> str:
+    """The CPU's model and feature flags (what -march=native compiles for)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or platform.machine()
+    wanted = [line for line in lines if line.startswith(("model name", "flags", "Features"))]
+    return "\n".join(dict.fromkeys(wanted))  # the first CPU's lines (all cores repeat them)
+
+
+def _compiler_version(compiler: str) -> str:
+    result = subprocess.run([compiler, "--version"], capture_output=True, text=True, timeout=30)
+    return result.stdout.splitlines()[0] if result.stdout else ""
+
+
+def _library_path(compiler: str) -> Path:
+    key = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), _compiler_version(compiler).encode(),
+                 _cpu_identity().encode(), platform.machine().encode()):
+        key.update(part)
+        key.update(b"\0")
+    return cache_dir() / f"kernels-{key.hexdigest()[:16]}.so"
+
+
+def _note(message: str) -> None:
+    print(f"evidential_fusion: {message}", file=sys.stderr, flush=True)
+
+
+def _compile(compiler: str, target: Path) -> None:
+    """Build into a temporary file beside ``target`` and rename it into place (atomic; concurrent
+    processes that build at once each rename a complete library)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temporary = tempfile.mkstemp(prefix=".kernels-", suffix=".so", dir=target.parent)
+    os.close(descriptor)
+    try:
+        result = subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", temporary], capture_output=True, text=True,
+                                timeout=300)
+        if result.returncode != 0:
+            first = (result.stderr.strip().splitlines() or ["no message"])[0]
+            raise RuntimeError(f"{compiler} failed: {first}")
+        os.replace(temporary, target)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+
+
+@cache
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel library, or None when the native kernels are off or cannot be built (said
+    once on stderr). Built on first use; later processes load the cached file."""
+    if os.environ.get(DISABLE_VARIABLE, "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    compiler = _compiler()
+    if compiler is None:
+        _note(f"no C compiler found (set CC); using the PyTorch kernels ({DISABLE_VARIABLE}=0 silences this)")
+        return None
+    try:
+        path = _library_path(compiler)
+        if not path.exists():
+            _note(f"compiling the CPU kernels once for this machine (cached in {path.parent})")
+            _compile(compiler, path)
+        return _declare(ctypes.CDLL(str(path)))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as error:
+        _note(f"the CPU kernels could not be built ({error}); using the PyTorch kernels")
+        return None
+
+
+def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
+    pointer, size = ctypes.c_void_p, ctypes.c_int64
+    lib.ef_mish_f32.argtypes = [pointer, pointer, size]
+    lib.ef_mish_f32.restype = None
+    lib.ef_row_attention_f32.argtypes = [pointer] * 10 + [size, size, size, ctypes.c_int32, pointer, size, size]
+    lib.ef_row_attention_f32.restype = None
+    return lib

@@ -1,0 +1,149 @@
+"""The fused CPU kernels against their PyTorch forms (float64 references), and their build and fallback."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from backbones.common import native
+from backbones.common.layers import mish, mish_
+from backbones.common.native import build
+from backbones.sttr.attention import RelativeMultiheadAttention
+
+
+def test_the_kernels_build_here() -> None:
+    # CI machines have a C compiler; without one everything still runs, on the PyTorch kernels.
+    assert native.available()
+
+
+@pytest.mark.parametrize("size", [1, 7, 8, 9, 17, 1000, (1 << 16) + 3])  # tails and a threaded split
+def test_native_mish_matches_float64(size: int) -> None:
+    x = torch.randn(size, generator=torch.Generator().manual_seed(size)) * 40
+    x[: min(size, 4)] = torch.tensor([1.5, 20.0, -80.0, 0.0])[: min(size, 4)]
+    x64 = x.double()
+    with torch.no_grad():
+        ours = x.clone()
+        assert native.mish_(ours)
+    reference = F.mish(x64)
+    significant = reference.abs() > 1e-30
+    relative = (ours.double() - reference).abs() / reference.abs().clamp(min=1e-30)
+    assert relative[significant].max() < 2e-6
+    assert torch.equal(ours[x > 20], x[x > 20])
+
+
+def test_native_mish_agrees_with_the_torch_form_and_propagates_non_finite(monkeypatch) -> None:
+    x = torch.randn(3, 5, 33, 17) * 40
+    x.view(-1)[:4] = torch.tensor([float("nan"), float("inf"), -float("inf"), -1e-40])
+    with torch.no_grad():
+        fused = mish(x)
+        monkeypatch.setattr(native, "available", lambda: False)
+        plain = mish(x)
+    finite = torch.isfinite(plain)
+    assert torch.equal(finite, torch.isfinite(fused)) and torch.equal(plain[~finite].isnan(), fused[~finite].isnan())
+    assert torch.equal(plain[~finite & ~plain.isnan()], fused[~finite & ~fused.isnan()])
+    torch.testing.assert_close(fused[finite], plain[finite], rtol=1e-6, atol=1e-30)
+
+
+def test_native_mish_follows_the_memory_format_and_skips_what_it_cannot_do() -> None:
+    x = (torch.randn(2, 4, 3, 6, 5) * 30).contiguous(memory_format=torch.channels_last_3d)
+    expected = F.mish(x.double())
+    with torch.no_grad():
+        assert mish_(x) is x
+    assert x.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(x.double(), expected, rtol=2e-6, atol=1e-30)
+    strided = torch.randn(6, 8)[:, ::2]
+    with torch.no_grad():
+        assert not native.mish_(strided)  # not dense
+        assert not native.mish_(torch.randn(8, dtype=torch.float64))
+    assert not native.mish_(torch.randn(8, requires_grad=True))  # autograd keeps torch's Mish
+
+
+def _inputs(rows: int, width: int, heads: int, dim: int, seed: int = 0):
+    generator = torch.Generator().manual_seed(seed)
+    attention = RelativeMultiheadAttention(heads * dim, heads).eval()
+    query = torch.randn(rows, width, heads * dim, generator=generator)
+    key = torch.randn(rows, width, heads * dim, generator=generator)
+    table = torch.randn(2 * width - 1, heads * dim, generator=generator)
+    with torch.no_grad():
+        q, k, v = attention._project(query, key)
+        tables = attention._project_table(table, q.dtype)
+    return attention, q, k, v, tables
+
+
+@pytest.mark.parametrize("width", [1, 5, 31, 32, 33, 171])
+@pytest.mark.parametrize("dim", [12, 16])
+@pytest.mark.parametrize("causal", [False, True])
+@pytest.mark.parametrize("with_tables", [False, True])
+def test_native_row_attention_matches_the_float64_torch_form(width, dim, causal, with_tables) -> None:
+    _, q, k, v, tables = _inputs(3, width, 2, dim)
+    tables = tables if with_tables else None
+    mask = torch.full((width, width), float("-inf"), dtype=torch.float64).triu(1) if causal else None
+    with torch.no_grad():
+        fused = native.row_attention(q, k, v, tables, causal)
+        as64 = None if tables is None else tuple(t.double() for t in tables)
+        reference, _ = RelativeMultiheadAttention._attend(q.double(), k.double(), v.double(), as64, mask, False)
+    assert fused is not None and fused.shape == (3, width, 2, dim)
+    torch.testing.assert_close(fused.double(), reference.permute(1, 2, 0, 3), rtol=1e-5, atol=2e-6)
+
+
+def test_native_row_attention_treats_every_row_and_head_alone_on_any_thread_count() -> None:
+    _, q, k, v, tables = _inputs(6, 40, 4, 16, seed=1)
+    threads = torch.get_num_threads()
+    with torch.no_grad():
+        whole = native.row_attention(q, k, v, tables, False)
+        part = native.row_attention(q[:, 2:3], k[:, 2:3], v[:, 2:3], tables, False)
+        torch.set_num_threads(1)
+        try:
+            serial = native.row_attention(q, k, v, tables, False)
+        finally:
+            torch.set_num_threads(threads)
+    assert torch.equal(whole[2:3], part)
+    assert torch.equal(whole, serial)
+
+
+def test_attention_module_gives_the_same_output_with_either_kernel(monkeypatch) -> None:
+    attention, *_ = _inputs(1, 8, 8, 16)
+    query, key, table = torch.randn(4, 57, 128), torch.randn(4, 57, 128), torch.randn(113, 128)
+    with torch.no_grad():
+        fused, raw = attention(query, key, pos_table=table)
+        monkeypatch.setattr(native, "available", lambda: False)
+        plain, _ = attention(query, key, pos_table=table)
+    assert raw is None
+    torch.testing.assert_close(fused, plain, rtol=1e-5, atol=1e-5)
+
+
+def test_native_row_attention_declines_what_it_does_not_cover() -> None:
+    _, q, k, v, tables = _inputs(2, 9, 2, 16)
+    assert native.row_attention(q.double(), k.double(), v.double(), None, False) is None
+    assert native.row_attention(q.requires_grad_(), k, v, tables, False) is None  # autograd
+    wide = torch.randn(1, 2, 9, 80)  # head_dim beyond the kernel's 64
+    assert native.row_attention(wide, wide, wide, None, False) is None
+
+
+def test_a_failed_build_falls_back_with_one_line(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.setenv("EVIDENTIAL_FUSION_CACHE", str(tmp_path))
+    monkeypatch.setattr(build, "_compiler", lambda: "false")  # a "compiler" that always fails
+    build.library.cache_clear()
+    try:
+        assert build.library() is None
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 2 and "compiling" in lines[0] and "PyTorch kernels" in lines[1]
+        assert not list((tmp_path / "native").glob("*.so"))  # nothing half-written is left
+    finally:
+        build.library.cache_clear()
+
+
+def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) -> None:
+    probe = "from backbones.common import native; print(native.available())"
+    env = {"EVIDENTIAL_FUSION_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    off = subprocess.run([sys.executable, "-c", probe], env={**env, "EVIDENTIAL_FUSION_NATIVE": "0"},
+                         capture_output=True, text=True, check=True)
+    assert off.stdout.strip() == "False" and off.stderr == ""
+    first = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    second = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert first.stdout.strip() == second.stdout.strip() == "True"
+    assert first.stderr.count("\n") == 1 and "compiling" in first.stderr
+    assert second.stderr == ""  # loaded from the cache, silently
+    assert len(list((tmp_path / "native").glob("kernels-*.so"))) == 1
