@@ -231,7 +231,10 @@ def residual_unit(x: Tensor, body: Callable[[Tensor], Tensor], shortcut: nn.Modu
     """``after(body(x) + shortcut(x))``: the residual unit of every ResNet-style basic block here, whatever
     its layers are called (the identity shortcut when ``shortcut`` is None, nothing after the sum when
     ``after`` is None). Shapes: those of ``body``'s output."""
-    out = body(x) + (x if shortcut is None else shortcut(x))
+    out = body(x)
+    skip = x if shortcut is None else shortcut(x)
+    # in inference the sum goes into the body's output (a + b = b + a exactly), one buffer fewer
+    out = out.add_(skip) if not (torch.is_grad_enabled() and out.requires_grad) else out + skip
     return out if after is None else after(out)
 
 

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.memory import release_freed_heap
 from backbones.initialization import fan_out_normal_init_
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.fusion import moe_nig
@@ -121,28 +122,39 @@ class PCWNetBranch(nn.Module):
     def _stage_volumes(self, volumes: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         """Matching volumes at 1/4, 1/8, 1/16 → the three (B, 4, D/4, H/4, W/4) classifier outputs.
 
-        In float32 eval it consumes ``volumes`` (the list is emptied) so that no volume outlives the
-        aggregation."""
+        In float32 eval it consumes ``volumes`` (the list is emptied) so that no volume outlives its
+        last use."""
 
-        def aggregate(quarter: Tensor, eighth: Tensor, sixteenth: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        def aggregate(parts: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+            # Each volume and cost is dropped after its last use (the list is emptied, and a stage's
+            # classifier runs as soon as its cost is final), so that none outlives it in inference.
+            quarter, eighth, sixteenth = parts
+            parts.clear()
             cost0 = self.dres0(quarter)
+            del quarter
             cost0 = self.dres1(cost0) + cost0
-            cost1 = self.dres2(self.combine1(cost0, eighth, sixteenth))
+            combined = self.combine1(cost0, eighth, sixteenth)
+            del eighth, sixteenth
+            out0 = self.classif0(cost0)
+            del cost0
+            cost1 = self.dres2(combined)
+            del combined
+            out1 = self.classif1(cost1)
             cost2 = self.dres3(cost1)
-            return self.classif0(cost0), self.classif1(cost1), self.classif2(cost2)
+            del cost1
+            return out0, out1, self.classif2(cost2)
 
         modules = [self.dres0, self.dres1, self.combine1, self.dres2, self.dres3,
                    self.classif0, self.classif1, self.classif2]
         if not use_channels_last(self.training, volumes[0]):
-            return self._checkpointed(aggregate, *volumes, modules=modules)
+            return self._checkpointed(lambda *parts: aggregate(list(parts)), *volumes, modules=modules)
         # Channels-last 3-D convolutions avoid oneDNN's layout reorders around every call (replacing
         # each volume in the list frees its default-layout copy at once); the 4-channel classifier
-        # outputs go back to the default layout for the NIG head.
-        for index, volume in enumerate(volumes):
-            volumes[index] = volume.contiguous(memory_format=torch.channels_last_3d)
-        stage_volumes = self._checkpointed(aggregate, *volumes, modules=modules)
-        volumes.clear()
-        return tuple(volume.contiguous() for volume in stage_volumes)
+        # outputs go back to the default layout for the NIG head. No checkpointing in eval: the list
+        # itself is handed over.
+        for index in range(len(volumes)):
+            volumes[index] = volumes[index].contiguous(memory_format=torch.channels_last_3d)
+        return tuple(volume.contiguous() for volume in aggregate(volumes))
 
     def _stage_nigs(self, stage_volumes: tuple[Tensor, ...], size: tuple[int, int]) -> list[NIG]:
         """Classifier outputs (B, 4, D/4, H/4, W/4) → stage NIGs with fields (B, H, W)."""
@@ -161,9 +173,12 @@ class PCWNetBranch(nn.Module):
             right_full = F.interpolate(right_quarter, size=size, mode="bilinear", align_corners=True)
             delta = delta.unsqueeze(1)
             features = refinement_input(left_full, right_full, delta, self.dispupsample(delta))
+            del left_full, right_full
             if use_channels_last(self.training, features):
                 features = features.contiguous(memory_format=torch.channels_last)
-            return self.refinenet3(features)[:, 0]
+            handed_over = [features]  # emptied by the net: the input is freed after its first layer
+            del features
+            return self.refinenet3(handed_over)[:, 0]
 
         modules = [self.dispupsample, self.refinenet3]
         return self._checkpointed(refine, disparity, left.refine, right.refine, modules=modules)
@@ -179,6 +194,7 @@ class PCWNetBranch(nn.Module):
         ignored.
         """
         validate_stereo_pair(left, right, min_size=self.min_input_size)
+        release_freed_heap(left)  # what an earlier forward freed would add to this one's peak
         height, width = left.shape[-2:]
         pad = (0, -width % SIZE_MULTIPLE, 0, -height % SIZE_MULTIPLE)  # right, bottom
         if any(pad):

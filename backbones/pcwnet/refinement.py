@@ -87,7 +87,12 @@ class RefinementNet(nn.Module):
         self.conv7 = residual_stage(width6, width7, 1)
         self.conv8 = nn.Conv2d(width7, 1, 3, padding=1, bias=False)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor | list[Tensor]) -> Tensor:
+        """(B, 146, H, W), or a one-element list holding it, which is emptied so that the input can be
+        freed after the first layer → (B, 1, H, W)."""
+        if isinstance(x, list):
+            parts, x = x, x[0]
+            parts.clear()
         for layer in (self.conv1, self.conv2, self.conv3, self.conv4, self.conv5, self.conv6, self.conv7):
             x = layer(x)
         return self.conv8(x)

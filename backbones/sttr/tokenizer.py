@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ..common.banded import conv3x3_in_bands
 from .layers import PairBatchNorm2d, SubpixelConvTranspose2d, conv3x3
 
 GROWTH_RATE = 4
@@ -83,13 +84,22 @@ class TransitionUp(nn.Module):
         else:
             raise ValueError(f"TransitionUp supports scale 2 or 4, got {scale}")
 
+    def upsample(self, x: Tensor, skip: Tensor) -> Tensor:
+        """The upsampled map cropped to ``skip``'s size, (2B, Cout, H, W), before the concatenation."""
+        return center_crop(self.convTrans(x), skip.shape[-2], skip.shape[-1])
+
     def forward(self, x: Tensor, skip: Tensor) -> Tensor:
-        up = center_crop(self.convTrans(x), skip.shape[-2], skip.shape[-1])
-        return torch.cat([up, skip], dim=1)
+        return torch.cat([self.upsample(x, skip), skip], dim=1)
 
 
 class DoubleConv(nn.Module):
-    """(3×3 conv → BN → ReLU) × 2 at full resolution; (2B, Cin, H, W) → (2B, C, H, W)."""
+    """(3×3 conv → BN → ReLU) × 2 at full resolution; (2B, Cin, H, W) → (2B, C, H, W).
+
+    Without autograd it can take its input as a list of channel parts (concatenated band by band,
+    never whole) that it empties after the first convolution, so that they can be freed; the
+    convolutions then run in bands of rows (:func:`~backbones.common.banded.conv3x3_in_bands`, the
+    second one in place), and the batch norms and ReLUs in place.
+    """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
         super().__init__()
@@ -102,8 +112,16 @@ class DoubleConv(nn.Module):
             nn.ReLU(inplace=True),
         )
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.double_conv(x)
+    def forward(self, x: Tensor | list[Tensor]) -> Tensor:
+        if isinstance(x, Tensor):
+            x = [x]
+        if torch.is_grad_enabled() and any(part.requires_grad for part in x):
+            return self.double_conv(torch.cat(x, dim=1) if len(x) > 1 else x[0])
+        conv1, norm1, relu1, conv2, norm2, relu2 = self.double_conv
+        hidden = conv3x3_in_bands(x, conv1)
+        x.clear()  # the caller's parts (a full-resolution concatenation's worth) can go now
+        hidden = relu1(norm1(hidden))
+        return relu2(norm2(conv3x3_in_bands([hidden], conv2, out=hidden)))
 
 
 class Tokenizer(nn.Module):
@@ -135,6 +153,9 @@ class Tokenizer(nn.Module):
         """[images, 1/4, 1/8, 1/16] → (2B, hidden_dim, H, W)."""
         images, quarter, eighth, sixteenth = pyramid
         x = self.bottle_neck(sixteenth)
-        for up, block, skip in zip(self.up, self.dense_block, (eighth, quarter, images)):
+        for up, block, skip in zip(self.up[:2], self.dense_block[:2], (eighth, quarter)):
             x = block(up(x, skip))
-        return x
+        # full resolution: the double conv gets the parts of its input (see DoubleConv)
+        parts = [self.up[2].upsample(x, images), images]
+        del x
+        return self.dense_block[2](parts)

@@ -1,0 +1,86 @@
+"""The inference paths that save memory compute what the plain ones do: banded convolutions, inputs
+handed over in lists, in-place residual sums, and the heap release between branches."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from backbones.common.banded import conv3x3_in_bands
+from backbones.common.layers import residual_unit
+from backbones.common.memory import release_freed_heap
+from backbones.pcwnet.refinement import RefinementNet
+from backbones.sttr.tokenizer import DoubleConv
+
+
+@pytest.mark.parametrize("height", [1, 2, 33])
+@pytest.mark.parametrize("rows", [1, 7, 32, 100])
+def test_banded_convolution_of_concatenated_parts_is_the_full_one(height: int, rows: int) -> None:
+    conv = nn.Conv2d(7, 5, 3, padding=1)
+    parts = [torch.randn(2, 4, height, 11), torch.randn(2, 3, height, 11)]
+    with torch.no_grad():
+        expected = conv(torch.cat(parts, dim=1))
+        banded = conv3x3_in_bands(parts, conv, rows=rows)
+    torch.testing.assert_close(banded, expected, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("rows", [1, 3, 16])
+def test_banded_convolution_in_place_reads_each_row_before_overwriting_it(rows: int) -> None:
+    conv = nn.Conv2d(6, 6, 3, padding=1, bias=False)
+    x = torch.randn(1, 6, 20, 9)
+    with torch.no_grad():
+        expected = conv(x)
+        out = conv3x3_in_bands([x], conv, out=x, rows=rows)
+    assert out is x
+    torch.testing.assert_close(x, expected, rtol=1e-6, atol=1e-6)
+
+
+def test_banded_convolution_refuses_other_convolutions() -> None:
+    with pytest.raises(ValueError, match="3×3 stride-1 padding-1"):
+        conv3x3_in_bands([torch.randn(1, 2, 8, 8)], nn.Conv2d(2, 2, 3, padding=2, dilation=2))
+
+
+def test_double_conv_given_its_parts_matches_the_concatenated_input_and_empties_the_list() -> None:
+    block = DoubleConv(5, 8)
+    images, upsampled = torch.randn(2, 3, 40, 24), torch.randn(2, 2, 40, 24)
+    reference = block(torch.cat([upsampled, images], dim=1).requires_grad_())  # the autograd path
+    parts = [upsampled, images]
+    with torch.no_grad():
+        out = block(parts)
+    assert parts == []
+    torch.testing.assert_close(out, reference.detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_refinement_net_frees_a_handed_over_input_and_computes_the_same() -> None:
+    net = RefinementNet(in_channels=6, widths=(8, 8, 8, 4)).eval()
+    x = torch.randn(1, 6, 24, 40)
+    with torch.no_grad():
+        expected = net(x.clone())
+        handed = [x]
+        out = net(handed)
+    assert handed == []
+    torch.testing.assert_close(out, expected, rtol=0, atol=0)
+
+
+def test_the_in_place_residual_sum_equals_the_plain_one_and_autograd_keeps_its_graph() -> None:
+    conv, shortcut = nn.Conv2d(4, 6, 3, padding=1), nn.Conv2d(4, 6, 1)
+    x = torch.randn(2, 4, 9, 9)
+    with torch.no_grad():
+        fast = residual_unit(x, conv, shortcut)
+        assert torch.equal(fast, conv(x) + shortcut(x))
+        assert torch.equal(residual_unit(fast, lambda t: t * 3.0, None), fast * 3.0 + fast)
+    plain = residual_unit(x.requires_grad_(), conv, shortcut)
+    assert torch.equal(plain.detach(), fast)
+    (grad,) = torch.autograd.grad(plain.sum(), x)
+    (expected,) = torch.autograd.grad((conv(x) + shortcut(x)).sum(), x)
+    assert torch.equal(grad, expected)
+
+
+def test_heap_release_leaves_tensors_intact_and_skips_training() -> None:
+    kept = torch.randn(1000)
+    copy = kept.clone()
+    with torch.no_grad():
+        release_freed_heap(kept)
+    release_freed_heap(kept)  # with autograd on: nothing to do
+    assert torch.equal(kept, copy)
+    assert F.relu(kept).shape == kept.shape
