@@ -9,7 +9,7 @@ each output pixel sums the same products in the same order, so the result is the
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -18,12 +18,17 @@ from torch import Tensor, nn
 BAND_ROWS = 32
 
 
-def conv3x3_in_bands(parts: Sequence[Tensor], conv: nn.Conv2d, out: Tensor | None = None,
+RowSource = Callable[[int, int], Tensor]
+"""``rows(low, high)`` → rows [low, high) of a (B, C, H, W) map that is computed on demand, never whole."""
+
+
+def conv3x3_in_bands(parts: Sequence[Tensor | RowSource], conv: nn.Conv2d, out: Tensor | None = None,
                      rows: int = BAND_ROWS) -> Tensor:
     """``conv(torch.cat(parts, dim=1))`` for a 3×3, stride-1, padding-1, undilated, ungrouped ``conv``.
 
     Args:
-        parts: (B, C_k, H, W) maps whose channels are concatenated (built band by band, never whole).
+        parts: (B, C_k, H, W) maps whose channels are concatenated (built band by band, never whole);
+            a part may be a :data:`RowSource` (at least one must be a tensor: it gives B, H and W).
         conv: the convolution (its weight and bias are used).
         out: where to write the (B, C_out, H, W) result; may be ``parts[0]`` itself when it is the only
             part and has C_out channels (then it is overwritten in place, one band behind the reads).
@@ -37,25 +42,31 @@ def conv3x3_in_bands(parts: Sequence[Tensor], conv: nn.Conv2d, out: Tensor | Non
         >>> expected = conv(torch.cat([x, y], dim=1))
         >>> bool(torch.allclose(conv3x3_in_bands([x, y], conv, rows=16), expected, atol=1e-6))
         True
+        >>> from_rows = lambda low, high: x[:, :, low:high] * 1.0  # x's rows, as if computed on demand
+        >>> bool(torch.allclose(conv3x3_in_bands([from_rows, y], conv, rows=16), expected, atol=1e-6))
+        True
     """
     if conv.kernel_size != (3, 3) or conv.stride != (1, 1) or conv.padding != (1, 1) or conv.dilation != (1, 1) \
             or conv.groups != 1:
         raise ValueError(f"conv3x3_in_bands needs a plain 3×3 stride-1 padding-1 convolution, got {conv}")
-    batch, _, height, width = parts[0].shape
+    reference = next((part for part in parts if isinstance(part, Tensor)), None)
+    if reference is None:
+        raise ValueError("conv3x3_in_bands needs at least one tensor among its parts (for the batch and size)")
+    batch, _, height, width = reference.shape
     in_place = out is not None and len(parts) == 1 and out is parts[0]
     if out is None:
-        out = parts[0].new_empty(batch, conv.out_channels, height, width)
+        out = reference.new_empty(batch, conv.out_channels, height, width)
     saved_row = None  # in place: input row start−1, kept before its band overwrote it
     for start in range(0, height, rows):
         stop = min(height, start + rows)
         low, high = max(0, start - 1), min(height, stop + 1)
-        slices = [part[:, :, low:high] for part in parts]
+        slices = [part[:, :, low:high] if isinstance(part, Tensor) else part(low, high) for part in parts]
         band = torch.cat(slices, dim=1) if len(slices) > 1 else slices[0]
         if saved_row is not None:
             band = torch.cat([saved_row, band[:, :, 1:]], dim=2)
         band = F.pad(band, (0, 0, 1 - (start - low), 1 - (high - stop)))  # zero rows beyond the image
         result = F.conv2d(band, conv.weight, conv.bias, padding=(0, 1))
         if in_place:
-            saved_row = parts[0][:, :, stop - 1 : stop].clone()
+            saved_row = reference[:, :, stop - 1 : stop].clone()
         out[:, :, start:stop] = result
     return out

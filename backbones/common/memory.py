@@ -1,9 +1,9 @@
 """Give the C heap's freed memory back to the operating system between the stages of an inference.
 
 glibc keeps freed blocks below its mmap threshold (32 MB at most) in its arenas for reuse. After one
-branch of a composition has run, that memory is free but still resident, and it adds to the peak of
-the next branch, which allocates mostly larger, fresh blocks. ``malloc_trim(0)`` returns it. It does
-nothing elsewhere (other C libraries, CUDA tensors) and costs a few milliseconds.
+stage of a forward has run, that memory is free but still resident, and it adds to the peak of the
+next stage, which allocates mostly larger, fresh blocks. ``malloc_trim(0)`` returns it. It does nothing
+with other C libraries, on CUDA, or while autograd records, and costs a few milliseconds.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from torch import Tensor
 
 
 @cache
-def _trim():
+def _malloc_trim():
     name = ctypes.util.find_library("c")
     try:
         function = ctypes.CDLL(name).malloc_trim if name else None
@@ -33,6 +33,6 @@ def release_freed_heap(reference: Tensor) -> None:
     gradient is being recorded (in training the freed memory is about to be reused by the backward)."""
     if reference.device.type != "cpu" or torch.is_grad_enabled():
         return
-    trim = _trim()
+    trim = _malloc_trim()
     if trim is not None:
         trim(0)

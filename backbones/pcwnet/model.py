@@ -205,6 +205,7 @@ class PCWNetBranch(nn.Module):
             left_features, right_features = self._features(left), self._features(right)
         else:  # running statistics: one batched call gives each image its own result, faster
             left_features, right_features = self._features(torch.cat((left, right))).split(left.shape[0])
+        release_freed_heap(left)  # the feature tower's freed activations
         volumes = [
             matching_volume(
                 left_features.correlation[level],
@@ -219,6 +220,7 @@ class PCWNetBranch(nn.Module):
         stage_nigs = self._stage_nigs(self._stage_volumes(volumes), padded_size)
         fused = fuse_stages(stage_nigs)
 
+        release_freed_heap(left)  # the cost aggregation's freed activations
         residual = self._refinement_residual(fused.delta, left_features, right_features)
         refined = NIG(fused.delta + residual, fused.gamma, fused.alpha, fused.beta, validate_values=False)
         return BranchOutput(

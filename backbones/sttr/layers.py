@@ -151,6 +151,18 @@ class SubpixelConvTranspose2d(nn.ConvTranspose2d):
         return out
 
 
+def subpixel_rows(up: SubpixelConvTranspose2d, x: Tensor, start: int, stop: int) -> Tensor:
+    """Output rows [start, stop) of ``up(x)``, computed from only the input rows they read.
+
+    Output row 2m reads input rows m−1 and m, row 2m+1 row m. So the layer runs on input rows
+    [⌊start/2⌋−1, ⌊(stop−1)/2⌋] (clipped to the image) and keeps the rows whose inputs all lie in that
+    band or beyond the image edge, where the zero padding is the full layer's own. Each kept pixel sums
+    the same products in the same order as in ``up(x)``. (N, Cin, h, w) → (N, Cout, stop−start, 2w+1).
+    """
+    low, high = max(0, start // 2 - 1), min(x.shape[-2], (stop - 1) // 2 + 1)
+    return up(x[..., low:high, :])[..., start - 2 * low : stop - 2 * low, :]
+
+
 def paired_conv_stack(in_channels: int, features: int) -> list[nn.Module]:
     """WN-conv → WN-conv → ReLU → WN-conv → WN-conv → ReLU → conv to one channel (3×3 throughout):
     the shape of STTR's occlusion head and of ELFNet's evidence heads (indices 0-6 as in the

@@ -16,8 +16,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ..common.banded import conv3x3_in_bands
-from .layers import PairBatchNorm2d, SubpixelConvTranspose2d, conv3x3
+from ..common.banded import RowSource, conv3x3_in_bands
+from .layers import PairBatchNorm2d, SubpixelConvTranspose2d, conv3x3, subpixel_rows
 
 GROWTH_RATE = 4
 LAYERS_PER_BLOCK = 4
@@ -84,21 +84,36 @@ class TransitionUp(nn.Module):
         else:
             raise ValueError(f"TransitionUp supports scale 2 or 4, got {scale}")
 
-    def upsample(self, x: Tensor, skip: Tensor) -> Tensor:
-        """The upsampled map cropped to ``skip``'s size, (2B, Cout, H, W), before the concatenation."""
-        return center_crop(self.convTrans(x), skip.shape[-2], skip.shape[-1])
-
     def forward(self, x: Tensor, skip: Tensor) -> Tensor:
-        return torch.cat([self.upsample(x, skip), skip], dim=1)
+        up = center_crop(self.convTrans(x), skip.shape[-2], skip.shape[-1])
+        return torch.cat([up, skip], dim=1)
+
+    def row_source(self, x: Tensor, skip: Tensor) -> RowSource:
+        """The cropped upsampled map (before the concatenation with ``skip``) as a row source: rows
+        [low, high) of the (2B, Cout, H, W) map, each band computed from the input rows it needs by
+        the last transposed conv (:func:`~backbones.sttr.layers.subpixel_rows`; for ×4, the first
+        transposed conv and the BN run whole, at half resolution)."""
+        stages = list(self.convTrans) if isinstance(self.convTrans, nn.Sequential) else [self.convTrans]
+        for stage in stages[:-1]:
+            x = stage(x)
+        last = stages[-1]
+        height, width = skip.shape[-2:]
+        top, left = (2 * x.shape[-2] + 1 - height) // 2, (2 * x.shape[-1] + 1 - width) // 2  # as center_crop
+
+        def rows(low: int, high: int) -> Tensor:
+            return subpixel_rows(last, x, low + top, high + top)[..., left : left + width]
+
+        return rows
 
 
 class DoubleConv(nn.Module):
     """(3×3 conv → BN → ReLU) × 2 at full resolution; (2B, Cin, H, W) → (2B, C, H, W).
 
-    Without autograd it can take its input as a list of channel parts (concatenated band by band,
-    never whole) that it empties after the first convolution, so that they can be freed; the
-    convolutions then run in bands of rows (:func:`~backbones.common.banded.conv3x3_in_bands`, the
-    second one in place), and the batch norms and ReLUs in place.
+    Without autograd it can take its input as a list of channel parts, tensors or row sources
+    (concatenated band by band, never whole), which it empties after the first convolution so that
+    they can be freed; the convolutions then run in bands of rows
+    (:func:`~backbones.common.banded.conv3x3_in_bands`, the second one in place), and the batch norms
+    and ReLUs in place.
     """
 
     def __init__(self, in_channels: int, out_channels: int) -> None:
@@ -112,10 +127,10 @@ class DoubleConv(nn.Module):
             nn.ReLU(inplace=True),
         )
 
-    def forward(self, x: Tensor | list[Tensor]) -> Tensor:
+    def forward(self, x: Tensor | list[Tensor | RowSource]) -> Tensor:
         if isinstance(x, Tensor):
             x = [x]
-        if torch.is_grad_enabled() and any(part.requires_grad for part in x):
+        if torch.is_grad_enabled() and any(isinstance(part, Tensor) and part.requires_grad for part in x):
             return self.double_conv(torch.cat(x, dim=1) if len(x) > 1 else x[0])
         conv1, norm1, relu1, conv2, norm2, relu2 = self.double_conv
         hidden = conv3x3_in_bands(x, conv1)
@@ -155,7 +170,10 @@ class Tokenizer(nn.Module):
         x = self.bottle_neck(sixteenth)
         for up, block, skip in zip(self.up[:2], self.dense_block[:2], (eighth, quarter)):
             x = block(up(x, skip))
-        # full resolution: the double conv gets the parts of its input (see DoubleConv)
-        parts = [self.up[2].upsample(x, images), images]
+        if torch.is_grad_enabled() and x.requires_grad:
+            return self.dense_block[2](self.up[2](x, images))
+        # Inference at full resolution: the upsampled map is made band by band as the double conv
+        # reads it, so neither it nor its concatenation with the images ever exists whole.
+        parts: list[Tensor | RowSource] = [self.up[2].row_source(x, images), images]
         del x
         return self.dense_block[2](parts)

@@ -10,7 +10,8 @@ from backbones.common.banded import conv3x3_in_bands
 from backbones.common.layers import residual_unit
 from backbones.common.memory import release_freed_heap
 from backbones.pcwnet.refinement import RefinementNet
-from backbones.sttr.tokenizer import DoubleConv
+from backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
+from backbones.sttr.tokenizer import DoubleConv, TransitionUp
 
 
 @pytest.mark.parametrize("height", [1, 2, 33])
@@ -84,3 +85,23 @@ def test_heap_release_leaves_tensors_intact_and_skips_training() -> None:
     release_freed_heap(kept)  # with autograd on: nothing to do
     assert torch.equal(kept, copy)
     assert F.relu(kept).shape == kept.shape
+
+
+@pytest.mark.parametrize(("start", "stop"), [(0, 1), (0, 7), (3, 4), (4, 10), (5, 23), (20, 23), (0, 23)])
+def test_subpixel_rows_are_those_of_the_whole_transposed_convolution(start: int, stop: int) -> None:
+    up = SubpixelConvTranspose2d(3, 4)
+    x = torch.randn(2, 3, 11, 6)
+    with torch.no_grad():
+        whole = up(x)
+        torch.testing.assert_close(subpixel_rows(up, x, start, stop), whole[..., start:stop, :], rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("scale", [2, 4])
+def test_transition_up_row_source_gives_the_cropped_upsampled_rows(scale: int) -> None:
+    up = TransitionUp(4, 5, scale=scale)
+    x, skip = torch.randn(2, 4, 7, 9), torch.randn(2, 3, 7 * scale, 9 * scale)
+    with torch.no_grad():
+        expected = up(x, skip)[:, :5]
+        rows = up.row_source(x, skip)
+        for low, high in [(0, 3), (2, 9), (7 * scale - 4, 7 * scale)]:
+            torch.testing.assert_close(rows(low, high), expected[:, :, low:high], rtol=1e-6, atol=1e-6)
