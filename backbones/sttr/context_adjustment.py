@@ -26,8 +26,8 @@ class ResBlock(nn.Module):
         )
 
     def forward(self, x: Tensor, disparity: Tensor) -> Tensor:
-        """x (B, F, H, W), disparity (B, 1, H, W) → (B, F, H, W)."""
-        return x + self.module(torch.cat([disparity, x], dim=1))
+        """x (B, F, H, W), disparity (B, 1, H, W) → (B, F, H, W), in ``x``'s memory layout."""
+        return x + self.module(cat_channels([disparity, x], _layout_of(x)))
 
 
 class ContextAdjustmentLayer(nn.Module):
@@ -43,8 +43,32 @@ class ContextAdjustmentLayer(nn.Module):
         self.occ_head = nn.Sequential(*paired_conv_stack(1 + 3, features), nn.Sigmoid())
 
     def forward(self, disparity: Tensor, occlusion: Tensor, image: Tensor) -> tuple[Tensor, Tensor]:
-        feat = self.in_conv(torch.cat([disparity, image], dim=1))
+        layout = _inference_layout(image)
+        feat = self.in_conv(cat_channels([disparity, image], layout))
         for block in self.layers:
             feat = block(feat, disparity)
-        refined = disparity + self.out_conv(feat)
-        return refined, self.occ_head(torch.cat([occlusion, image], dim=1))
+        refined = disparity + self.out_conv(feat).contiguous()
+        return refined, self.occ_head(cat_channels([occlusion, image], layout)).contiguous()
+
+
+def _inference_layout(x: Tensor) -> torch.memory_format:
+    """Channels-last for float32 CPU inference, where oneDNN's convolutions with these few channels
+    (4 to 64) run about twice as fast on it (measured); the default layout otherwise."""
+    inference = x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled()
+    return torch.channels_last if inference else torch.contiguous_format
+
+
+def _layout_of(x: Tensor) -> torch.memory_format:
+    channels_last = x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+    return torch.channels_last if channels_last else torch.contiguous_format
+
+
+def cat_channels(parts: list[Tensor], layout: torch.memory_format) -> Tensor:
+    """``torch.cat(parts, dim=1)`` written in ``layout`` (cat alone would pick the default layout when
+    a one-channel part makes the inputs' layouts ambiguous)."""
+    if layout == torch.contiguous_format:
+        return torch.cat(parts, dim=1)
+    first = parts[0]
+    shape = (first.shape[0], sum(part.shape[1] for part in parts), *first.shape[2:])
+    out = torch.empty(shape, dtype=first.dtype, device=first.device, memory_format=layout)
+    return torch.cat(parts, dim=1, out=out)

@@ -3,8 +3,8 @@
  * caller splits the items over threads (ctypes releases the GIL during the call). The caller checks
  * shapes, strides and dtypes; nothing here allocates.
  *
- * Vectors are GCC/Clang vector extensions (8 float lanes); the compiler maps them to AVX2/AVX-512 with
- * -march=native, or to narrower units elsewhere. Denormals are flushed inside each call and the
+ * Vectors are GCC/Clang vector extensions of 8 and 16 float lanes; with -march=native the compiler maps
+ * them to AVX-512 or AVX2 registers (16 lanes as two AVX2 registers), or to narrower units elsewhere. Denormals are flushed inside each call and the
  * caller's floating-point control word is restored before returning.
  */
 #include <stdint.h>
@@ -24,6 +24,11 @@ typedef int32_t v8i __attribute__((vector_size(32)));
 static inline v8 load8(const float *p) { v8 v; memcpy(&v, p, sizeof v); return v; }
 static inline void store8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
 static inline v8 splat8(float x) { v8 v = {x, x, x, x, x, x, x, x}; return v; }
+
+typedef float v16 __attribute__((vector_size(64)));
+static inline v16 load16(const float *p) { v16 v; memcpy(&v, p, sizeof v); return v; }
+static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
+static inline v16 splat16(float x) { v16 v = {x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; return v; }
 
 static inline v8 select8(v8i mask, v8 a, v8 b) { /* mask lanes are all ones or all zeros */
     v8i ai, bi;
@@ -83,7 +88,7 @@ void ef_mish_f32(const float *x, float *out, int64_t n) {
 
 /* ------------------------------------------------------------------ row attention, relative positions */
 
-#define KEY_BLOCK 32 /* keys per register block of the logit loop: four vectors */
+#define KEY_BLOCK 64 /* keys per register block of the logit loop: four 16-lane vectors */
 #define MAX_HEAD_DIM 64
 
 /* logit[j] = q_i·k_j + q_i·k^r[j] + k_j·q^r[j] for j < W, where kt is the item's keys transposed
@@ -94,17 +99,17 @@ static void logits_row(const float *qi, const float *kt, int64_t kt_stride, cons
     if (W >= KEY_BLOCK) {
         for (int64_t j0 = 0;; j0 += KEY_BLOCK) {
             if (j0 + KEY_BLOCK > W) j0 = W - KEY_BLOCK; /* the last block overlaps the one before */
-            v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
+            v16 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
             for (int64_t c = 0; c < d; ++c) {
-                const v8 qc = splat8(qi[c]);
+                const v16 qc = splat16(qi[c]);
                 const float *ktc = kt + c * kt_stride + j0;
-                const v8 k0 = load8(ktc), k1 = load8(ktc + 8), k2 = load8(ktc + 16), k3 = load8(ktc + 24);
+                const v16 k0 = load16(ktc), k1 = load16(ktc + 16), k2 = load16(ktc + 32), k3 = load16(ktc + 48);
                 if (kr) {
                     const float *krc = kr + c * table_stride + j0, *qrc = qr + c * table_stride + j0;
-                    a0 += qc * (k0 + load8(krc)) + k0 * load8(qrc);
-                    a1 += qc * (k1 + load8(krc + 8)) + k1 * load8(qrc + 8);
-                    a2 += qc * (k2 + load8(krc + 16)) + k2 * load8(qrc + 16);
-                    a3 += qc * (k3 + load8(krc + 24)) + k3 * load8(qrc + 24);
+                    a0 += qc * (k0 + load16(krc)) + k0 * load16(qrc);
+                    a1 += qc * (k1 + load16(krc + 16)) + k1 * load16(qrc + 16);
+                    a2 += qc * (k2 + load16(krc + 32)) + k2 * load16(qrc + 32);
+                    a3 += qc * (k3 + load16(krc + 48)) + k3 * load16(qrc + 48);
                 } else {
                     a0 += qc * k0;
                     a1 += qc * k1;
@@ -112,10 +117,10 @@ static void logits_row(const float *qi, const float *kt, int64_t kt_stride, cons
                     a3 += qc * k3;
                 }
             }
-            store8(logit + j0, a0);
-            store8(logit + j0 + 8, a1);
-            store8(logit + j0 + 16, a2);
-            store8(logit + j0 + 24, a3);
+            store16(logit + j0, a0);
+            store16(logit + j0 + 16, a1);
+            store16(logit + j0 + 32, a2);
+            store16(logit + j0 + 48, a3);
             if (j0 + KEY_BLOCK == W) return;
         }
     }
@@ -172,24 +177,17 @@ static float softmax_numerator(float *p, int64_t n, float m) {
 /* out[c] = scale · Σ_j p[j]·v[j·stride + c] for c < d */
 static void weighted_sum(const float *p, int64_t n, const float *v, int64_t stride, int64_t d, float scale,
                          float *out) {
-    if (d == 16) { /* four independent accumulator pairs hide the FMA latency */
-        v8 a[8] = {{0}};
+    if (d == 16) { /* four independent accumulators hide the FMA latency */
+        v16 a[4] = {{0}};
         int64_t j = 0;
         for (; j + 4 <= n; j += 4)
             for (int u = 0; u < 4; ++u) {
-                const v8 pj = splat8(p[j + u]);
-                const float *vj = v + (j + u) * stride;
-                a[2 * u] += pj * load8(vj);
-                a[2 * u + 1] += pj * load8(vj + 8);
+                a[u] += splat16(p[j + u]) * load16(v + (j + u) * stride);
             }
         for (; j < n; ++j) {
-            const v8 pj = splat8(p[j]);
-            a[0] += pj * load8(v + j * stride);
-            a[1] += pj * load8(v + j * stride + 8);
+            a[0] += splat16(p[j]) * load16(v + j * stride);
         }
-        const v8 s = splat8(scale);
-        store8(out, ((a[0] + a[2]) + (a[4] + a[6])) * s);
-        store8(out + 8, ((a[1] + a[3]) + (a[5] + a[7])) * s);
+        store16(out, ((a[0] + a[1]) + (a[2] + a[3])) * splat16(scale));
         return;
     }
     float acc[MAX_HEAD_DIM] = {0};
