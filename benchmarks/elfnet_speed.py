@@ -16,10 +16,13 @@ Every configuration runs in a fresh subprocess, so its peak RSS is its own. Each
 * ``gflop``: FLOPs of one run counted by ``torch.utils.flop_counter.FlopCounterMode`` in one extra run
   after the timed ones and the memory reading (a multiply-add
   is 2 FLOPs; convolutions, matmuls and attention only); ``gflops``: gflop / median_s;
-  ``sgemm_fraction``: gflops over this machine's sgemm rate, measured first with the same threads;
-  ``bound_s``: the compute bound, gflop / sgemm rate (the time if every FLOP ran at the sgemm rate);
-  ``bound_ratio``: median_s / bound_s (1.0 would be compute-bound); the sgemm rate is read again after
-  the last configuration (``"kind": "sgemm"`` lines, first and last) to show how far the machine drifted;
+  ``sgemm_gflops``: this machine's sgemm rate with the same threads, read in the configuration's own
+  process just before and just after its timed runs (the machines drift by tens of percent within
+  minutes); ``sgemm_fraction``: gflops over the faster of the two readings;
+  ``bound_s``: the compute bound, gflop / that sgemm rate (the time if every FLOP ran at the sgemm
+  rate); ``bound_ratio``: median_s / bound_s (1.0 would be compute-bound); the driver also reads the
+  rate before the first and after the last configuration (``"kind": "sgemm"`` lines);
+* ``native_kernels``: whether the fused CPU kernels (``backbones/common/native``) were in use;
 * ``checkpointing``: which branches recompute activations in backward during a training step
   (``default``: STTR only, the library default; ``all``: PCWNet too; ``none``);
 * ``evidential_share``: fraction of the forward spent in the evidential parts (NIG heads, ⊕, and for
@@ -49,6 +52,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
+from backbones.common import native  # noqa: E402
 from evidential_fusion.compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing  # noqa: E402
 
 # ----------------------------------------------------------------------------- sgemm rate
@@ -155,6 +159,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     model_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     for _ in range(args.warmup):
         once()
+    sgemm_rates = [sgemm_gflops(args.threads)]  # in this process, just before and just after the timed runs
     walls, cpus, shares = [], [], []
     for _ in range(args.repeats):
         timer.seconds.clear()
@@ -164,6 +169,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
         cpus.append(time.process_time() - cpu)
         shares.append({k: v / walls[-1] for k, v in timer.seconds.items()})
     peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    sgemm_rates.append(sgemm_gflops(args.threads))
     # FLOPs last, in one more run: the counter's dispatch keeps tensors alive longer and would raise
     # the peak RSS measured above (by 0.09 GB at 256×512 when it ran first).
     counter = FlopCounterMode(display=False)
@@ -171,6 +177,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
         once()
     median = statistics.median(walls)
     gflop = counter.get_total_flops() / 1e9
+    sgemm = max(sgemm_rates)  # the faster reading: the smaller bound, the stricter ratio
     share = {k: statistics.median(s.get(k, 0.0) for s in shares) for k in ("heads", "fusion", "losses")}
     return {
         "kind": "measurement",
@@ -188,6 +195,11 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
         "model_rss_gb": round(model_rss, 3),
         "gflop": round(gflop, 2),
         "gflops": round(gflop / median, 2),
+        "sgemm_gflops": [round(rate, 1) for rate in sgemm_rates],
+        "sgemm_fraction": round(gflop / median / sgemm, 4),
+        "bound_s": round(gflop / sgemm, 3),
+        "bound_ratio": round(median / (gflop / sgemm), 3),
+        "native_kernels": native.available(),
         "evidential_share": {k: round(v, 5) for k, v in share.items()},
         "evidential_share_total": round(sum(share.values()), 5),
         "load_average": [round(x, 2) for x in os.getloadavg()],
@@ -217,7 +229,8 @@ def print_table(rows: list[dict[str, Any]], sgemm: float) -> None:
         f"{'peak GB':>8s} {'GFLOP':>8s} {'GFLOP/s':>8s} {'% sgemm':>8s} {'x bound':>8s} {'evid %':>7s}"
     )
     cpu = platform.processor() or platform.machine()
-    print(f"\nsgemm: {sgemm:.1f} GFLOP/s; load average {os.getloadavg()[0]:.2f}; {cpu}")
+    print(f"\nsgemm (driver, first): {sgemm:.1f} GFLOP/s; per-row rates in the JSON lines; "
+          f"load average {os.getloadavg()[0]:.2f}; {cpu}")
     print(header)
     print("-" * len(header))
     for r in rows:
@@ -267,9 +280,6 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
         try:
             done = subprocess.run(full, capture_output=True, text=True, timeout=args.timeout, check=True)
             row = json.loads(done.stdout.strip().splitlines()[-1])
-            row["sgemm_fraction"] = round(row["gflops"] / sgemm, 4)
-            row["bound_s"] = round(row["gflop"] / sgemm, 3)
-            row["bound_ratio"] = round(row["median_s"] / row["bound_s"], 3)
         except subprocess.TimeoutExpired:
             row = {"kind": "skipped", "command": " ".join(command), "error": f"over {args.timeout:.0f} s"}
         except subprocess.CalledProcessError as error:

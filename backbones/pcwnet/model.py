@@ -27,7 +27,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.memory import release_freed_heap
 from backbones.initialization import fan_out_normal_init_
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.fusion import moe_nig
@@ -194,7 +193,6 @@ class PCWNetBranch(nn.Module):
         ignored.
         """
         validate_stereo_pair(left, right, min_size=self.min_input_size)
-        release_freed_heap(left)  # what an earlier forward freed would add to this one's peak
         height, width = left.shape[-2:]
         pad = (0, -width % SIZE_MULTIPLE, 0, -height % SIZE_MULTIPLE)  # right, bottom
         if any(pad):
@@ -205,7 +203,6 @@ class PCWNetBranch(nn.Module):
             left_features, right_features = self._features(left), self._features(right)
         else:  # running statistics: one batched call gives each image its own result, faster
             left_features, right_features = self._features(torch.cat((left, right))).split(left.shape[0])
-        release_freed_heap(left)  # the feature tower's freed activations
         volumes = [
             matching_volume(
                 left_features.correlation[level],
@@ -220,7 +217,6 @@ class PCWNetBranch(nn.Module):
         stage_nigs = self._stage_nigs(self._stage_volumes(volumes), padded_size)
         fused = fuse_stages(stage_nigs)
 
-        release_freed_heap(left)  # the cost aggregation's freed activations
         residual = self._refinement_residual(fused.delta, left_features, right_features)
         refined = NIG(fused.delta + residual, fused.gamma, fused.alpha, fused.beta, validate_values=False)
         return BranchOutput(

@@ -20,7 +20,6 @@ from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, NIGActivation
 from evidential_fusion.nig import NIG
 from evidential_fusion.validation import StereoInputError, validate_stereo_pair
 
-from ..common.memory import release_freed_heap
 from .backbone import MIN_INPUT_SIZE, SppBackbone
 from .context_adjustment import ContextAdjustmentLayer
 from .layers import PairBatchNorm2d
@@ -152,7 +151,6 @@ class STTRBranch(nn.Module):
             ``gt_response`` (B, H', W'), ``gt_response_occ_left``, ``gt_response_occ_right`` (1-D).
         """
         self._validate(left, right, {"disp": disp, "occ_mask": occ_mask, "occ_mask_right": occ_mask_right})
-        release_freed_heap(left)  # what an earlier branch freed would add to this one's peak
         batch, _, height, width = left.shape
         left_rows, right_rows = self._row_features(left, right)
         rows_per_sample = left_rows.shape[0] // batch

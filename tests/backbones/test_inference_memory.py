@@ -1,14 +1,12 @@
 """The inference paths that save memory compute what the plain ones do: banded convolutions, inputs
-handed over in lists, in-place residual sums, and the heap release between branches."""
+handed over in lists, in-place residual sums."""
 
 import pytest
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from backbones.common.banded import conv3x3_in_bands
 from backbones.common.layers import residual_unit
-from backbones.common.memory import release_freed_heap
 from backbones.pcwnet.refinement import RefinementNet
 from backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
 from backbones.sttr.tokenizer import DoubleConv, TransitionUp
@@ -75,16 +73,6 @@ def test_the_in_place_residual_sum_equals_the_plain_one_and_autograd_keeps_its_g
     (grad,) = torch.autograd.grad(plain.sum(), x)
     (expected,) = torch.autograd.grad((conv(x) + shortcut(x)).sum(), x)
     assert torch.equal(grad, expected)
-
-
-def test_heap_release_leaves_tensors_intact_and_skips_training() -> None:
-    kept = torch.randn(1000)
-    copy = kept.clone()
-    with torch.no_grad():
-        release_freed_heap(kept)
-    release_freed_heap(kept)  # with autograd on: nothing to do
-    assert torch.equal(kept, copy)
-    assert F.relu(kept).shape == kept.shape
 
 
 @pytest.mark.parametrize(("start", "stop"), [(0, 1), (0, 7), (3, 4), (4, 10), (5, 23), (20, 23), (0, 23)])

@@ -91,40 +91,55 @@ void ef_mish_f32(const float *x, float *out, int64_t n) {
 #define KEY_BLOCK 64 /* keys per register block of the logit loop: four 16-lane vectors */
 #define MAX_HEAD_DIM 64
 
+/* One 16-key block of logits_row, keys j0 .. j0+15 (every block size computes each lane alike). */
+static inline v16 logits16(const float *qi, const float *kt, int64_t kt_stride, const float *kr, const float *qr,
+                           int64_t table_stride, int64_t d, int64_t j0) {
+    v16 acc = {0};
+    for (int64_t c = 0; c < d; ++c) {
+        const v16 k = load16(kt + c * kt_stride + j0);
+        acc += kr ? splat16(qi[c]) * (k + load16(kr + c * table_stride + j0)) + k * load16(qr + c * table_stride + j0)
+                  : splat16(qi[c]) * k;
+    }
+    return acc;
+}
+
 /* logit[j] = q_i·k_j + q_i·k^r[j] + k_j·q^r[j] for j < W, where kt is the item's keys transposed
  * (d rows of stride kt_stride) and kr, qr are the (d, 2W−1) tables already offset to row i's first
- * offset (W−1−i), so that key j uses column j. Without tables (kr == 0) only q_i·k_j. */
+ * offset (W−1−i), so that key j uses column j. Without tables (kr == 0) only q_i·k_j. Blocks of 64
+ * keys (four independent accumulators), then of 16, the last one overlapping its neighbour. */
 static void logits_row(const float *qi, const float *kt, int64_t kt_stride, const float *kr, const float *qr,
                        int64_t table_stride, int64_t W, int64_t d, float *logit) {
-    if (W >= KEY_BLOCK) {
-        for (int64_t j0 = 0;; j0 += KEY_BLOCK) {
-            if (j0 + KEY_BLOCK > W) j0 = W - KEY_BLOCK; /* the last block overlaps the one before */
-            v16 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
-            for (int64_t c = 0; c < d; ++c) {
-                const v16 qc = splat16(qi[c]);
-                const float *ktc = kt + c * kt_stride + j0;
-                const v16 k0 = load16(ktc), k1 = load16(ktc + 16), k2 = load16(ktc + 32), k3 = load16(ktc + 48);
-                if (kr) {
-                    const float *krc = kr + c * table_stride + j0, *qrc = qr + c * table_stride + j0;
-                    a0 += qc * (k0 + load16(krc)) + k0 * load16(qrc);
-                    a1 += qc * (k1 + load16(krc + 16)) + k1 * load16(qrc + 16);
-                    a2 += qc * (k2 + load16(krc + 32)) + k2 * load16(qrc + 32);
-                    a3 += qc * (k3 + load16(krc + 48)) + k3 * load16(qrc + 48);
-                } else {
-                    a0 += qc * k0;
-                    a1 += qc * k1;
-                    a2 += qc * k2;
-                    a3 += qc * k3;
-                }
+    int64_t j0 = 0;
+    for (; j0 + KEY_BLOCK <= W; j0 += KEY_BLOCK) {
+        v16 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
+        for (int64_t c = 0; c < d; ++c) {
+            const v16 qc = splat16(qi[c]);
+            const float *ktc = kt + c * kt_stride + j0;
+            const v16 k0 = load16(ktc), k1 = load16(ktc + 16), k2 = load16(ktc + 32), k3 = load16(ktc + 48);
+            if (kr) {
+                const float *krc = kr + c * table_stride + j0, *qrc = qr + c * table_stride + j0;
+                a0 += qc * (k0 + load16(krc)) + k0 * load16(qrc);
+                a1 += qc * (k1 + load16(krc + 16)) + k1 * load16(qrc + 16);
+                a2 += qc * (k2 + load16(krc + 32)) + k2 * load16(qrc + 32);
+                a3 += qc * (k3 + load16(krc + 48)) + k3 * load16(qrc + 48);
+            } else {
+                a0 += qc * k0;
+                a1 += qc * k1;
+                a2 += qc * k2;
+                a3 += qc * k3;
             }
-            store16(logit + j0, a0);
-            store16(logit + j0 + 16, a1);
-            store16(logit + j0 + 32, a2);
-            store16(logit + j0 + 48, a3);
-            if (j0 + KEY_BLOCK == W) return;
         }
+        store16(logit + j0, a0);
+        store16(logit + j0 + 16, a1);
+        store16(logit + j0 + 32, a2);
+        store16(logit + j0 + 48, a3);
     }
-    for (int64_t j = 0; j < W; ++j) {
+    if (j0 < W && W >= 16) {
+        for (; j0 + 16 <= W; j0 += 16) store16(logit + j0, logits16(qi, kt, kt_stride, kr, qr, table_stride, d, j0));
+        if (j0 < W) store16(logit + W - 16, logits16(qi, kt, kt_stride, kr, qr, table_stride, d, W - 16));
+        return;
+    }
+    for (int64_t j = j0; j < W; ++j) {
         float acc = 0.0f;
         for (int64_t c = 0; c < d; ++c) {
             const float kj = kt[c * kt_stride + j];
