@@ -1,15 +1,23 @@
 """The inference paths that save memory compute what the plain ones do: banded convolutions, inputs
 handed over in lists, in-place residual sums."""
 
+import doctest
+
 import pytest
 import torch
 from torch import nn
 
+from backbones.common import banded
 from backbones.common.banded import conv3x3_in_bands
 from backbones.common.layers import residual_unit
 from backbones.pcwnet.refinement import RefinementNet
 from backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
 from backbones.sttr.tokenizer import DoubleConv, TransitionUp
+
+
+def test_the_example_runs() -> None:
+    result = doctest.testmod(banded)
+    assert result.attempted >= 4 and result.failed == 0
 
 
 @pytest.mark.parametrize("height", [1, 2, 33])

@@ -1,5 +1,6 @@
 """The fused CPU kernels against their PyTorch forms (float64 references), and their build and fallback."""
 
+import doctest
 import subprocess
 import sys
 
@@ -11,6 +12,11 @@ from backbones.common import native
 from backbones.common.layers import mish, mish_
 from backbones.common.native import build
 from backbones.sttr.attention import RelativeMultiheadAttention
+
+
+def test_the_examples_run() -> None:
+    result = doctest.testmod(native)
+    assert result.attempted >= 6 and result.failed == 0
 
 
 def test_the_kernels_build_here() -> None:

@@ -81,7 +81,16 @@ def dense_flat(x: Tensor) -> Tensor | None:
 
 def mish_(x: Tensor) -> bool:
     """Mish in place on a dense float32 CPU tensor ``x`` (any shape and memory format) without autograd;
-    returns False, leaving ``x`` untouched, when that does not apply."""
+    returns False, leaving ``x`` untouched, when that does not apply.
+
+    Example:
+        >>> x = torch.linspace(-30, 30, 101)
+        >>> expected = torch.nn.functional.mish(x)
+        >>> mish_(x) == available()  # done in place whenever the kernels are built
+        True
+        >>> bool(torch.allclose(x, expected, rtol=1e-6, atol=1e-30)) or not available()
+        True
+    """
     flat = dense_flat(x) if _applies(x) else None
     if flat is None:
         return False
@@ -107,6 +116,13 @@ def row_attention(q: Tensor, k: Tensor, v: Tensor, tables: Sequence[Tensor] | No
     Returns:
         (rows, W, heads, d): the attention output in the layout of the output projection's input, or
         None when the kernel does not apply (then nothing was computed).
+
+    Example:
+        >>> q, k, v = (torch.randn(2, 3, 10, 16) for _ in range(3))  # 2 heads, 3 rows, W = 10, d = 16
+        >>> out = row_attention(q, k, v, None, causal=False)
+        >>> reference = torch.softmax(q @ k.transpose(-1, -2), dim=-1) @ v  # (heads, rows, W, d)
+        >>> out is None or bool(torch.allclose(out, reference.permute(1, 2, 0, 3), atol=1e-5))
+        True
     """
     heads, rows, width, dim = q.shape
     parts = [q, k, v] + ([] if tables is None else list(tables))
