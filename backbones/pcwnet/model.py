@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.memory import release_freed_heap
 from backbones.initialization import fan_out_normal_init_
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.fusion import moe_nig
@@ -193,6 +194,7 @@ class PCWNetBranch(nn.Module):
         ignored.
         """
         validate_stereo_pair(left, right, min_size=self.min_input_size)
+        release_freed_heap(left)  # what an earlier forward freed would add to this one's peak
         height, width = left.shape[-2:]
         pad = (0, -width % SIZE_MULTIPLE, 0, -height % SIZE_MULTIPLE)  # right, bottom
         if any(pad):

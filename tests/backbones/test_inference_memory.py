@@ -10,6 +10,7 @@ from torch import nn
 from backbones.common import banded
 from backbones.common.banded import conv3x3_in_bands
 from backbones.common.layers import residual_unit
+from backbones.common.memory import release_freed_heap
 from backbones.pcwnet.refinement import RefinementNet
 from backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
 from backbones.sttr.tokenizer import DoubleConv, TransitionUp
@@ -101,3 +102,12 @@ def test_transition_up_row_source_gives_the_cropped_upsampled_rows(scale: int) -
         rows = up.row_source(x, skip)
         for low, high in [(0, 3), (2, 9), (7 * scale - 4, 7 * scale)]:
             torch.testing.assert_close(rows(low, high), expected[:, :, low:high], rtol=1e-6, atol=1e-6)
+
+
+def test_heap_release_leaves_tensors_intact_and_skips_training() -> None:
+    kept = torch.randn(1000)
+    copy = kept.clone()
+    with torch.no_grad():
+        release_freed_heap(kept)
+    release_freed_heap(kept.requires_grad_())  # with autograd recording: nothing to do
+    assert torch.equal(kept.detach(), copy)
