@@ -14,7 +14,8 @@ Every configuration runs in a fresh subprocess, so its peak RSS is its own. Each
 * ``peak_rss_gb``: peak resident memory of the process over the warm-up and timed runs;
   ``model_rss_gb``: after building the model and inputs, before the first run;
 * ``gflop``: FLOPs of one run counted by ``torch.utils.flop_counter.FlopCounterMode`` in one extra run
-  after the timed ones and the memory reading (a multiply-add
+  after the timed ones and the memory reading, with the fused CPU kernels switched off (the counter
+  sees only PyTorch operations; both forms do the same arithmetic) (a multiply-add
   is 2 FLOPs; convolutions, matmuls and attention only); ``gflops``: gflop / median_s;
   ``sgemm_gflops``: this machine's sgemm rate with the same threads, read in the configuration's own
   process just before and just after its timed runs (the machines drift by tens of percent within
@@ -173,7 +174,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     # FLOPs last, in one more run: the counter's dispatch keeps tensors alive longer and would raise
     # the peak RSS measured above (by 0.09 GB at 256×512 when it ran first).
     counter = FlopCounterMode(display=False)
-    with counter:
+    with counter, native.switched_off():  # the counter sees PyTorch operations only; same arithmetic
         once()
     median = statistics.median(walls)
     gflop = counter.get_total_flops() / 1e9

@@ -120,6 +120,13 @@ def test_attention_module_gives_the_same_output_with_either_kernel(monkeypatch) 
     torch.testing.assert_close(fused, plain, rtol=1e-5, atol=1e-5)
 
 
+def test_switched_off_runs_the_torch_forms_inside_the_block_only() -> None:
+    x = torch.randn(100)
+    with native.switched_off():
+        assert not native.available() and not native.mish_(x.clone())
+    assert native.available()
+
+
 def test_native_row_attention_declines_what_it_does_not_cover() -> None:
     _, q, k, v, tables = _inputs(2, 9, 2, 16)
     assert native.row_attention(q.double(), k.double(), v.double(), None, False) is None

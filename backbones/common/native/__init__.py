@@ -15,15 +15,16 @@ from __future__ import annotations
 
 import ctypes
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor
 
 from .build import library
 
-__all__ = ["available", "dense_flat", "mish_", "row_attention"]
+__all__ = ["available", "dense_flat", "mish_", "row_attention", "switched_off"]
 
 # Below this many elements (or items) a call runs on one thread: the hand-off would cost more.
 _SERIAL_BELOW = 1 << 15
@@ -31,9 +32,25 @@ _MAX_HEAD_DIM = 64
 _pool: tuple[int, int, ThreadPoolExecutor] | None = None  # (process id, threads, pool)
 
 
+_switched_off = False
+
+
 def available() -> bool:
-    """Whether the kernel library is built and switched on (``EVIDENTIAL_FUSION_NATIVE``)."""
-    return library() is not None
+    """Whether the kernel library is built and switched on (``EVIDENTIAL_FUSION_NATIVE``, and not
+    inside :func:`switched_off`)."""
+    return not _switched_off and library() is not None
+
+
+@contextmanager
+def switched_off() -> Iterator[None]:
+    """Run the PyTorch forms inside this block (e.g. to count a forward's FLOPs: a FLOP counter sees
+    only PyTorch operations, and the two forms do the same arithmetic)."""
+    global _switched_off
+    previous, _switched_off = _switched_off, True
+    try:
+        yield
+    finally:
+        _switched_off = previous
 
 
 def _applies(*tensors: Tensor) -> bool:
