@@ -109,7 +109,7 @@ class TransitionUp(nn.Module):
 class DoubleConv(nn.Module):
     """(3×3 conv → BN → ReLU) × 2 at full resolution; (2B, Cin, H, W) → (2B, C, H, W).
 
-    Without autograd it can take its input as a list of channel parts, tensors or row sources
+    With autograd off it can take its input as a list of channel parts, tensors or row sources
     (concatenated band by band, never whole), which it empties after the first convolution so that
     they can be freed; the convolutions then run in bands of rows
     (:func:`~backbones.common.banded.conv3x3_in_bands`, the second one in place), and the batch norms
@@ -130,7 +130,7 @@ class DoubleConv(nn.Module):
     def forward(self, x: Tensor | list[Tensor | RowSource]) -> Tensor:
         if isinstance(x, Tensor):
             x = [x]
-        if torch.is_grad_enabled() and any(isinstance(part, Tensor) and part.requires_grad for part in x):
+        if torch.is_grad_enabled():  # autograd: whole tensors, nothing overwritten in place
             return self.double_conv(torch.cat(x, dim=1) if len(x) > 1 else x[0])
         conv1, norm1, relu1, conv2, norm2, relu2 = self.double_conv
         hidden = conv3x3_in_bands(x, conv1)
@@ -170,7 +170,7 @@ class Tokenizer(nn.Module):
         x = self.bottle_neck(sixteenth)
         for up, block, skip in zip(self.up[:2], self.dense_block[:2], (eighth, quarter)):
             x = block(up(x, skip))
-        if torch.is_grad_enabled() and x.requires_grad:
+        if torch.is_grad_enabled():
             return self.dense_block[2](self.up[2](x, images))
         # Inference at full resolution: the upsampled map is made band by band as the double conv
         # reads it, so neither it nor its concatenation with the images ever exists whole.

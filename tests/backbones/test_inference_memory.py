@@ -111,3 +111,11 @@ def test_heap_release_leaves_tensors_intact_and_skips_training() -> None:
         release_freed_heap(kept)
     release_freed_heap(kept.requires_grad_())  # with autograd recording: nothing to do
     assert torch.equal(kept.detach(), copy)
+
+
+def test_double_conv_with_autograd_on_keeps_a_graph_even_for_inputs_without_gradients() -> None:
+    block = DoubleConv(5, 8)
+    x = torch.randn(2, 5, 12, 10)  # no gradient wanted for x, but the weights want one
+    out = block(x)
+    (grad,) = torch.autograd.grad(out.sum(), block.double_conv[0].weight)
+    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
