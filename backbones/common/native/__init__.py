@@ -68,6 +68,8 @@ def _threads() -> tuple[ThreadPoolExecutor | None, int]:
     if threads <= 1:
         return None, 1
     if _pool is None or _pool[:2] != (os.getpid(), threads):
+        if _pool is not None and _pool[0] == os.getpid():
+            _pool[2].shutdown(wait=False)  # a new thread count: the old pool's idle threads can go
         _pool = (os.getpid(), threads, ThreadPoolExecutor(threads, thread_name_prefix="evidential-native"))
     return _pool[2], threads
 
