@@ -78,7 +78,7 @@ def _inputs(rows: int, width: int, heads: int, dim: int, seed: int = 0):
     return attention, q, k, v, tables
 
 
-@pytest.mark.parametrize("width", [1, 5, 15, 16, 33, 63, 64, 65, 85, 171])
+@pytest.mark.parametrize("width", [1, 5, 15, 16, 17, 29, 30, 33, 63, 64, 65, 85, 171])
 @pytest.mark.parametrize("dim", [12, 16])
 @pytest.mark.parametrize("causal", [False, True])
 @pytest.mark.parametrize("with_tables", [False, True])

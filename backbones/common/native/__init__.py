@@ -20,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from .build import library
@@ -159,13 +160,15 @@ def row_attention(q: Tensor, k: Tensor, v: Tensor, tables: Sequence[Tensor] | No
         q_table, k_table = tables
         if q_table.shape != (2 * width - 1, heads, dim) or k_table.shape != q_table.shape:
             raise ValueError(f"positional tables must be (2W−1, heads, d) = {(2 * width - 1, heads, dim)}")
-        k_table_t = k_table.permute(1, 2, 0).contiguous()  # (heads, d, 2W−1): offsets contiguous
-        q_table_t = q_table.permute(1, 2, 0).contiguous()
-    padded = -(-width // 8) * 8
+        # (heads, d, columns): offsets contiguous, then the zero columns the kernel's last tile reads
+        pad = library().ef_row_attention_table_columns(width) - (2 * width - 1)
+        k_table_t = F.pad(k_table.permute(1, 2, 0), (0, pad))
+        q_table_t = F.pad(q_table.permute(1, 2, 0), (0, pad))
     lib = library()
     strides = [_strides(t) for t in (q, k, v, by_head)]
     tables_ptr = [None, None] if tables is None else [k_table_t.data_ptr(), q_table_t.data_ptr()]
-    scratch = torch.empty(_threads()[1], (dim + 1) * padded)
+    per_thread = -(-lib.ef_row_attention_scratch(width, dim) // 16) * 16  # whole 64-byte lines per thread
+    scratch = torch.empty(_threads()[1], per_thread)
 
     def call(part: int, start: int, stop: int) -> None:
         lib.ef_row_attention_f32(

@@ -112,4 +112,8 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.ef_mish_f32.restype = None
     lib.ef_row_attention_f32.argtypes = [pointer] * 10 + [size, size, size, ctypes.c_int32, pointer, size, size]
     lib.ef_row_attention_f32.restype = None
+    lib.ef_row_attention_scratch.argtypes = [size, size]
+    lib.ef_row_attention_scratch.restype = size
+    lib.ef_row_attention_table_columns.argtypes = [size]
+    lib.ef_row_attention_table_columns.restype = size
     return lib

@@ -3,9 +3,9 @@
  * caller splits the items over threads (ctypes releases the GIL during the call). The caller checks
  * shapes, strides and dtypes; nothing here allocates.
  *
- * Vectors are GCC/Clang vector extensions of 8 and 16 float lanes; with -march=native the compiler maps
- * them to AVX-512 or AVX2 registers (16 lanes as two AVX2 registers), or to narrower units elsewhere. Denormals are flushed inside each call and the
- * caller's floating-point control word is restored before returning.
+ * Vectors are GCC/Clang vector extensions of 16 float lanes; with -march=native the compiler maps
+ * them to AVX-512 registers, or to two AVX2 registers, or to narrower units elsewhere. Denormals are
+ * flushed inside each call and the caller's floating-point control word is restored before returning.
  */
 #include <stdint.h>
 #include <string.h>
@@ -18,24 +18,19 @@
 #define RESTORE_DENORMALS() do {} while (0)
 #endif
 
-typedef float v8 __attribute__((vector_size(32)));
-typedef int32_t v8i __attribute__((vector_size(32)));
-
-static inline v8 load8(const float *p) { v8 v; memcpy(&v, p, sizeof v); return v; }
-static inline void store8(float *p, v8 v) { memcpy(p, &v, sizeof v); }
-static inline v8 splat8(float x) { v8 v = {x, x, x, x, x, x, x, x}; return v; }
-
 typedef float v16 __attribute__((vector_size(64)));
+typedef int32_t v16i __attribute__((vector_size(64)));
+
 static inline v16 load16(const float *p) { v16 v; memcpy(&v, p, sizeof v); return v; }
 static inline void store16(float *p, v16 v) { memcpy(p, &v, sizeof v); }
 static inline v16 splat16(float x) { v16 v = {x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; return v; }
 
-static inline v8 select8(v8i mask, v8 a, v8 b) { /* mask lanes are all ones or all zeros */
-    v8i ai, bi;
+static inline v16 select16(v16i mask, v16 a, v16 b) { /* mask lanes are all ones or all zeros */
+    v16i ai, bi;
     memcpy(&ai, &a, sizeof a);
     memcpy(&bi, &b, sizeof b);
-    const v8i ri = (mask & ai) | (~mask & bi);
-    v8 r;
+    const v16i ri = (mask & ai) | (~mask & bi);
+    v16 r;
     memcpy(&r, &ri, sizeof r);
     return r;
 }
@@ -43,18 +38,18 @@ static inline v8 select8(v8i mask, v8 a, v8 b) { /* mask lanes are all ones or a
 /* e^x for x in [-87, 88]: x = k·ln2 + r with k the nearest integer to x/ln2 (|r| ≤ ln2/2, ln2 split in
  * two parts so that r is exact), e^r by Cephes' degree-6 expf polynomial, 2^k written into the exponent
  * bits. Relative error about 1e-7. */
-static inline v8 exp8(v8 x) {
-    const v8 round_shift = splat8(12582912.0f); /* 1.5·2^23: adding and subtracting rounds to an integer */
-    const v8 k = (x * 1.44269504088896341f + round_shift) - round_shift;
-    const v8 r = (x - k * 0.693359375f) + k * 2.12194440e-4f;
-    v8 p = r * 1.9875691500e-4f + 1.3981999507e-3f;
+static inline v16 exp16(v16 x) {
+    const v16 round_shift = splat16(12582912.0f); /* 1.5·2^23: adding and subtracting rounds to an integer */
+    const v16 k = (x * 1.44269504088896341f + round_shift) - round_shift;
+    const v16 r = (x - k * 0.693359375f) + k * 2.12194440e-4f;
+    v16 p = r * 1.9875691500e-4f + 1.3981999507e-3f;
     p = p * r + 8.3334519073e-3f;
     p = p * r + 4.1665795894e-2f;
     p = p * r + 1.6666665459e-1f;
     p = p * r + 5.0000001201e-1f;
     p = p * r * r + r + 1.0f;
-    const v8i bits = (__builtin_convertvector(k, v8i) + 127) << 23;
-    v8 scale;
+    const v16i bits = (__builtin_convertvector(k, v16i) + 127) << 23;
+    v16 scale;
     memcpy(&scale, &bits, sizeof scale);
     return p * scale;
 }
@@ -64,23 +59,23 @@ static inline v8 exp8(v8 x) {
 /* mish(x) = x·tanh(softplus(x)) = x / (1 + 2/n), n = eˣ(eˣ + 2), with x clamped to [−80, 20] inside the
  * exponential (above 20 the ratio is 1 in float32; below −80 the value is below 1.5e-33), as the
  * PyTorch inference form in backbones/common/layers.py. out may be x. */
-static inline v8 mish8(v8 x) {
-    const v8 lo = splat8(-80.0f), hi = splat8(20.0f);
-    v8 c = select8(x < lo, lo, x);
-    c = select8(c > hi, hi, c);
-    const v8 e = exp8(c);
-    const v8 half_n = e + 0.5f * e * e;
+static inline v16 mish16(v16 x) {
+    const v16 lo = splat16(-80.0f), hi = splat16(20.0f);
+    v16 c = select16(x < lo, lo, x);
+    c = select16(c > hi, hi, c);
+    const v16 e = exp16(c);
+    const v16 half_n = e + 0.5f * e * e;
     return x / (1.0f + 1.0f / half_n);
 }
 
 void ef_mish_f32(const float *x, float *out, int64_t n) {
     SAVE_AND_FLUSH_DENORMALS();
     int64_t i = 0;
-    for (; i + 8 <= n; i += 8) store8(out + i, mish8(load8(x + i)));
+    for (; i + 16 <= n; i += 16) store16(out + i, mish16(load16(x + i)));
     if (i < n) { /* the tail through one padded vector */
-        float tail[8] = {0};
+        float tail[16] = {0};
         memcpy(tail, x + i, (size_t)(n - i) * sizeof(float));
-        store8(tail, mish8(load8(tail)));
+        store16(tail, mish16(load16(tail)));
         memcpy(out + i, tail, (size_t)(n - i) * sizeof(float));
     }
     RESTORE_DENORMALS();
@@ -88,127 +83,186 @@ void ef_mish_f32(const float *x, float *out, int64_t n) {
 
 /* ------------------------------------------------------------------ row attention, relative positions */
 
-#define KEY_BLOCK 64 /* keys per register block of the logit loop: four 16-lane vectors */
 #define MAX_HEAD_DIM 64
 
-/* One 16-key block of logits_row, keys j0 .. j0+15 (every block size computes each lane alike). */
-static inline v16 logits16(const float *qi, const float *kt, int64_t kt_stride, const float *kr, const float *qr,
-                           int64_t table_stride, int64_t d, int64_t j0) {
-    v16 acc = {0};
-    for (int64_t c = 0; c < d; ++c) {
-        const v16 k = load16(kt + c * kt_stride + j0);
-        acc += kr ? splat16(qi[c]) * (k + load16(kr + c * table_stride + j0)) + k * load16(qr + c * table_stride + j0)
-                  : splat16(qi[c]) * k;
-    }
-    return acc;
-}
+#define QUERY_TILE 4 /* queries that share each table load */
+#define TABLE_PAD 32  /* zero columns after each table row: the last tile reads up to 2W + 29 */
+#define KEY_PAD 16    /* zero columns before the transposed keys: tiles start at key 1 − QUERY_TILE */
 
-/* logit[j] = q_i·k_j + q_i·k^r[j] + k_j·q^r[j] for j < W, where kt is the item's keys transposed
- * (d rows of stride kt_stride) and kr, qr are the (d, 2W−1) tables already offset to row i's first
- * offset (W−1−i), so that key j uses column j. Without tables (kr == 0) only q_i·k_j. Blocks of 64
- * keys (four independent accumulators), then of 16, the last one overlapping its neighbour. */
-static void logits_row(const float *qi, const float *kt, int64_t kt_stride, const float *kr, const float *qr,
-                       int64_t table_stride, int64_t W, int64_t d, float *logit) {
-    int64_t j0 = 0;
-    for (; j0 + KEY_BLOCK <= W; j0 += KEY_BLOCK) {
-        v16 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
-        for (int64_t c = 0; c < d; ++c) {
-            const v16 qc = splat16(qi[c]);
-            const float *ktc = kt + c * kt_stride + j0;
-            const v16 k0 = load16(ktc), k1 = load16(ktc + 16), k2 = load16(ktc + 32), k3 = load16(ktc + 48);
-            if (kr) {
-                const float *krc = kr + c * table_stride + j0, *qrc = qr + c * table_stride + j0;
-                a0 += qc * (k0 + load16(krc)) + k0 * load16(qrc);
-                a1 += qc * (k1 + load16(krc + 16)) + k1 * load16(qrc + 16);
-                a2 += qc * (k2 + load16(krc + 32)) + k2 * load16(qrc + 32);
-                a3 += qc * (k3 + load16(krc + 48)) + k3 * load16(qrc + 48);
-            } else {
-                a0 += qc * k0;
-                a1 += qc * k1;
-                a2 += qc * k2;
-                a3 += qc * k3;
+/* Logits of QUERY_TILE consecutive queries i + r, query r against the n ≤ 2 blocks of 16 keys from
+ * column r of kt (the item's keys transposed, d rows of stride kt_stride, already offset to the
+ * tile's first key). Key j0 + r + l of query i + r has offset W−1−i+j0+l whatever r is, so the
+ * table vectors (kr, qr: d rows of stride table_stride, offset to that first offset) are loaded once
+ * for all the queries. q: the queries' rows (stride q_stride); logit: the queries' rows (stride
+ * row_stride), offset to the tile's first key. */
+static inline __attribute__((always_inline)) void logits_tile(const float *q, int64_t q_stride, const float *kt,
+                                                              int64_t kt_stride, const float *kr, const float *qr,
+                                                              int64_t table_stride, int64_t d, int n, float *logit,
+                                                              int64_t row_stride) {
+    v16 acc[QUERY_TILE][2] = {{{0}}};
+    for (int64_t c = 0; c < d; ++c, kt += kt_stride, kr += table_stride, qr += table_stride) {
+        v16 krc[2], qrc[2];
+        for (int u = 0; u < n; ++u) {
+            krc[u] = load16(kr + 16 * u);
+            qrc[u] = load16(qr + 16 * u);
+        }
+        for (int r = 0; r < QUERY_TILE; ++r) {
+            const v16 qc = splat16(q[r * q_stride + c]);
+            for (int u = 0; u < n; ++u) {
+                const v16 k = load16(kt + r + 16 * u);
+                acc[r][u] += qc * (k + krc[u]);
+                acc[r][u] += k * qrc[u];
             }
         }
-        store16(logit + j0, a0);
-        store16(logit + j0 + 16, a1);
-        store16(logit + j0 + 32, a2);
-        store16(logit + j0 + 48, a3);
     }
-    if (j0 < W && W >= 16) {
-        for (; j0 + 16 <= W; j0 += 16) store16(logit + j0, logits16(qi, kt, kt_stride, kr, qr, table_stride, d, j0));
-        if (j0 < W) store16(logit + W - 16, logits16(qi, kt, kt_stride, kr, qr, table_stride, d, W - 16));
-        return;
+    for (int r = 0; r < QUERY_TILE; ++r)
+        for (int u = 0; u < n; ++u) store16(logit + r * row_stride + r + 16 * u, acc[r][u]);
+}
+
+/* The same tile without tables: q·k alone. */
+static inline __attribute__((always_inline)) void plain_logits_tile(const float *q, int64_t q_stride, const float *kt,
+                                                                    int64_t kt_stride, int64_t d, int n, float *logit,
+                                                                    int64_t row_stride) {
+    v16 acc[QUERY_TILE][2] = {{{0}}};
+    for (int64_t c = 0; c < d; ++c, kt += kt_stride)
+        for (int r = 0; r < QUERY_TILE; ++r) {
+            const v16 qc = splat16(q[r * q_stride + c]);
+            for (int u = 0; u < n; ++u) acc[r][u] += qc * load16(kt + r + 16 * u);
+        }
+    for (int r = 0; r < QUERY_TILE; ++r)
+        for (int u = 0; u < n; ++u) store16(logit + r * row_stride + r + 16 * u, acc[r][u]);
+}
+
+/* Logits of queries i .. i+QUERY_TILE−1 against all W ≥ 16 keys: row r of logit (stride row_stride,
+ * KEY_PAD floats before key 0) gets a_{i+r, j} for j < W, and finite values or zeros up to the next
+ * multiple of 16 past W + QUERY_TILE − 1. kt: keys transposed with KEY_PAD zero columns before key 0
+ * and zeros after key W; kr, qr: (d, 2W−1+TABLE_PAD) tables or kr == 0. */
+static void logits_rows(const float *q, int64_t q_stride, int64_t i, const float *kt, int64_t kt_stride,
+                        const float *kr, const float *qr, int64_t table_stride, int64_t W, int64_t d, float *logit,
+                        int64_t row_stride) {
+    const int64_t lanes = W + QUERY_TILE - 1, start = 1 - QUERY_TILE; /* keys start .. start + lanes − 1 */
+    for (int64_t j0 = start; j0 < start + lanes; j0 += 32) {
+        const int n = start + lanes - j0 > 16 ? 2 : 1;
+        const float *ktj = kt + j0;
+        float *out = logit + j0;
+        if (kr) {
+            const int64_t first = W - 1 - i + j0; /* ≥ 0: i ≤ W − QUERY_TILE */
+            if (n == 2)
+                logits_tile(q, q_stride, ktj, kt_stride, kr + first, qr + first, table_stride, d, 2, out, row_stride);
+            else
+                logits_tile(q, q_stride, ktj, kt_stride, kr + first, qr + first, table_stride, d, 1, out, row_stride);
+        } else if (n == 2) {
+            plain_logits_tile(q, q_stride, ktj, kt_stride, d, 2, out, row_stride);
+        } else {
+            plain_logits_tile(q, q_stride, ktj, kt_stride, d, 1, out, row_stride);
+        }
     }
-    for (int64_t j = j0; j < W; ++j) {
-        float acc = 0.0f;
+}
+
+/* The same logits one key at a time, for rows narrower than one block (W < 16). */
+static void logits_row_narrow(const float *qi, const float *kt, int64_t kt_stride, const float *kr, const float *qr,
+                              int64_t table_stride, int64_t keys, int64_t d, float *logit) {
+    for (int64_t j = 0; j < keys; ++j) {
+        float a = 0.0f, b = 0.0f;
         for (int64_t c = 0; c < d; ++c) {
             const float kj = kt[c * kt_stride + j];
-            acc += kr ? qi[c] * (kj + kr[c * table_stride + j]) + kj * qr[c * table_stride + j] : qi[c] * kj;
+            a += kr ? qi[c] * (kj + kr[c * table_stride + j]) : qi[c] * kj;
+            b += kr ? kj * qr[c * table_stride + j] : 0.0f;
         }
-        logit[j] = acc;
+        logit[j] = a + b;
     }
 }
 
+/* Lane reductions as trees (depth 4 instead of a chain of 15 dependent operations). */
+static inline float lane_max(v16 x) {
+    float m[16];
+    memcpy(m, &x, sizeof m);
+    for (int width = 8; width >= 1; width /= 2)
+        for (int lane = 0; lane < width; ++lane) m[lane] = m[lane + width] > m[lane] ? m[lane + width] : m[lane];
+    return m[0];
+}
+
+static inline float lane_sum(v16 x) {
+    float s[16];
+    memcpy(s, &x, sizeof s);
+    for (int width = 8; width >= 1; width /= 2)
+        for (int lane = 0; lane < width; ++lane) s[lane] += s[lane + width];
+    return s[0];
+}
+
+/* The lanes j0 + l < n of x; the others −inf (in registers: a vector load right after scalar
+ * stores to the same line would wait for the stores to drain). */
+static inline v16 keys_only(v16 x, int64_t j0, int64_t n) {
+    const v16 lane = {0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15};
+    return j0 + 16 <= n ? x : select16(lane < splat16((float)(n - j0)), x, splat16(-__builtin_inff()));
+}
+
+/* Maximum of x[0..n), n ≥ 1 (NaN lanes are passed over: the row then turns NaN anyway, through its
+ * sum, as in torch's softmax). Reads x up to n rounded up to 16. */
 static float row_max(const float *x, int64_t n) {
-    int64_t j = 0;
-    float m = x[0];
-    if (n >= 8) {
-        v8 m8 = load8(x);
-        for (j = 8; j + 8 <= n; j += 8) {
-            const v8 xj = load8(x + j);
-            m8 = select8(xj > m8, xj, m8);
-        }
-        for (int lane = 0; lane < 8; ++lane) m = m8[lane] > m ? m8[lane] : m;
+    v16 m = keys_only(load16(x), 0, n);
+    for (int64_t j = 16; j < n; j += 16) {
+        const v16 xj = keys_only(load16(x + j), j, n);
+        m = select16(xj > m, xj, m);
     }
-    for (; j < n; ++j) m = x[j] > m ? x[j] : m;
-    return m;
+    return lane_max(m);
 }
 
-/* p[j] ← exp(p[j] − m) in place (0 below e^−87, which includes masked −inf keys); returns Σ p[j] */
+/* p[j] ← exp(p[j] − m) for j < n rounded up to 16, lanes j ≥ n set to 0 (as is everything below
+ * e^−87); returns Σ p[j]. */
 static float softmax_numerator(float *p, int64_t n, float m) {
-    const v8 m8 = splat8(m), floor8 = splat8(-87.0f), zero = {0};
-    v8 sum8 = {0};
-    int64_t j = 0;
-    for (; j + 8 <= n; j += 8) {
-        const v8 x = load8(p + j) - m8;
-        const v8i tail = x < floor8;
-        const v8 e = select8(tail, zero, exp8(select8(tail, floor8, x)));
-        store8(p + j, e);
-        sum8 += e;
+    const v16 m16 = splat16(m), floor16 = splat16(-87.0f), zero = {0};
+    v16 sum16 = {0};
+    for (int64_t j = 0; j < n; j += 16) {
+        const v16 x = keys_only(load16(p + j), j, n) - m16;
+        const v16i tail = x < floor16;
+        const v16 e = select16(tail, zero, exp16(select16(tail, floor16, x)));
+        store16(p + j, e);
+        sum16 += e;
     }
-    float s = 0.0f;
-    if (j < n) {
-        float rest[8];
-        for (int lane = 0; lane < 8; ++lane) rest[lane] = j + lane < n ? p[j + lane] - m : -1e30f;
-        const v8 x = load8(rest);
-        const v8i tail = x < floor8;
-        store8(rest, select8(tail, zero, exp8(select8(tail, floor8, x))));
-        for (int lane = 0; j + lane < n; ++lane) { p[j + lane] = rest[lane]; s += rest[lane]; }
-    }
-    for (int lane = 0; lane < 8; ++lane) s += sum8[lane];
-    return s;
+    return lane_sum(sum16);
 }
 
-/* out[c] = scale · Σ_j p[j]·v[j·stride + c] for c < d */
-static void weighted_sum(const float *p, int64_t n, const float *v, int64_t stride, int64_t d, float scale,
-                         float *out) {
+/* out[c] = scale · Σ_j p[j]·v[j·d + c] for c < d, v contiguous (n, d). */
+static void weighted_sum(const float *p, int64_t n, const float *v, int64_t d, float scale, float *out) {
     if (d == 16) { /* four independent accumulators hide the FMA latency */
         v16 a[4] = {{0}};
         int64_t j = 0;
         for (; j + 4 <= n; j += 4)
-            for (int u = 0; u < 4; ++u) {
-                a[u] += splat16(p[j + u]) * load16(v + (j + u) * stride);
-            }
-        for (; j < n; ++j) {
-            a[0] += splat16(p[j]) * load16(v + j * stride);
-        }
+            for (int u = 0; u < 4; ++u) a[u] += splat16(p[j + u]) * load16(v + (j + u) * 16);
+        for (; j < n; ++j) a[0] += splat16(p[j]) * load16(v + j * 16);
         store16(out, ((a[0] + a[1]) + (a[2] + a[3])) * splat16(scale));
         return;
     }
     float acc[MAX_HEAD_DIM] = {0};
     for (int64_t j = 0; j < n; ++j)
-        for (int64_t c = 0; c < d; ++c) acc[c] += p[j] * v[j * stride + c];
+        for (int64_t c = 0; c < d; ++c) acc[c] += p[j] * v[j * d + c];
     for (int64_t c = 0; c < d; ++c) out[c] = acc[c] * scale;
+}
+
+/* Layout of one call's scratch (floats): the item's keys transposed (d rows of kt_stride, KEY_PAD
+ * zero columns first), its values packed (W × d; a strided walk would keep evicting itself from L1)
+ * and two sets of QUERY_TILE logit rows of row_stride (KEY_PAD floats before key 0). */
+static void scratch_layout(int64_t W, int64_t d, int64_t *kt_stride, int64_t *row_stride, int64_t *total) {
+    *kt_stride = (KEY_PAD + W + QUERY_TILE + 47) & ~(int64_t)15;
+    *row_stride = *kt_stride;
+    *total = d * *kt_stride + W * d + 2 * QUERY_TILE * *row_stride;
+}
+
+/* Floats of scratch one ef_row_attention_f32 call needs. */
+int64_t ef_row_attention_scratch(int64_t W, int64_t d) {
+    int64_t kt_stride, row_stride, total;
+    scratch_layout(W, d, &kt_stride, &row_stride, &total);
+    return total;
+}
+
+/* Columns of each positional table row: 2W − 1 offsets, then TABLE_PAD zeros. */
+int64_t ef_row_attention_table_columns(int64_t W) { return 2 * W - 1 + TABLE_PAD; }
+
+/* Softmax over keys < keys of one logit row (already holding a_ij) and the value product into out. */
+static void finish_query(float *logit, int64_t keys, const float *vp, int64_t d, float *out) {
+    const float total = softmax_numerator(logit, keys, row_max(logit, keys));
+    weighted_sum(logit, keys, vp, d, 1.0f / total, out);
 }
 
 /* Attention along rows with STTR's relative positional terms, for items [start, stop) of the
@@ -217,35 +271,67 @@ static void weighted_sum(const float *p, int64_t n, const float *v, int64_t stri
  *   out_i = Σ_j softmax_j(a_ij) v_j,  a_ij = q_i·k_j + q_i·k^r_{W−1−i+j} + k_j·q^r_{W−1−i+j}
  *
  * q, k, v, out: (heads, rows, W, d) through their element strides (*_strides[0..2]: head, row,
- * position; the last dimension is contiguous). krT, qrT: (heads, d, 2W−1) contiguous tables, or both 0
- * for plain attention. causal: keys j > i are left out. scratch: (d + 1)·(W rounded up to 8) floats
- * for this call alone. d ≤ 64. */
+ * position; the last dimension is contiguous). krT, qrT: (heads, d, ef_row_attention_table_columns(W))
+ * contiguous tables, or both 0 for plain attention. causal: keys j > i are left out. scratch:
+ * ef_row_attention_scratch(W, d) floats for this call alone. d ≤ 64. */
 void ef_row_attention_f32(const float *q, const int64_t *q_strides, const float *k, const int64_t *k_strides,
                           const float *v, const int64_t *v_strides, float *out, const int64_t *out_strides,
                           const float *krT, const float *qrT, int64_t rows, int64_t W, int64_t d, int32_t causal,
                           float *scratch, int64_t start, int64_t stop) {
     SAVE_AND_FLUSH_DENORMALS();
-    const int64_t offsets = 2 * W - 1;
-    const int64_t padded = (W + 7) & ~(int64_t)7;
-    float *kt = scratch;              /* d × padded: the item's keys, transposed */
-    float *logit = scratch + d * padded; /* padded */
+    const int64_t columns = ef_row_attention_table_columns(W);
+    int64_t kt_stride, row_stride, total;
+    scratch_layout(W, d, &kt_stride, &row_stride, &total);
+    memset(scratch, 0, (size_t)total * sizeof(float)); /* the key padding stays zero for every item */
+    float *kt = scratch + KEY_PAD;         /* key 0 of channel 0 */
+    float *vp = scratch + d * kt_stride;   /* W × d */
+    float *logit = vp + W * d + KEY_PAD;   /* key 0 of logit row 0 */
     for (int64_t item = start; item < stop; ++item) {
         const int64_t head = item / rows, row = item % rows;
         const float *qb = q + head * q_strides[0] + row * q_strides[1];
         const float *kb = k + head * k_strides[0] + row * k_strides[1];
         const float *vb = v + head * v_strides[0] + row * v_strides[1];
         float *ob = out + head * out_strides[0] + row * out_strides[1];
-        for (int64_t j = 0; j < W; ++j)
-            for (int64_t c = 0; c < d; ++c) kt[c * padded + j] = kb[j * k_strides[2] + c];
-        const float *kr = krT ? krT + head * d * offsets : 0;
-        const float *qr = qrT ? qrT + head * d * offsets : 0;
-        for (int64_t i = 0; i < W; ++i) {
-            const int64_t first = W - 1 - i; /* key j uses offset row first + j */
-            logits_row(qb + i * q_strides[2], kt, padded, kr ? kr + first : 0, qr ? qr + first : 0, offsets, W, d,
-                       logit);
-            const int64_t keys = causal ? i + 1 : W;
-            const float total = softmax_numerator(logit, keys, row_max(logit, keys));
-            weighted_sum(logit, keys, vb, v_strides[2], d, 1.0f / total, ob + i * out_strides[2]);
+        if (d == 16) /* STTR's head size: whole vectors */
+            for (int64_t j = 0; j < W; ++j) {
+                const v16 kj = load16(kb + j * k_strides[2]);
+                for (int c = 0; c < 16; ++c) kt[c * kt_stride + j] = kj[c];
+                store16(vp + j * 16, load16(vb + j * v_strides[2]));
+            }
+        else
+            for (int64_t j = 0; j < W; ++j) {
+                for (int64_t c = 0; c < d; ++c) kt[c * kt_stride + j] = kb[j * k_strides[2] + c];
+                memcpy(vp + j * d, vb + j * v_strides[2], (size_t)d * sizeof(float));
+            }
+        const float *kr = krT ? krT + head * d * columns : 0;
+        const float *qr = qrT ? qrT + head * d * columns : 0;
+        if (W < 16) {
+            for (int64_t i = 0; i < W; ++i) {
+                const int64_t keys = causal ? i + 1 : W, first = W - 1 - i;
+                logits_row_narrow(qb + i * q_strides[2], kt, kt_stride, kr ? kr + first : 0, qr ? qr + first : 0,
+                                  columns, keys, d, logit);
+                finish_query(logit, keys, vp, d, ob + i * out_strides[2]);
+            }
+            continue;
+        }
+        /* Tile t's logits go to buffer t % 2 and are finished after tile t + 1's logits are made, when
+         * their (unaligned) stores have long left the store buffer, so the aligned loads that read them
+         * back are not held up waiting for store forwarding. */
+        int64_t pending = -1;
+        for (int64_t base = 0; base < W + QUERY_TILE; base += QUERY_TILE) {
+            /* the last tile moves back to end at query W − 1 (recomputing a few queries alike) */
+            const int64_t i = base + QUERY_TILE <= W ? base : W - QUERY_TILE;
+            float *rows_now = logit + (base / QUERY_TILE % 2) * QUERY_TILE * row_stride;
+            if (base < W)
+                logits_rows(qb + i * q_strides[2], q_strides[2], i, kt, kt_stride, kr, qr, columns, W, d, rows_now,
+                            row_stride);
+            if (pending >= 0) {
+                float *rows_then = logit + ((base / QUERY_TILE + 1) % 2) * QUERY_TILE * row_stride;
+                for (int64_t r = 0; r < QUERY_TILE; ++r)
+                    finish_query(rows_then + r * row_stride, causal ? pending + r + 1 : W, vp, d,
+                                 ob + (pending + r) * out_strides[2]);
+            }
+            pending = base < W ? i : -1;
         }
     }
     RESTORE_DENORMALS();
