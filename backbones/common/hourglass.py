@@ -11,6 +11,8 @@ from collections.abc import Callable
 
 from torch import Tensor
 
+from .layers import sum_into
+
 Layer = Callable[[Tensor], Tensor]
 
 
@@ -47,8 +49,8 @@ def hourglass_3d(
         ``(out, half, half_up)``; a stacked hourglass (PSMNet) passes ``half`` and ``half_up`` on.
     """
     half = down_half(volume)
-    half_up = activation(up_half(down_quarter(half)) + skip_half(half))
+    half_up = activation(sum_into(up_half(down_quarter(half)), skip_half(half)))
     out = up_full(half_up)
     if skip_full is not None:
-        out = activation(out + skip_full(volume))
+        out = activation(sum_into(out, skip_full(volume)))
     return out, half, half_up

@@ -226,15 +226,22 @@ def upconv_bn_3d(in_channels: int, out_channels: int, fold: bool = True) -> Conv
     return ConvBN(deconv, nn.BatchNorm3d(out_channels), fold)
 
 
+def sum_into(fresh: Tensor, other: Tensor) -> Tensor:
+    """``fresh + other``, written into ``fresh`` without autograd when nothing changes by it (same
+    shape and result dtype): ``fresh`` must be a layer's new output that nothing else reads. In
+    inference this saves a buffer and the page faults of a new one (a + b = b + a exactly)."""
+    in_place = not (torch.is_grad_enabled() and (fresh.requires_grad or other.requires_grad))
+    if in_place and fresh.shape == other.shape and torch.result_type(fresh, other) == fresh.dtype:
+        return fresh.add_(other)
+    return fresh + other
+
+
 def residual_unit(x: Tensor, body: Callable[[Tensor], Tensor], shortcut: nn.Module | None,
                   after: Callable[[Tensor], Tensor] | None = None) -> Tensor:
     """``after(body(x) + shortcut(x))``: the residual unit of every ResNet-style basic block here, whatever
     its layers are called (the identity shortcut when ``shortcut`` is None, nothing after the sum when
     ``after`` is None). Shapes: those of ``body``'s output."""
-    out = body(x)
-    skip = x if shortcut is None else shortcut(x)
-    # in inference the sum goes into the body's output (a + b = b + a exactly), one buffer fewer
-    out = out.add_(skip) if not (torch.is_grad_enabled() and out.requires_grad) else out + skip
+    out = sum_into(body(x), x if shortcut is None else shortcut(x))
     return out if after is None else after(out)
 
 

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from backbones.common.layers import sum_into
 from backbones.common.memory import release_freed_heap
 from backbones.initialization import fan_out_normal_init_
 from evidential_fusion.compose import BranchOutput
@@ -132,7 +133,7 @@ class PCWNetBranch(nn.Module):
             parts.clear()
             cost0 = self.dres0(quarter)
             del quarter
-            cost0 = self.dres1(cost0) + cost0
+            cost0 = sum_into(self.dres1(cost0), cost0)
             combined = self.combine1(cost0, eighth, sixteenth)
             del eighth, sixteenth
             out0 = self.classif0(cost0)

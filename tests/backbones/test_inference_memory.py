@@ -9,7 +9,7 @@ from torch import nn
 
 from backbones.common import banded
 from backbones.common.banded import conv3x3_in_bands
-from backbones.common.layers import residual_unit
+from backbones.common.layers import residual_unit, sum_into
 from backbones.common.memory import release_freed_heap
 from backbones.pcwnet.refinement import RefinementNet
 from backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
@@ -82,6 +82,28 @@ def test_the_in_place_residual_sum_equals_the_plain_one_and_autograd_keeps_its_g
     (grad,) = torch.autograd.grad(plain.sum(), x)
     (expected,) = torch.autograd.grad((conv(x) + shortcut(x)).sum(), x)
     assert torch.equal(grad, expected)
+
+
+def test_sum_into_writes_into_the_fresh_output_only_where_that_changes_nothing() -> None:
+    fresh, other = torch.randn(2, 3, 4, 5, 6), torch.randn(2, 3, 4, 5, 6)
+    expected = fresh + other
+    with torch.no_grad():
+        kept = fresh.clone()
+        out = sum_into(kept, other)
+        assert out.data_ptr() == kept.data_ptr() and torch.equal(out, expected)
+        # a wider result dtype or a broadcast shape gets a new tensor and leaves the output alone
+        narrow = fresh.to(torch.bfloat16)
+        copy = narrow.clone()
+        widened = sum_into(narrow, other)
+        assert widened.dtype == torch.float32 and torch.equal(narrow, copy)
+        torch.testing.assert_close(widened, narrow.float() + other, rtol=0, atol=0)
+        broadcast = sum_into(fresh.clone(), other[:, :1])
+        assert broadcast.shape == fresh.shape and torch.equal(broadcast, fresh + other[:, :1])
+    # with autograd recording, a tensor that needs a gradient is never overwritten
+    weight = torch.randn(6, requires_grad=True)
+    summed = sum_into(fresh * weight, other)
+    (grad,) = torch.autograd.grad(summed.sum(), weight)
+    torch.testing.assert_close(grad, fresh.sum(dim=(0, 1, 2, 3)))
 
 
 @pytest.mark.parametrize(("start", "stop"), [(0, 1), (0, 7), (3, 4), (4, 10), (5, 23), (20, 23), (0, 23)])
