@@ -184,12 +184,33 @@ class ConvBN(nn.Sequential):
             bias = bias + conv.bias * scale
         if isinstance(conv, nn.ConvTranspose3d):  # weight (C_in, C_out, k, k, k)
             weight = conv.weight * scale.view(1, -1, 1, 1, 1)
-            return F.conv_transpose3d(
+            out = F.conv_transpose3d(
                 x, weight, bias, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation
             )
+            # PyTorch's own transposed conv (small volumes) returns the default layout: restore the
+            # input's, which the following oneDNN convolutions would otherwise reorder to every time
+            return out.contiguous(memory_format=torch.channels_last_3d) if _channels_last_3d(x) else out
         weight = conv.weight * scale.view(-1, *([1] * (conv.weight.dim() - 1)))
-        function = F.conv2d if isinstance(conv, nn.Conv2d) else F.conv3d
-        return function(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+        if isinstance(conv, nn.Conv2d):
+            return F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+        return conv3d_inference(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
+def _channels_last_3d(x: Tensor) -> bool:
+    return x.dim() == 5 and x.is_contiguous(memory_format=torch.channels_last_3d) and not x.is_contiguous()
+
+
+def conv3d_inference(x: Tensor, weight: Tensor, bias: Tensor | None, stride: tuple[int, ...],
+                     padding: tuple[int, ...], dilation: tuple[int, ...], groups: int) -> Tensor:
+    """``F.conv3d`` that keeps a channels-last-3d float32 CPU inference in oneDNN.
+
+    For small volumes (batch 1, fewer than 20480 elements in N·C·D·H) PyTorch picks its unfold-and-matmul
+    convolution, which is about twice as slow there and returns the default layout, so every later
+    convolution would reorder its input. Shapes: (B, C_in, D, H, W) → (B, C_out, D', H', W').
+    """
+    if _channels_last_3d(x) and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled():
+        return torch.mkldnn_convolution(x, weight, bias, padding, stride, dilation, groups)
+    return F.conv3d(x, weight, bias, stride, padding, dilation, groups)
 
 
 def conv_bn_2d(

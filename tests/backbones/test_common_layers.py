@@ -84,3 +84,30 @@ def test_in_place_mish_of_a_strided_view_and_under_autograd() -> None:
     (grad,) = torch.autograd.grad(out.sum(), x)
     (reference,) = torch.autograd.grad(F.mish(x).sum(), x)
     assert torch.equal(grad, reference)
+
+
+@pytest.mark.parametrize(("channels", "kernel", "stride"), [(192, 3, 1), (32, 3, 2), (128, 1, 1)])
+def test_channels_last_3d_inference_conv_is_the_float64_conv_and_keeps_the_layout(channels, kernel, stride) -> None:
+    x = torch.randn(1, channels, 12, 8, 16).contiguous(memory_format=torch.channels_last_3d)
+    weight, bias = torch.randn(16, channels, kernel, kernel, kernel), torch.randn(16)
+    args = ((stride,) * 3, (kernel // 2,) * 3, (1, 1, 1), 1)
+    with torch.no_grad():
+        out = layers.conv3d_inference(x, weight, bias, *args)
+        default = layers.conv3d_inference(x.contiguous(), weight, bias, *args)  # PyTorch's own choice
+    expected = F.conv3d(x.double(), weight.double(), bias.double(), *args)
+    assert out.is_contiguous(memory_format=torch.channels_last_3d) and default.is_contiguous()
+    torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-5 * expected.abs().max().item())
+    torch.testing.assert_close(default.double(), expected, rtol=1e-5, atol=1e-5 * expected.abs().max().item())
+
+
+def test_folded_transposed_conv_bn_returns_the_layout_it_was_given() -> None:
+    block = layers.upconv_bn_3d(8, 4).eval()
+    torch.nn.init.uniform_(block[1].running_var, 0.5, 2.0)
+    x = torch.randn(1, 8, 3, 4, 5)
+    with torch.no_grad():
+        plain = block(x)
+        last = block(x.contiguous(memory_format=torch.channels_last_3d))
+        reference = block[1](block[0](x))
+    assert plain.is_contiguous() and last.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(last, plain, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(plain, reference, rtol=1e-5, atol=1e-5)
