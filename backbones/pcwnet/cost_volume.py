@@ -12,6 +12,7 @@ column would be outside the image are 0.
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 from backbones.common.cost_volume import concatenation_volume, groupwise_correlation_volume
@@ -24,6 +25,7 @@ def matching_volume(
     right_concat: Tensor,
     num_disparities: int,
     num_groups: int,
+    memory_format: torch.memory_format = torch.contiguous_format,
 ) -> Tensor:
     """Group-wise correlation and concatenation volume at one level.
 
@@ -33,6 +35,9 @@ def matching_volume(
         num_disparities: D, the number of disparities at this level.
         num_groups: G; channel group g of the correlation part is the mean over the group's channels
             of left·right.
+        memory_format: the volume's layout; ``torch.channels_last_3d`` writes the same values
+            straight into a channels-last buffer (what the 3-D network then reads), with no
+            default-layout volume and copy beside it.
 
     Returns:
         (B, G + 2C', D, h, w): channels [0, G) the correlation, [G, G+C') the left concat features,
@@ -40,9 +45,9 @@ def matching_volume(
     """
     batch, _, height, width = left_correlation.shape
     concat_channels = left_concat.shape[1]
-    volume = left_correlation.new_zeros(
-        (batch, num_groups + 2 * concat_channels, num_disparities, height, width)
-    )
+    shape = (batch, num_groups + 2 * concat_channels, num_disparities, height, width)
+    like = left_correlation
+    volume = torch.empty(shape, dtype=like.dtype, device=like.device, memory_format=memory_format).zero_()
     groupwise_correlation_volume(
         left_correlation, right_correlation, num_disparities, num_groups, out=volume[:, :num_groups]
     )

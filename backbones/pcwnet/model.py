@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from backbones.common.layers import sum_into
-from backbones.common.memory import release_freed_heap
+from backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
 from backbones.initialization import fan_out_normal_init_
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.fusion import moe_nig
@@ -149,10 +149,10 @@ class PCWNetBranch(nn.Module):
                    self.classif0, self.classif1, self.classif2]
         if not use_channels_last(self.training, volumes[0]):
             return self._checkpointed(lambda *parts: aggregate(list(parts)), *volumes, modules=modules)
-        # Channels-last 3-D convolutions avoid oneDNN's layout reorders around every call (replacing
-        # each volume in the list frees its default-layout copy at once); the 4-channel classifier
-        # outputs go back to the default layout for the NIG head. No checkpointing in eval: the list
-        # itself is handed over.
+        # Channels-last 3-D convolutions avoid oneDNN's layout reorders around every call. The forward
+        # builds the volumes channels-last already (then this is a no-op; a default-layout volume is
+        # replaced in the list, which frees it at once); the 4-channel classifier outputs go back to
+        # the default layout for the NIG head. No checkpointing in eval: the list itself is handed over.
         for index in range(len(volumes)):
             volumes[index] = volumes[index].contiguous(memory_format=torch.channels_last_3d)
         return tuple(volume.contiguous() for volume in aggregate(volumes))
@@ -206,6 +206,9 @@ class PCWNetBranch(nn.Module):
             left_features, right_features = self._features(left), self._features(right)
         else:  # running statistics: one batched call gives each image its own result, faster
             left_features, right_features = self._features(torch.cat((left, right))).split(left.shape[0])
+        # built in the layout the 3-D network will read them in (see _stage_volumes)
+        channels_last = use_channels_last(self.training, left_features.correlation[0])
+        layout = torch.channels_last_3d if channels_last else torch.contiguous_format
         volumes = [
             matching_volume(
                 left_features.correlation[level],
@@ -214,12 +217,14 @@ class PCWNetBranch(nn.Module):
                 right_features.concat[level],
                 self.max_disp // stride,
                 NUM_GROUPS,
+                layout,
             )
             for level, stride in enumerate(LEVEL_STRIDES)
         ]
         stage_nigs = self._stage_nigs(self._stage_volumes(volumes), padded_size)
         fused = fuse_stages(stage_nigs)
 
+        release_freed_heap(left, LARGE_IMAGE_PIXELS)  # the aggregation's freed blocks: under the refinement
         residual = self._refinement_residual(fused.delta, left_features, right_features)
         refined = NIG(fused.delta + residual, fused.gamma, fused.alpha, fused.beta, validate_values=False)
         return BranchOutput(

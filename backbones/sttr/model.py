@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
+from backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, NIGActivation
 from evidential_fusion.nig import NIG
@@ -151,6 +152,7 @@ class STTRBranch(nn.Module):
             ``gt_response`` (B, H', W'), ``gt_response_occ_left``, ``gt_response_occ_right`` (1-D).
         """
         self._validate(left, right, {"disp": disp, "occ_mask": occ_mask, "occ_mask_right": occ_mask_right})
+        release_freed_heap(left, LARGE_IMAGE_PIXELS)  # what an earlier branch freed: under the tokenizer
         batch, _, height, width = left.shape
         left_rows, right_rows = self._row_features(left, right)
         rows_per_sample = left_rows.shape[0] // batch

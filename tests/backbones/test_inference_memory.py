@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from backbones.common import banded
+from backbones.common import banded, memory
 from backbones.common.banded import conv3x3_in_bands
 from backbones.common.layers import residual_unit, sum_into
 from backbones.common.memory import release_freed_heap
@@ -133,6 +133,17 @@ def test_heap_release_leaves_tensors_intact_and_skips_training() -> None:
         release_freed_heap(kept)
     release_freed_heap(kept.requires_grad_())  # with autograd recording: nothing to do
     assert torch.equal(kept.detach(), copy)
+
+
+def test_heap_release_runs_only_for_cpu_inference_on_images_of_the_size_asked(monkeypatch) -> None:
+    calls: list[int] = []
+    monkeypatch.setattr(memory, "_malloc_trim", lambda: calls.append)
+    image = torch.zeros(1, 3, 16, 32)
+    with torch.no_grad():
+        release_freed_heap(image, min_pixels=16 * 32)
+        release_freed_heap(image, min_pixels=16 * 32 + 1)  # too small an image: no trim
+    release_freed_heap(image)  # autograd recording: no trim
+    assert calls == [0]
 
 
 def test_double_conv_with_autograd_on_keeps_a_graph_even_for_inputs_without_gradients() -> None:

@@ -276,6 +276,10 @@ def test_matching_volume_matches_a_direct_loop():
         expected[:, groups : groups + 3, d, :, x] = left_k[:, :, :, x]
         expected[:, groups + 3 :, d, :, x] = right_k[:, :, :, x - d]
     torch.testing.assert_close(volume, expected, rtol=1e-6, atol=1e-6)
+    # built straight into a channels-last buffer: the same values, bit for bit
+    last = matching_volume(left_c, right_c, left_k, right_k, disparities, groups, torch.channels_last_3d)
+    assert last.is_contiguous(memory_format=torch.channels_last_3d) and not last.is_contiguous()
+    assert torch.equal(last, volume)
 
 
 @pytest.mark.parametrize("width", [9, 3])
