@@ -254,15 +254,19 @@ class CostVolumeNIGHead(nn.Module):
             if out_w != width:  # the fast 1-D kernel along the last axis
                 flat = chunk.reshape(batch * 4 * depth, rows, width)
                 chunk = F.interpolate(flat, size=out_w, mode="linear", align_corners=True)
-            chunk = chunk.reshape(batch, 4, depth, -1)  # (B, 4, D, r·W)
-            cost = chunk[:, 0].transpose(1, 2)  # pixel-major (B, r·W, D): the softmax runs along memory
-            cost = torch.matmul(cost, resize.t()) if self.max_disp != depth else cost
-            prob = torch.softmax(cost, dim=-1)
-            read = torch.matmul(readout, prob.transpose(1, 2))  # (B, 1 + D, r·W): δ, then q
-            deltas.append(read[:, 0].unflatten(-1, (rows, out_w)))
-            logit = (chunk[:, 1:] * read[:, None, 1:]).sum(2)  # (B, 3, r·W)
+            delta, logit = self._readout(chunk.reshape(batch, 4, depth, -1), resize, readout)  # r·W pixels
+            deltas.append(delta.unflatten(-1, (rows, out_w)))
             logits.append(logit.unflatten(-1, (rows, out_w)))
         return torch.cat(deltas, dim=1), torch.cat(logits, dim=2)
+
+    def _readout(self, chunk: Tensor, resize: Tensor, readout: Tensor) -> tuple[Tensor, Tensor]:
+        """Inference readout of P pixels: chunk (B, 4, D, P) → δ (B, P) and logits (B, 3, P), with the
+        resize matrix R (K, D) and [k; Rᵀ] (1 + D, K). A subclass may compute the same faster."""
+        cost = chunk[:, 0].transpose(1, 2)  # pixel-major (B, P, D): the softmax runs along memory
+        cost = torch.matmul(cost, resize.t()) if self.max_disp != chunk.shape[2] else cost
+        prob = torch.softmax(cost, dim=-1)
+        read = torch.matmul(readout, prob.transpose(1, 2))  # (B, 1 + D, P): δ, then q
+        return read[:, 0], (chunk[:, 1:] * read[:, None, 1:]).sum(2)
 
     def extra_repr(self) -> str:
         return f"max_disp={self.max_disp}, chunk_elements={self.chunk_elements}"

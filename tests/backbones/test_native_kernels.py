@@ -8,15 +8,19 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from backbones.common import native
+from backbones.common import native, regression
 from backbones.common.layers import mish, mish_
 from backbones.common.native import build
+from backbones.common.regression import FusedCostVolumeNIGHead
 from backbones.sttr.attention import RelativeMultiheadAttention
+from evidential_fusion.heads import CostVolumeNIGHead
 
 
 def test_the_examples_run() -> None:
     result = doctest.testmod(native)
     assert result.attempted >= 6 and result.failed == 0
+    result = doctest.testmod(regression)
+    assert result.attempted >= 3 and result.failed == 0
 
 
 def test_the_kernels_build_here() -> None:
@@ -160,3 +164,33 @@ def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) 
     assert first.stderr.count("\n") == 1 and "compiling" in first.stderr
     assert second.stderr == ""  # loaded from the cache, silently
     assert len(list((tmp_path / "native").glob("kernels-*.so"))) == 1
+
+
+@pytest.mark.parametrize(("batch", "depth", "max_disp", "height", "width", "size"),
+                         [(1, 48, 192, 8, 16, (32, 64)), (2, 12, 48, 5, 7, (20, 28)), (1, 24, 24, 6, 9, (6, 9)),
+                          (1, 12, 48, 3, 3, (3, 5))])
+def test_fused_cost_volume_readout_matches_the_float64_core_head(batch, depth, max_disp, height, width, size) -> None:
+    """Resized, fewer disparities than wanted, no resize at all, and a chunk narrower than one
+    16-pixel block (which the kernel leaves to the core's form)."""
+    generator = torch.Generator().manual_seed(7)
+    volume = 3 * torch.randn(batch, 4, depth, height, width, generator=generator)
+    with torch.no_grad():
+        fused = FusedCostVolumeNIGHead(max_disp)(volume, size)
+        reference = CostVolumeNIGHead(max_disp)(volume.double(), size)
+    for field in ("delta", "gamma", "alpha", "beta"):
+        got, want = getattr(fused, field), getattr(reference, field)
+        assert got.dtype == torch.float32 and got.shape == (batch, *size)
+        torch.testing.assert_close(got.double(), want, rtol=2e-5, atol=2e-5 * max_disp)
+
+
+def test_fused_readout_propagates_nan_and_steps_aside_for_autograd() -> None:
+    volume = torch.randn(1, 4, 12, 4, 8)
+    volume[0, 0, 3, 1, 2] = float("nan")  # one pixel's cost: its softmax, and only its own, turns NaN
+    with torch.no_grad():
+        out = FusedCostVolumeNIGHead(48)(volume, (4, 8))
+    assert out.delta[0, 1, 2].isnan() and out.delta.isnan().sum() == 1
+    trained = volume.nan_to_num().requires_grad_()
+    nig = FusedCostVolumeNIGHead(48)(trained, (16, 32))  # autograd: the core's differentiable form
+    (grad,) = torch.autograd.grad(nig.delta.sum(), trained)
+    assert grad.abs().sum() > 0
+    assert native.disparity_regression(trained.detach().flatten(3).double(), ([0], [0], [0.0])) is None

@@ -1,4 +1,5 @@
-"""Fused float32 CPU kernels for inference: Mish, and row attention with STTR's relative positions.
+"""Fused float32 CPU kernels for inference: Mish, row attention with STTR's relative positions, and the
+evidential readout of a cost volume.
 
 In PyTorch each of these is a chain of operations that pass over memory one after another (Mish:
 clamp, exp, multiply-add, reciprocal, add, divide; the attention: two positional products, their
@@ -25,7 +26,7 @@ from torch import Tensor
 
 from .build import library
 
-__all__ = ["available", "dense_flat", "mish_", "row_attention", "switched_off"]
+__all__ = ["available", "dense_flat", "disparity_regression", "mish_", "row_attention", "switched_off"]
 
 # Below this many elements (or items) a call runs on one thread: the hand-off would cost more.
 _SERIAL_BELOW = 1 << 15
@@ -178,3 +179,50 @@ def row_attention(q: Tensor, k: Tensor, v: Tensor, tables: Sequence[Tensor] | No
 
     _split(call, heads * rows, serial_below=2)  # each item is a whole sequence: always worth sharing
     return out
+
+
+def disparity_regression(volume: Tensor, index: Sequence[Tensor]) -> tuple[Tensor, Tensor] | None:
+    """The trustworthy-regression readout of a 4-channel cost volume, per pixel in one pass.
+
+    With c = V_δ resized along disparity to K values by ``index`` (linear, (i0, i1, λ) of
+    :func:`evidential_fusion.heads.linear_resize_indices`), p = softmax(c): δ = Σ_k k·p_k, and
+    logit_i = Σ_d V_i[d]·q_d for i ∈ (γ, α, β), q = Rᵀp the probabilities projected back to the D
+    coarse disparities (as :class:`evidential_fusion.heads.CostVolumeNIGHead` computes them).
+
+    Args:
+        volume: (B, 4, D, P) float32, P pixels of (V_δ, V_γ, V_α, V_β).
+        index: (i0, i1, λ), each (K).
+    Returns:
+        δ (B, P) and the logits (B, 3, P), or None when the kernel does not apply (P < 16 or not
+        float32 CPU inference; nothing was computed).
+
+    Example:
+        >>> from evidential_fusion.heads import linear_resize_indices
+        >>> volume = torch.randn(1, 4, 12, 40)
+        >>> index = linear_resize_indices(12, 48, volume.device)
+        >>> out = disparity_regression(volume, index)
+        >>> cost = torch.stack([volume[:, 0, i] * (1 - w) + volume[:, 0, j] * w for i, j, w in zip(*index)], 1)
+        >>> delta = (torch.softmax(cost, 1) * torch.arange(48.0)[:, None]).sum(1)
+        >>> out is None or bool(torch.allclose(out[0], delta, atol=1e-4))
+        True
+    """
+    batch, channels, depth, pixels = volume.shape
+    if channels != 4 or pixels < 16 or not _applies(volume):
+        return None
+    volume = volume.contiguous()
+    i0, i1, lam = (index[0].to(torch.int64).contiguous(), index[1].to(torch.int64).contiguous(),
+                   index[2].to(torch.float32).contiguous())
+    delta = volume.new_empty(batch, pixels)
+    logit = volume.new_empty(batch, 3, pixels)
+    lib = library()
+    scratch = torch.empty(_threads()[1], lib.ef_disparity_regression_scratch(depth, i0.numel()))
+    blocks = -(-pixels // 16)
+
+    def call(part: int, start: int, stop: int) -> None:
+        lib.ef_disparity_regression_f32(
+            volume.data_ptr(), depth, pixels, i0.numel(), i0.data_ptr(), i1.data_ptr(), lam.data_ptr(),
+            delta.data_ptr(), logit.data_ptr(), scratch[part].data_ptr(), start, stop,
+        )
+
+    _split(call, batch * blocks, serial_below=2)
+    return delta, logit

@@ -116,4 +116,8 @@ def _declare(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.ef_row_attention_scratch.restype = size
     lib.ef_row_attention_table_columns.argtypes = [size]
     lib.ef_row_attention_table_columns.restype = size
+    lib.ef_disparity_regression_f32.argtypes = [pointer, size, size, size] + [pointer] * 6 + [size, size]
+    lib.ef_disparity_regression_f32.restype = None
+    lib.ef_disparity_regression_scratch.argtypes = [size, size]
+    lib.ef_disparity_regression_scratch.restype = size
     return lib

@@ -336,3 +336,66 @@ void ef_row_attention_f32(const float *q, const int64_t *q_strides, const float 
     }
     RESTORE_DENORMALS();
 }
+
+/* ------------------------------------------------------------------ disparity regression of a cost volume */
+
+/* Floats of scratch one ef_disparity_regression_f32 call needs: the block's coarse costs and projected
+ * probabilities (2 × D × 16) and its resized costs, then probabilities (K × 16). */
+int64_t ef_disparity_regression_scratch(int64_t D, int64_t K) { return (2 * D + K) * 16; }
+
+/* One block of 16 pixels p0 .. p0+15 of every channel row (stride D·P floats per channel, P per
+ * disparity). See ef_disparity_regression_f32. */
+static void regress_block(const float *volume, int64_t D, int64_t P, int64_t K, const int64_t *i0, const int64_t *i1,
+                          const float *lam, int64_t p0, float *scratch, float *delta, float *logit) {
+    float *coarse = scratch, *q = scratch + D * 16, *prob = scratch + 2 * D * 16;
+    const float *cost = volume + p0;
+    for (int64_t d = 0; d < D; ++d) store16(coarse + d * 16, load16(cost + d * P));
+    v16 m = splat16(-__builtin_inff());
+    for (int64_t k = 0; k < K; ++k) { /* the linear resize along disparity (align_corners) */
+        const v16 c = load16(coarse + i0[k] * 16) * (1.0f - lam[k]) + load16(coarse + i1[k] * 16) * lam[k];
+        store16(prob + k * 16, c);
+        m = select16(c > m, c, m);
+    }
+    const v16 floor16 = splat16(-87.0f), zero = {0};
+    v16 total = {0}, weighted = {0};
+    for (int64_t d = 0; d < D; ++d) store16(q + d * 16, zero);
+    for (int64_t k = 0; k < K; ++k) {
+        const v16 x = load16(prob + k * 16) - m;
+        const v16i tail = x < floor16;
+        const v16 e = select16(tail, zero, exp16(select16(tail, floor16, x)));
+        total += e;
+        weighted += e * (float)k;
+        store16(q + i0[k] * 16, load16(q + i0[k] * 16) + e * (1.0f - lam[k])); /* q = Rᵀ·e */
+        store16(q + i1[k] * 16, load16(q + i1[k] * 16) + e * lam[k]);
+    }
+    const v16 inverse = 1.0f / total;
+    store16(delta + p0, weighted * inverse);
+    for (int c = 0; c < 3; ++c) {
+        const float *values = volume + (int64_t)(c + 1) * D * P + p0;
+        v16 acc = {0};
+        for (int64_t d = 0; d < D; ++d) acc += load16(values + d * P) * load16(q + d * 16);
+        store16(logit + (int64_t)c * P + p0, acc * inverse);
+    }
+}
+
+/* The trustworthy-regression readout of a 4-channel cost volume, items [start, stop) of the
+ * batch × ⌈P/16⌉ blocks of 16 pixels (item = b·blocks + block):
+ *
+ *   c_k = (1−λ_k)·V_δ[i0_k] + λ_k·V_δ[i1_k]  (k < K: the resize to K disparities),
+ *   p = softmax_k(c),  δ = Σ_k k·p_k,  logit_c = Σ_d V_c[d]·q_d with q = Rᵀp  (c = γ, α, β).
+ *
+ * volume: (B, 4, D, P) contiguous; i0, i1, lam: (K) resize indices and weights; delta: (B, P);
+ * logit: (B, 3, P); scratch: ef_disparity_regression_scratch(D, K) floats for this call alone.
+ * P ≥ 16 (the last block is moved back to end at P, recomputing a few pixels alike). */
+void ef_disparity_regression_f32(const float *volume, int64_t D, int64_t P, int64_t K, const int64_t *i0,
+                                 const int64_t *i1, const float *lam, float *delta, float *logit, float *scratch,
+                                 int64_t start, int64_t stop) {
+    SAVE_AND_FLUSH_DENORMALS();
+    const int64_t blocks = (P + 15) / 16;
+    for (int64_t item = start; item < stop; ++item) {
+        const int64_t b = item / blocks, block = item % blocks;
+        const int64_t p0 = 16 * block + 16 <= P ? 16 * block : P - 16;
+        regress_block(volume + b * 4 * D * P, D, P, K, i0, i1, lam, p0, scratch, delta + b * P, logit + b * 3 * P);
+    }
+    RESTORE_DENORMALS();
+}
