@@ -17,7 +17,7 @@ Layer = Callable[[Tensor], Tensor]
 
 
 def hourglass_3d(
-    volume: Tensor,
+    volume: Tensor | list[Tensor],
     down_half: Layer,
     down_quarter: Layer,
     up_half: Layer,
@@ -34,7 +34,9 @@ def hourglass_3d(
         out     = activation(out + skip_full(volume))                only when skip_full is given
 
     Args:
-        volume: (B, C, D, h, w), D, h and w multiples of 4.
+        volume: (B, C, D, h, w), D, h and w multiples of 4; or a list holding it, which is emptied:
+            the volume is then freed once ``skip_full`` and ``down_half`` have read it (the caller
+            must hold no other reference), so that it does not sit under the decoder's peak.
         down_half: stride-2 encoder level, C → C₁ channels.
         down_quarter: stride-2 encoder level, C₁ → C₂ channels (at 1/4).
         up_half: transposed conv back to 1/2, C₂ → C₁.
@@ -48,9 +50,13 @@ def hourglass_3d(
     Returns:
         ``(out, half, half_up)``; a stacked hourglass (PSMNet) passes ``half`` and ``half_up`` on.
     """
+    if isinstance(volume, list):
+        volume = volume.pop()
+    skip = None if skip_full is None else skip_full(volume)  # read first: the volume can go after half
     half = down_half(volume)
+    del volume
     half_up = activation(sum_into(up_half(down_quarter(half)), skip_half(half)))
     out = up_full(half_up)
-    if skip_full is not None:
-        out = activation(sum_into(out, skip_full(volume)))
+    if skip is not None:
+        out = activation(sum_into(out, skip))
     return out, half, half_up

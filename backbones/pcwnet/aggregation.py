@@ -19,7 +19,8 @@ class Hourglass(nn.Module):
     """Two stride-2 encoder levels and two transposed-conv decoder levels with 1×1×1 skip paths
     (:func:`~backbones.common.hourglass.hourglass_3d` with Mish and projection skips).
 
-    (B, C, D, h, w) → (B, C, D, h, w); the widths are C, 2C, 4C.
+    (B, C, D, h, w) → (B, C, D, h, w); the widths are C, 2C, 4C. The input may be handed over in a
+    one-element list, which is emptied (see :func:`~backbones.common.hourglass.hourglass_3d`).
     """
 
     def __init__(self, channels: int) -> None:
@@ -33,7 +34,7 @@ class Hourglass(nn.Module):
         self.redir1 = conv_bn_3d(channels, channels, kernel_size=1)
         self.redir2 = conv_bn_3d(2 * channels, 2 * channels, kernel_size=1)
 
-    def forward(self, volume: Tensor) -> Tensor:
+    def forward(self, volume: Tensor | list[Tensor]) -> Tensor:
         return hourglass_3d(
             volume, lambda v: self.conv2(self.conv1(v)), lambda h: self.conv4(self.conv3(h)), self.conv5,
             self.conv6, self.redir2, mish_, skip_full=self.redir1,
@@ -51,7 +52,7 @@ class PyramidHourglass(nn.Module):
         side_channels: channels of each coarser matching volume (G + 2C').
 
     Shapes: volume (B, C, D, h, w), eighth (B, S, D/2, h/2, w/2), sixteenth (B, S, D/4, h/4, w/4)
-    → (B, C, D, h, w).
+    → (B, C, D, h, w). The volume may be handed over in a one-element list, as for :class:`Hourglass`.
     """
 
     def __init__(self, channels: int, side_channels: int) -> None:
@@ -68,7 +69,7 @@ class PyramidHourglass(nn.Module):
         self.redir2 = conv_bn_3d(2 * channels, 2 * channels, kernel_size=1)
         self.redir3 = conv_bn_3d(4 * channels, 4 * channels, kernel_size=1)
 
-    def forward(self, volume: Tensor, eighth: Tensor, sixteenth: Tensor) -> Tensor:
+    def forward(self, volume: Tensor | list[Tensor], eighth: Tensor, sixteenth: Tensor) -> Tensor:
         def down_half(full: Tensor) -> Tensor:
             return self.conv2(self.combine1(torch.cat((self.conv1(full), eighth), dim=1)))
 

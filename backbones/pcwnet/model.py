@@ -130,21 +130,24 @@ class PCWNetBranch(nn.Module):
         def aggregate(parts: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
             # Each volume and cost is dropped after its last use (the list is emptied, and a stage's
             # classifier runs as soon as its cost is final), so that none outlives it in inference.
+            # Each hourglass gets its input handed over in a list and frees it once read.
             quarter, eighth, sixteenth = parts
             parts.clear()
-            cost0 = self.dres0(quarter)
-            del quarter
+            first, *rest = self.dres0
+            cost0 = first(quarter)
+            del quarter  # the widest volume goes after the stem's first layer
+            for layer in rest:
+                cost0 = layer(cost0)
             cost0 = sum_into(self.dres1(cost0), cost0)
-            combined = self.combine1(cost0, eighth, sixteenth)
-            del eighth, sixteenth
             out0 = self.classif0(cost0)
+            handed_over = [cost0]
             del cost0
-            cost1 = self.dres2(combined)
-            del combined
+            cost1 = self.dres2([self.combine1(handed_over, eighth, sixteenth)])
+            del eighth, sixteenth
             out1 = self.classif1(cost1)
-            cost2 = self.dres3(cost1)
+            handed_over = [cost1]
             del cost1
-            return out0, out1, self.classif2(cost2)
+            return out0, out1, self.classif2(self.dres3(handed_over))
 
         modules = [self.dres0, self.dres1, self.combine1, self.dres2, self.dres3,
                    self.classif0, self.classif1, self.classif2]

@@ -2,6 +2,7 @@
 handed over in lists, in-place residual sums."""
 
 import doctest
+import weakref
 
 import pytest
 import torch
@@ -11,6 +12,7 @@ from backbones.common import banded, memory
 from backbones.common.banded import conv3x3_in_bands
 from backbones.common.layers import residual_unit, sum_into
 from backbones.common.memory import release_freed_heap
+from backbones.pcwnet.aggregation import Hourglass
 from backbones.pcwnet.refinement import RefinementNet
 from backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
 from backbones.sttr.tokenizer import DoubleConv, TransitionUp
@@ -124,6 +126,22 @@ def test_transition_up_row_source_gives_the_cropped_upsampled_rows(scale: int) -
         rows = up.row_source(x, skip)
         for low, high in [(0, 3), (2, 9), (7 * scale - 4, 7 * scale)]:
             torch.testing.assert_close(rows(low, high), expected[:, :, low:high], rtol=1e-6, atol=1e-6)
+
+
+def test_hourglass_frees_a_handed_over_volume_before_its_decoder_and_computes_the_same() -> None:
+    block = Hourglass(4).eval()
+    volume = torch.randn(1, 4, 8, 8, 8)
+    with torch.no_grad():
+        expected = block(volume.clone())
+        alive = weakref.ref(volume)
+        seen: list[bool] = []
+        hook = block.conv6.register_forward_pre_hook(lambda module, args: seen.append(alive() is not None))
+        handed_over = [volume]
+        del volume
+        out = block(handed_over)
+        hook.remove()
+    assert handed_over == [] and seen == [False] and alive() is None
+    assert torch.equal(out, expected)
 
 
 def test_heap_release_leaves_tensors_intact_and_skips_training() -> None:
