@@ -127,6 +127,18 @@ def instrument_evidential_parts(model: nn.Module, loss: nn.Module | None) -> Sec
 # ----------------------------------------------------------------------------- one configuration
 
 
+def direct_conv_flops() -> dict[Any, Any]:
+    """FLOP formulas for the convolution that the model calls directly (``aten.mkldnn_convolution``,
+    see ``backbones.common.layers.conv3d_inference``), which the counter's registry only knows as
+    ``aten.convolution``."""
+    from torch.utils.flop_counter import conv_flop_count
+
+    def mkldnn_convolution(x_shape, w_shape, *_args, out_shape=None, **_kwargs) -> int:
+        return conv_flop_count(x_shape, w_shape, out_shape, transposed=False)
+
+    return {torch.ops.aten.mkldnn_convolution: mkldnn_convolution}
+
+
 def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     """Build, warm up and time one configuration in this process; returns the measurement."""
     from torch.utils.flop_counter import FlopCounterMode
@@ -173,7 +185,7 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     sgemm_rates.append(sgemm_gflops(args.threads))
     # FLOPs last, in one more run: the counter's dispatch keeps tensors alive longer and would raise
     # the peak RSS measured above (by 0.09 GB at 256×512 when it ran first).
-    counter = FlopCounterMode(display=False)
+    counter = FlopCounterMode(display=False, custom_mapping=direct_conv_flops())
     with counter, native.switched_off():  # the counter sees PyTorch operations only; same arithmetic
         once()
     median = statistics.median(walls)
