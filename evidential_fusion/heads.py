@@ -246,22 +246,25 @@ class CostVolumeNIGHead(nn.Module):
         device = volume.device
         # Along disparity everything is a matrix product: the resize is R (K×D), and δ and the
         # projection q = Rᵀp are the rows of one (1+D)×K matrix [k; Rᵀ] applied to p.
-        resize = _resize_matrix(linear_resize_indices(depth, self.max_disp, device), depth, self.max_disp,
-                                volume.dtype)  # (K, D)
+        index = linear_resize_indices(depth, self.max_disp, device)
+        resize = _resize_matrix(index, depth, self.max_disp, volume.dtype)  # (K, D)
         readout = torch.cat((torch.arange(self.max_disp, dtype=volume.dtype, device=device)[None], resize.t()))
         deltas, logits = [], []
         for rows, chunk in self._row_chunks(volume, out_h, out_w):  # (B, 4, D, r, w)
             if out_w != width:  # the fast 1-D kernel along the last axis
                 flat = chunk.reshape(batch * 4 * depth, rows, width)
                 chunk = F.interpolate(flat, size=out_w, mode="linear", align_corners=True)
-            delta, logit = self._readout(chunk.reshape(batch, 4, depth, -1), resize, readout)  # r·W pixels
+            delta, logit = self._readout(chunk.reshape(batch, 4, depth, -1), index, resize, readout)  # r·W px
             deltas.append(delta.unflatten(-1, (rows, out_w)))
             logits.append(logit.unflatten(-1, (rows, out_w)))
         return torch.cat(deltas, dim=1), torch.cat(logits, dim=2)
 
-    def _readout(self, chunk: Tensor, resize: Tensor, readout: Tensor) -> tuple[Tensor, Tensor]:
-        """Inference readout of P pixels: chunk (B, 4, D, P) → δ (B, P) and logits (B, 3, P), with the
-        resize matrix R (K, D) and [k; Rᵀ] (1 + D, K). A subclass may compute the same faster."""
+    def _readout(
+        self, chunk: Tensor, index: tuple[Tensor, Tensor, Tensor], resize: Tensor, readout: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Inference readout of P pixels: chunk (B, 4, D, P) → δ (B, P) and logits (B, 3, P). The
+        disparity resize comes as its (i0, i1, λ) ``index``, as the matrix R (K, D) and as [k; Rᵀ]
+        (1 + D, K); this form uses the matrices, a subclass may compute the same faster."""
         cost = chunk[:, 0].transpose(1, 2)  # pixel-major (B, P, D): the softmax runs along memory
         cost = torch.matmul(cost, resize.t()) if self.max_disp != chunk.shape[2] else cost
         prob = torch.softmax(cost, dim=-1)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from torch import Tensor
 
-from evidential_fusion.heads import CostVolumeNIGHead, linear_resize_indices
+from evidential_fusion.heads import CostVolumeNIGHead
 
 from . import native
 
@@ -30,7 +30,8 @@ class FusedCostVolumeNIGHead(CostVolumeNIGHead):
         (True, True)
     """
 
-    def _readout(self, chunk: Tensor, resize: Tensor, readout: Tensor) -> tuple[Tensor, Tensor]:
-        index = linear_resize_indices(chunk.shape[2], self.max_disp, chunk.device)
+    def _readout(
+        self, chunk: Tensor, index: tuple[Tensor, Tensor, Tensor], resize: Tensor, readout: Tensor
+    ) -> tuple[Tensor, Tensor]:
         fused = native.disparity_regression(chunk, index)
-        return super()._readout(chunk, resize, readout) if fused is None else fused
+        return super()._readout(chunk, index, resize, readout) if fused is None else fused
