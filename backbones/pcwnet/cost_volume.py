@@ -46,8 +46,8 @@ def matching_volume(
     batch, _, height, width = left_correlation.shape
     concat_channels = left_concat.shape[1]
     shape = (batch, num_groups + 2 * concat_channels, num_disparities, height, width)
-    like = left_correlation
-    volume = torch.empty(shape, dtype=like.dtype, device=like.device, memory_format=memory_format).zero_()
+    dtype, device = left_correlation.dtype, left_correlation.device
+    volume = torch.empty(shape, dtype=dtype, device=device, memory_format=memory_format).zero_()
     groupwise_correlation_volume(
         left_correlation, right_correlation, num_disparities, num_groups, out=volume[:, :num_groups]
     )

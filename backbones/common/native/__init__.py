@@ -155,6 +155,7 @@ def row_attention(q: Tensor, k: Tensor, v: Tensor, tables: Sequence[Tensor] | No
     if out.numel() == 0:
         return out
     by_head = out.permute(2, 0, 1, 3)
+    lib = library()
     if tables is None:
         k_table_t = q_table_t = None
     else:
@@ -162,10 +163,9 @@ def row_attention(q: Tensor, k: Tensor, v: Tensor, tables: Sequence[Tensor] | No
         if q_table.shape != (2 * width - 1, heads, dim) or k_table.shape != q_table.shape:
             raise ValueError(f"positional tables must be (2W−1, heads, d) = {(2 * width - 1, heads, dim)}")
         # (heads, d, columns): offsets contiguous, then the zero columns the kernel's last tile reads
-        pad = library().ef_row_attention_table_columns(width) - (2 * width - 1)
+        pad = lib.ef_row_attention_table_columns(width) - (2 * width - 1)
         k_table_t = F.pad(k_table.permute(1, 2, 0), (0, pad))
         q_table_t = F.pad(q_table.permute(1, 2, 0), (0, pad))
-    lib = library()
     strides = [_strides(t) for t in (q, k, v, by_head)]
     tables_ptr = [None, None] if tables is None else [k_table_t.data_ptr(), q_table_t.data_ptr()]
     per_thread = -(-lib.ef_row_attention_scratch(width, dim) // 16) * 16  # whole 64-byte lines per thread
