@@ -62,13 +62,16 @@ class PairBatchNorm2d(nn.Module):
         return out.view(x.shape)
 
     def _normalise_in_place(self, x: Tensor, pairs: int) -> Tensor:
-        """x·s + t in place, s = weight/√(var+ε) and t = bias − mean·s from each pair's statistics
-        (batch norm's own statistics kernel, on the same (2, B·C, H, W) view as :meth:`forward`)."""
+        """Batch norm's own training-mode kernel on the same (2, B·C, H, W) view as :meth:`forward`,
+        written over its input, so bit-identical to the out-of-place path (it gathers the statistics
+        before transforming element by element); an ulp off there can flip STTR's disparity mode."""
         per_pair = x.view(2, pairs * self.num_features, *x.shape[2:])
-        mean, var = torch.batch_norm_update_stats(per_pair, None, None, 0.0)
-        scale = self.weight.repeat(pairs) * torch.rsqrt(var + self.eps)
-        shift = self.bias.repeat(pairs) - mean * scale
-        torch.addcmul(shift.view(1, -1, 1, 1), per_pair, scale.view(1, -1, 1, 1), out=per_pair)
+        # the kernel keeps its statistics in the parameters' dtype (float32 for a bf16 input under autocast)
+        statistics = self.weight.new_empty(pairs * self.num_features), self.weight.new_empty(pairs * self.num_features)
+        torch.ops.aten.native_batch_norm.out(
+            per_pair, self.weight.repeat(pairs), self.bias.repeat(pairs), None, None, True, 0.0, self.eps,
+            out=per_pair, save_mean=statistics[0], save_invstd=statistics[1],
+        )
         return x
 
     def extra_repr(self) -> str:

@@ -390,22 +390,24 @@ def test_low_res_disparity_window_and_occlusion():
 
 
 @pytest.mark.parametrize("pairs", [1, 3])
-def test_in_place_pair_batch_norm_matches_the_batch_norm(pairs):
+def test_in_place_pair_batch_norm_is_the_batch_norm_bit_for_bit(pairs):
+    """Bit for bit, not merely close: an ulp of difference flips STTR's disparity mode at a few pixels
+    of the official fixtures (a recomposed x·s + t differed so, once oneDNN ran its AVX2 kernels)."""
     torch.manual_seed(4)
     reference, in_place = PairBatchNorm2d(6), PairBatchNorm2d(6, inplace=True)
     with torch.no_grad():
         reference.weight.normal_()
         reference.bias.normal_()
     in_place.load_state_dict(reference.state_dict())
-    x = torch.randn(2 * pairs, 6, 9, 13) * 4 + 2
+    x = torch.randn(2 * pairs, 6, 19, 37) * 4 + 20  # an offset mean, where rounding differs most
     with torch.no_grad():
         expected = reference(x)
         overwritten = x.clone()
         assert in_place(overwritten) is overwritten
         cropped = x.clone()[..., 1:, 2:]  # not contiguous: normalised out of place, input untouched
         before = cropped.clone()
-        torch.testing.assert_close(in_place(cropped), reference(before), rtol=1e-5, atol=1e-5)
+        assert torch.equal(in_place(cropped), reference(cropped))
         assert torch.equal(cropped, before)
-    torch.testing.assert_close(overwritten, expected, rtol=1e-5, atol=1e-5)
+    assert torch.equal(overwritten, expected)
     x.requires_grad_(True)  # under autograd the input is left alone (the gradient needs it)
-    torch.testing.assert_close(in_place(x), expected, rtol=1e-5, atol=1e-5)
+    assert torch.equal(in_place(x), expected)
