@@ -146,7 +146,7 @@ def test_a_failed_build_falls_back_with_one_line(tmp_path, monkeypatch, capsys) 
     try:
         assert build.library() is None
         lines = capsys.readouterr().err.strip().splitlines()
-        assert len(lines) == 2 and "compiling" in lines[0] and "PyTorch kernels" in lines[1]
+        assert len(lines) == 1 and "could not be built" in lines[0] and "PyTorch kernels" in lines[0]
         assert not list((tmp_path / "native").glob("*.so"))  # nothing half-written is left
     finally:
         build.library.cache_clear()
@@ -159,11 +159,12 @@ def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) 
                          capture_output=True, text=True, check=True)
     assert off.stdout.strip() == "False" and off.stderr == ""
     first = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    (built,) = (tmp_path / "native").glob("kernels-*.so")
+    stamp = built.stat().st_mtime_ns
     second = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
     assert first.stdout.strip() == second.stdout.strip() == "True"
-    assert first.stderr.count("\n") == 1 and "compiling" in first.stderr
-    assert second.stderr == ""  # loaded from the cache, silently
-    assert len(list((tmp_path / "native").glob("kernels-*.so"))) == 1
+    assert first.stderr == second.stderr == ""  # built silently, then loaded from the cache
+    assert [built] == list((tmp_path / "native").glob("kernels-*.so")) and built.stat().st_mtime_ns == stamp
 
 
 @pytest.mark.parametrize(("batch", "depth", "max_disp", "height", "width", "size"),

@@ -3,9 +3,10 @@
 The library is built with the system C compiler (``$CC``, else ``cc`` or ``gcc``) for this CPU
 (``-march=native``) and cached under ``$EVIDENTIAL_FUSION_CACHE`` (default
 ``~/.cache/evidential_fusion``)/``native``, keyed by the source, the flags, the compiler and the CPU,
-so a changed kernel or another machine gets its own build. The first build prints one line on stderr
-and takes about a second; a build that cannot run (no compiler, a read-only cache) prints one line and
-leaves the PyTorch kernels in use. ``EVIDENTIAL_FUSION_NATIVE=0`` turns the native kernels off.
+so a changed kernel or another machine gets its own build. The first build takes about a second and
+prints nothing, so a command's own output (one line for a bad input) stays as it is; a build that cannot
+run (no compiler, a read-only cache) prints one line and leaves the PyTorch kernels in use.
+``EVIDENTIAL_FUSION_NATIVE=0`` turns the native kernels off.
 """
 
 from __future__ import annotations
@@ -98,7 +99,6 @@ def library() -> ctypes.CDLL | None:
     try:
         path = _library_path(compiler)
         if not path.exists():
-            _note(f"compiling the CPU kernels once for this machine (cached in {path.parent})")
             _compile(compiler, path)
         return _declare(ctypes.CDLL(str(path)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
