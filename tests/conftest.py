@@ -8,7 +8,31 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
 import pytest
+
+_FAILED = pytest.StashKey[bool]()
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    report = yield
+    if report.failed:
+        item.stash[_FAILED] = True
+    return report
+
+
+@pytest.fixture
+def tmp_path(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Path]:
+    """pytest's ``tmp_path``, emptied as soon as its test has passed (a failed test's folder stays for
+    inspection). The suite writes about 1 GB of checkpoints and images in all; kept until the session
+    ends, that filled a CI machine's disk and turned every later test into an error."""
+    yield tmp_path
+    if not request.node.stash.get(_FAILED, False):
+        shutil.rmtree(tmp_path, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

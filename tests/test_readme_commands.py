@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -104,10 +106,11 @@ def _shell(command: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     folder = tmp_path_factory.mktemp("readme")
     _prepare(folder)
-    return folder
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)  # about 0.4 GB of checkpoints
 
 
 RUN_ORDER = sorted(REDUCED, key=lambda c: ORDER.index(c) if c in ORDER else -1)

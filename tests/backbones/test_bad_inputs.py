@@ -8,11 +8,13 @@ inputs" table is rendered from these cases and their real answers:
 from __future__ import annotations
 
 import re
+import shutil
 import struct
 import subprocess
 import sys
 import time
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -178,8 +180,10 @@ def readme_table() -> str:
 
 
 @pytest.fixture(scope="module")
-def workspace(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_workspace(tmp_path_factory.mktemp("bad_inputs"))
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    folder = make_workspace(tmp_path_factory.mktemp("bad_inputs"))
+    yield folder
+    shutil.rmtree(folder, ignore_errors=True)
 
 
 def test_each_bad_input_is_answered_in_one_line_and_the_readme_table_is_true(workspace, capsys, monkeypatch):
