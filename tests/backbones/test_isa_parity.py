@@ -1,0 +1,32 @@
+"""Official parity on the CPU kernels of another instruction set than this machine's.
+
+oneDNN and PyTorch pick their kernels by CPU (AVX-512 here, AVX2 on many CI machines), and their float
+rounding differs between kernels. STTR's disparity mode is a discrete choice that an ulp can flip, so
+an arithmetic that matches the official fixtures on one instruction set need not on another (a
+recomposed in-place batch norm once passed on AVX-512 and failed on AVX2). The parity
+tests are rerun in a fresh process capped at AVX2, where both libraries read the cap at start-up.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PARITY_TESTS = (
+    "tests/backbones/test_elfnet.py::test_official_outputs_with_and_without_ground_truth",
+    "tests/backbones/test_sttr.py::test_official_parity_with_and_without_ground_truth",
+)
+
+
+def test_official_parity_holds_on_avx2_kernels():
+    capped = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"} if platform.machine() in (
+        "x86_64", "AMD64") else {}
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-q", *PARITY_TESTS],
+        cwd=ROOT, env={**os.environ, **capped}, capture_output=True, text=True, timeout=600,
+    )
+    assert done.returncode == 0, done.stdout[-3000:]
