@@ -184,7 +184,7 @@ class ConvBN(nn.Sequential):
             bias = bias + conv.bias * scale
         if isinstance(conv, nn.ConvTranspose3d):  # weight (C_in, C_out, k, k, k)
             weight = conv.weight * scale.view(1, -1, 1, 1, 1)
-            out = F.conv_transpose3d(
+            out = conv_transpose3d_inference(
                 x, weight, bias, conv.stride, conv.padding, conv.output_padding, conv.groups, conv.dilation
             )
             # PyTorch's own transposed conv (small volumes) returns the default layout: restore the
@@ -211,6 +211,28 @@ def conv3d_inference(x: Tensor, weight: Tensor, bias: Tensor | None, stride: tup
     if _channels_last_3d(x) and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled():
         return torch.mkldnn_convolution(x, weight, bias, padding, stride, dilation, groups)
     return F.conv3d(x, weight, bias, stride, padding, dilation, groups)
+
+
+# PyTorch 2.13 runs a batch-1 3-D (transposed) convolution whose N·C·D·H is at most this in its own
+# unfold-based kernel rather than in oneDNN (see conv3d_inference)
+SMALL_VOLUME_ELEMENTS = 20480
+
+
+def conv_transpose3d_inference(x: Tensor, weight: Tensor, bias: Tensor | None, stride: tuple[int, ...],
+                               padding: tuple[int, ...], output_padding: tuple[int, ...], groups: int,
+                               dilation: tuple[int, ...]) -> Tensor:
+    """``F.conv_transpose3d`` that sends a small float32 CPU inference volume to oneDNN.
+
+    PyTorch's unfold-based kernel, which it picks for small batch-1 volumes, is slower there than
+    oneDNN; an input in oneDNN's own layout makes PyTorch take oneDNN (the result comes back in the
+    default layout). Larger volumes already go to oneDNN in their own layout, where that detour would
+    cost more than it saves. Shapes: (B, C_in, D, H, W) → (B, C_out, D', H', W').
+    """
+    small = x.shape[0] == 1 and x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3] <= SMALL_VOLUME_ELEMENTS
+    if small and x.device.type == "cpu" and x.dtype == weight.dtype == torch.float32 and not torch.is_grad_enabled():
+        return F.conv_transpose3d(x.to_mkldnn(), weight, bias, stride, padding, output_padding, groups,
+                                  dilation).to_dense()
+    return F.conv_transpose3d(x, weight, bias, stride, padding, output_padding, groups, dilation)
 
 
 def conv_bn_2d(

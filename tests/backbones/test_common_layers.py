@@ -100,6 +100,21 @@ def test_channels_last_3d_inference_conv_is_the_float64_conv_and_keeps_the_layou
     torch.testing.assert_close(default.double(), expected, rtol=1e-5, atol=1e-5 * expected.abs().max().item())
 
 
+@pytest.mark.parametrize(("batch", "channels", "size"), [(1, 16, (6, 4, 8)), (2, 16, (6, 4, 8)), (1, 8, (40, 70, 9))])
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last_3d])
+def test_transposed_3d_inference_conv_is_the_float64_conv(batch, channels, size, memory_format) -> None:
+    """Small batch-1 volumes (through oneDNN's layout), batch 2 and a volume above the small-volume
+    threshold (PyTorch's own choice), against the float64 transposed convolution."""
+    torch.manual_seed(5)
+    x = torch.randn(batch, channels, *size).contiguous(memory_format=memory_format)
+    weight, bias = torch.randn(channels, 4, 3, 3, 3) * 0.1, torch.randn(4)
+    with torch.no_grad():
+        out = layers.conv_transpose3d_inference(x, weight, bias, (2, 2, 2), (1, 1, 1), (1, 1, 1), 1, (1, 1, 1))
+    expected = F.conv_transpose3d(x.double(), weight.double(), bias.double(), 2, 1, 1)
+    assert out.shape == expected.shape
+    torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-5)
+
+
 def test_folded_transposed_conv_bn_returns_the_layout_it_was_given() -> None:
     block = layers.upconv_bn_3d(8, 4).eval()
     torch.nn.init.uniform_(block[1].running_var, 0.5, 2.0)
