@@ -15,7 +15,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-BAND_ROWS = 32
+BAND_PIXELS = 8192  # pixels per band and image (32 rows at width 256, 16 at 512): its temporary copies scale with it
+
+
+def band_rows(width: int) -> int:
+    """Output rows per band for a map ``width`` pixels wide: about :data:`BAND_PIXELS` pixels, at least 8.
+
+    Example:
+        >>> band_rows(256), band_rows(512), band_rows(4000)
+        (32, 16, 8)
+    """
+    return max(8, BAND_PIXELS // max(width, 1))
 
 
 RowSource = Callable[[int, int], Tensor]
@@ -23,7 +33,7 @@ RowSource = Callable[[int, int], Tensor]
 
 
 def conv3x3_in_bands(parts: Sequence[Tensor | RowSource], conv: nn.Conv2d, out: Tensor | None = None,
-                     rows: int = BAND_ROWS) -> Tensor:
+                     rows: int | None = None) -> Tensor:
     """``conv(torch.cat(parts, dim=1))`` for a 3×3, stride-1, padding-1, undilated, ungrouped ``conv``.
 
     Args:
@@ -32,7 +42,7 @@ def conv3x3_in_bands(parts: Sequence[Tensor | RowSource], conv: nn.Conv2d, out: 
         conv: the convolution (its weight and bias are used).
         out: where to write the (B, C_out, H, W) result; may be ``parts[0]`` itself when it is the only
             part and has C_out channels (then it is overwritten in place, one band behind the reads).
-        rows: output rows per band.
+        rows: output rows per band (default :func:`band_rows` of the width).
     Returns:
         ``out`` (a new tensor when not given).
 
@@ -53,6 +63,7 @@ def conv3x3_in_bands(parts: Sequence[Tensor | RowSource], conv: nn.Conv2d, out: 
     if reference is None:
         raise ValueError("conv3x3_in_bands needs at least one tensor among its parts (for the batch and size)")
     batch, _, height, width = reference.shape
+    rows = band_rows(width) if rows is None else rows
     in_place = out is not None and len(parts) == 1 and out is parts[0]
     if out is None:
         out = reference.new_empty(batch, conv.out_channels, height, width)

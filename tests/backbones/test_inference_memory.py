@@ -20,11 +20,11 @@ from backbones.sttr.tokenizer import DoubleConv, TransitionUp
 
 def test_the_example_runs() -> None:
     result = doctest.testmod(banded)
-    assert result.attempted >= 4 and result.failed == 0
+    assert result.attempted >= 5 and result.failed == 0
 
 
 @pytest.mark.parametrize("height", [1, 2, 33])
-@pytest.mark.parametrize("rows", [1, 7, 32, 100])
+@pytest.mark.parametrize("rows", [1, 7, 32, 100, None])
 def test_banded_convolution_of_concatenated_parts_is_the_full_one(height: int, rows: int) -> None:
     conv = nn.Conv2d(7, 5, 3, padding=1)
     parts = [torch.randn(2, 4, height, 11), torch.randn(2, 3, height, 11)]
