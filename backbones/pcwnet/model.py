@@ -177,10 +177,9 @@ class PCWNetBranch(nn.Module):
             left_full = F.interpolate(left_quarter, size=size, mode="bilinear", align_corners=True)
             right_full = F.interpolate(right_quarter, size=size, mode="bilinear", align_corners=True)
             delta = delta.unsqueeze(1)
-            features = refinement_input(left_full, right_full, delta, self.dispupsample(delta))
+            layout = torch.channels_last if use_channels_last(self.training, left_full) else torch.contiguous_format
+            features = refinement_input(left_full, right_full, delta, self.dispupsample(delta), layout)
             del left_full, right_full
-            if use_channels_last(self.training, features):
-                features = features.contiguous(memory_format=torch.channels_last)
             handed_over = [features]  # emptied by the net: the input is freed after its first layer
             del features
             return self.refinenet3(handed_over)[:, 0]

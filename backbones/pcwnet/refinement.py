@@ -46,7 +46,11 @@ def warp_to_left(right: Tensor, disparity: Tensor) -> Tensor:
 
 
 def refinement_input(
-    left_features: Tensor, right_features: Tensor, disparity: Tensor, disparity_embedding: Tensor
+    left_features: Tensor,
+    right_features: Tensor,
+    disparity: Tensor,
+    disparity_embedding: Tensor,
+    memory_format: torch.memory_format = torch.contiguous_format,
 ) -> Tensor:
     """Assemble the refinement net's input.
 
@@ -54,13 +58,24 @@ def refinement_input(
         left_features, right_features: (B, 32, H, W) full-resolution refinement features.
         disparity: (B, 1, H, W) the fused disparity δ.
         disparity_embedding: (B, 32, H, W) a learnt embedding of δ.
+        memory_format: the layout of the result; without autograd the parts are written straight into
+            it (no default-layout map and copy beside it).
 
     Returns:
         (B, 146, H, W): [left − warped right, left, embedding, δ, correlation(left, warped right)].
     """
     warped = warp_to_left(right_features, disparity)
     correlation = refinement_correlation(left_features, warped, CORRELATION_RADIUS)
-    return torch.cat((left_features - warped, left_features, disparity_embedding, disparity, correlation), 1)
+    parts = (left_features - warped, left_features, disparity_embedding, disparity, correlation)
+    del warped
+    if memory_format == torch.contiguous_format:
+        return torch.cat(parts, 1)
+    if torch.is_grad_enabled():  # cat(out=...) does not record gradients
+        return torch.cat(parts, 1).contiguous(memory_format=memory_format)
+    batch, _, height, width = left_features.shape
+    out = torch.empty(batch, sum(part.shape[1] for part in parts), height, width, dtype=left_features.dtype,
+                      device=left_features.device, memory_format=memory_format)
+    return torch.cat(parts, 1, out=out)
 
 
 REFINE_WIDTHS = (128, 96, 64, 32)  # the official widths of conv1-4, conv5, conv6 and conv7

@@ -16,7 +16,7 @@ from backbones.elfnet.reference_weights import load_manifest, make_reference_sta
 from backbones.pcwnet import PCWNetBranch, build_pcwnet, checkpointing
 from backbones.pcwnet.cost_volume import matching_volume, refinement_correlation
 from backbones.pcwnet.model import fuse_stages
-from backbones.pcwnet.refinement import warp_to_left
+from backbones.pcwnet.refinement import refinement_input, warp_to_left
 from evidential_fusion import NIG, BranchOutput, EvidentialLoss, StereoInputError, create_backbone
 
 NIG_NAMES = ("delta", "gamma", "alpha", "beta")
@@ -324,3 +324,21 @@ def test_warp_matches_a_direct_bilinear_sampler():
             expected[b, :, y, x] = value
     torch.testing.assert_close(warped, expected.float(), rtol=1e-5, atol=1e-5)
     assert (warped[:, :, 0] == 0).all()  # the top row's footprint is half outside the image
+
+
+def test_refinement_input_written_channels_last_is_the_concatenation():
+    """Without autograd the parts go straight into a channels-last map: bit-equal to the default-layout
+    concatenation; with autograd the same values, and gradients still flow."""
+    torch.manual_seed(6)
+    left, right, embedding = torch.randn(2, 32, 9, 60), torch.randn(2, 32, 9, 60), torch.randn(2, 32, 9, 60)
+    delta = torch.rand(2, 1, 9, 60) * 20
+    plain = refinement_input(left, right, delta, embedding)
+    with torch.no_grad():
+        direct = refinement_input(left, right, delta, embedding, torch.channels_last)
+    assert direct.is_contiguous(memory_format=torch.channels_last) and not direct.is_contiguous()
+    assert torch.equal(direct, plain)
+    embedding.requires_grad_(True)
+    recorded = refinement_input(left, right, delta, embedding, torch.channels_last)
+    assert recorded.is_contiguous(memory_format=torch.channels_last) and torch.equal(recorded, plain)
+    recorded.sum().backward()
+    assert torch.equal(embedding.grad, torch.ones_like(embedding))
