@@ -228,7 +228,7 @@ def conv_transpose3d_inference(x: Tensor, weight: Tensor, bias: Tensor | None, s
     default layout). Larger volumes already go to oneDNN in their own layout, where that detour would
     cost more than it saves. Shapes: (B, C_in, D, H, W) → (B, C_out, D', H', W').
     """
-    small = x.shape[0] == 1 and x.shape[0] * x.shape[1] * x.shape[2] * x.shape[3] <= SMALL_VOLUME_ELEMENTS
+    small = x.shape[0] == 1 and x.shape[1] * x.shape[2] * x.shape[3] <= SMALL_VOLUME_ELEMENTS
     if small and x.device.type == "cpu" and x.dtype == weight.dtype == torch.float32 and not torch.is_grad_enabled():
         return F.conv_transpose3d(x.to_mkldnn(), weight, bias, stride, padding, output_padding, groups,
                                   dilation).to_dense()
