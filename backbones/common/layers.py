@@ -15,7 +15,7 @@ statistics, so every sample of a batch gets its batch-of-one result.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -211,6 +211,28 @@ def conv3d_inference(x: Tensor, weight: Tensor, bias: Tensor | None, stride: tup
     if _channels_last_3d(x) and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled():
         return torch.mkldnn_convolution(x, weight, bias, padding, stride, dilation, groups)
     return F.conv3d(x, weight, bias, stride, padding, dilation, groups)
+
+
+def cat_channels(parts: Sequence[Tensor], layout: torch.memory_format) -> Tensor:
+    """``torch.cat(parts, dim=1)`` written in ``layout``: without autograd straight into a tensor of that
+    layout (no default-layout concatenation and copy beside it; cat alone would also pick the default
+    layout when a one-channel part makes the inputs' layouts ambiguous), with autograd as cat then a
+    layout copy (``cat(out=...)`` records no gradient). (B, C_k, *S) parts → (B, ΣC_k, *S).
+
+    Example:
+        >>> parts = [torch.randn(1, 1, 4, 5), torch.randn(1, 3, 4, 5)]
+        >>> joined = cat_channels(parts, torch.channels_last)
+        >>> joined.is_contiguous(memory_format=torch.channels_last), torch.equal(joined, torch.cat(parts, 1))
+        (True, True)
+    """
+    if layout == torch.contiguous_format:
+        return torch.cat(parts, dim=1)
+    if torch.is_grad_enabled():
+        return torch.cat(parts, dim=1).contiguous(memory_format=layout)
+    first = parts[0]
+    shape = (first.shape[0], sum(part.shape[1] for part in parts), *first.shape[2:])
+    out = torch.empty(shape, dtype=first.dtype, device=first.device, memory_format=layout)
+    return torch.cat(parts, dim=1, out=out)
 
 
 # PyTorch 2.13 runs a batch-1 3-D (transposed) convolution whose N·C·D·H is at most this in its own

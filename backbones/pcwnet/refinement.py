@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.layers import conv_bn_2d, residual_stage, with_activation
+from backbones.common.layers import cat_channels, conv_bn_2d, residual_stage, with_activation
 
 from .cost_volume import refinement_correlation
 from .features import REFINE_CHANNELS
@@ -58,8 +58,7 @@ def refinement_input(
         left_features, right_features: (B, 32, H, W) full-resolution refinement features.
         disparity: (B, 1, H, W) the fused disparity δ.
         disparity_embedding: (B, 32, H, W) a learnt embedding of δ.
-        memory_format: the layout of the result; without autograd the parts are written straight into
-            it (no default-layout map and copy beside it).
+        memory_format: the layout of the result (see :func:`~backbones.common.layers.cat_channels`).
 
     Returns:
         (B, 146, H, W): [left − warped right, left, embedding, δ, correlation(left, warped right)].
@@ -68,14 +67,7 @@ def refinement_input(
     correlation = refinement_correlation(left_features, warped, CORRELATION_RADIUS)
     parts = (left_features - warped, left_features, disparity_embedding, disparity, correlation)
     del warped
-    if memory_format == torch.contiguous_format:
-        return torch.cat(parts, 1)
-    if torch.is_grad_enabled():  # cat(out=...) does not record gradients
-        return torch.cat(parts, 1).contiguous(memory_format=memory_format)
-    batch, _, height, width = left_features.shape
-    out = torch.empty(batch, sum(part.shape[1] for part in parts), height, width, dtype=left_features.dtype,
-                      device=left_features.device, memory_format=memory_format)
-    return torch.cat(parts, 1, out=out)
+    return cat_channels(parts, memory_format)
 
 
 REFINE_WIDTHS = (128, 96, 64, 32)  # the official widths of conv1-4, conv5, conv6 and conv7

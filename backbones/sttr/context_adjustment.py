@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ..common.layers import cat_channels
 from .layers import WeightNormConv2d, conv3x3, paired_conv_stack
 
 
@@ -61,14 +62,3 @@ def _inference_layout(x: Tensor) -> torch.memory_format:
 def _layout_of(x: Tensor) -> torch.memory_format:
     channels_last = x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
     return torch.channels_last if channels_last else torch.contiguous_format
-
-
-def cat_channels(parts: list[Tensor], layout: torch.memory_format) -> Tensor:
-    """``torch.cat(parts, dim=1)`` written in ``layout`` (cat alone would pick the default layout when
-    a one-channel part makes the inputs' layouts ambiguous)."""
-    if layout == torch.contiguous_format:
-        return torch.cat(parts, dim=1)
-    first = parts[0]
-    shape = (first.shape[0], sum(part.shape[1] for part in parts), *first.shape[2:])
-    out = torch.empty(shape, dtype=first.dtype, device=first.device, memory_format=layout)
-    return torch.cat(parts, dim=1, out=out)

@@ -1,5 +1,7 @@
 """The shared Mish: the inference formula against torch's Mish, and the autograd path unchanged."""
 
+import doctest
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -98,6 +100,11 @@ def test_channels_last_3d_inference_conv_is_the_float64_conv_and_keeps_the_layou
     assert out.is_contiguous(memory_format=torch.channels_last_3d) and default.is_contiguous()
     torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-5 * expected.abs().max().item())
     torch.testing.assert_close(default.double(), expected, rtol=1e-5, atol=1e-5 * expected.abs().max().item())
+
+
+def test_the_examples_run() -> None:
+    result = doctest.testmod(layers)
+    assert result.attempted >= 8 and result.failed == 0
 
 
 @pytest.mark.parametrize(("batch", "channels", "size"), [(1, 16, (6, 4, 8)), (2, 16, (6, 4, 8)), (1, 8, (40, 70, 9))])
