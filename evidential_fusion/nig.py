@@ -35,6 +35,7 @@ from contextlib import contextmanager
 from dataclasses import FrozenInstanceError, dataclass, field
 from typing import Any, ClassVar, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.distributions import Chi2, Distribution, Gamma, constraints
@@ -442,8 +443,8 @@ class StudentTPredictive(_TorchStudentT):
     """Location-scale Student-t St(loc, scale², dof), element-wise: the predictive of a :class:`NIG`.
 
     A :class:`torch.distributions.StudentT` (``df`` is ``dof``) that adds the ``cdf`` and ``icdf``
-    torch lacks, computed with the regularised incomplete beta function (a continued fraction in
-    float64, accurate to ~1e-12) and a bisection plus Newton quantile; and :meth:`interval`. Note
+    torch lacks, computed by scipy (``scipy.special.stdtr``/``stdtrit``, float64 on the CPU, no
+    gradient; see :func:`standard_t_cdf`, :func:`standard_t_icdf`); and :meth:`interval`. Note
     the argument order (loc, scale, dof), not torch's (df, loc, scale). ``validate_args=None``
     follows the package switch (:func:`set_nig_validation`), as for :class:`NIG`. ``log_prob`` is
     torch's, in the input dtype; ``mean`` and ``variance`` are computed without host syncs
@@ -508,24 +509,20 @@ class StudentTPredictive(_TorchStudentT):
         return torch.where(self.df > 2, var, undefined)
 
     def cdf(self, value: Tensor) -> Tensor:
-        """P(Y ≤ value), via the regularised incomplete beta function I_x(ν/2, ½), x = ν/(ν+z²); in the
-        promoted dtype of loc and value."""
+        """P(Y ≤ value) = stdtr(ν, (value − loc)/scale) (scipy, float64, no gradient), in the promoted
+        dtype of loc and value, on loc's device."""
         value = torch.as_tensor(value, device=self.loc.device)
         if self._validate_args:
             self._validate_sample(value)
-        z = ((value - self.loc) / self.scale).double()
-        nu = self.df.double().expand(z.shape)
-        x = nu / (nu + z * z)
-        tail = 0.5 * _betainc(nu / 2, torch.full_like(nu, 0.5), x)
-        out = torch.where(z > 0, 1 - tail, tail)
-        return out.to(torch.promote_types(self.loc.dtype, value.dtype))
+        z = (value.double() - self.loc.double()) / self.scale.double()
+        return standard_t_cdf(z, self.df).to(torch.promote_types(self.loc.dtype, value.dtype))
 
     def icdf(self, value: Tensor | float) -> Tensor:
-        """Quantile function: the y with P(Y ≤ y) = value, for value in (0, 1); shape S, loc's dtype."""
+        """Quantile function: the y with P(Y ≤ y) = value (scipy's stdtrit, float64, no gradient); shape
+        S, loc's dtype. ``value`` must lie in [0, 1] (ValueError otherwise); 0 and 1 give −inf and +inf."""
         shape = torch.broadcast_shapes(self.loc.shape, torch.as_tensor(value).shape)
         p = torch.as_tensor(value, dtype=torch.float64, device=self.loc.device).expand(shape)
-        nu = self.df.double().expand(shape)
-        z = _student_t_standard_quantile(p, nu)
+        z = standard_t_icdf(p, self.df.expand(shape))
         return (self.loc + self.scale * z.to(self.loc.dtype)).to(self.loc.dtype)
 
     def interval(self, level: float) -> tuple[Tensor, Tensor]:
@@ -611,86 +608,62 @@ class UncertaintyDecomposition(nn.Module):
         return uncertainty_decomposition(nig)
 
 
-# --------------------------------------------------------------------------- special functions
-def _betainc(a: Tensor, b: Tensor, x: Tensor) -> Tensor:
-    """Regularised incomplete beta I_x(a, b) in float64, element-wise (broadcasting).
+# --------------------------------------------------------------------------- special functions (scipy)
+def _float64_numpy(t: Tensor) -> np.ndarray:
+    """``t`` as a float64 NumPy array on the CPU, outside autograd (scipy evaluates it)."""
+    return t.detach().to(device="cpu", dtype=torch.float64).numpy()
 
-    Lentz's modified continued fraction, using the symmetry I_x(a,b) = 1 − I_{1−x}(b,a) so that the
-    fraction converges fast; only the elements that have not converged yet are iterated further.
+
+def _check_probabilities(p: Tensor) -> None:
+    """Raise ValueError unless every element of ``p`` lies in [0, 1] (NaN included in the refusal)."""
+    bad = ~((p >= 0) & (p <= 1))
+    if bool(bad.any()):
+        raise ValueError(f"probability must be in [0, 1], got {float(p[bad].reshape(-1)[0])} "
+                         f"({int(bad.sum())} value(s) outside)")
+
+
+def standard_t_cdf(z: Tensor, dof: Tensor) -> Tensor:
+    """P(T ≤ z) of the standard Student-t T with ``dof`` degrees of freedom, by ``scipy.special.stdtr``.
+
+    Computed in float64 on the CPU without gradient; the result is float64 on ``z``'s device.
+    ``dof = inf`` gives the normal CDF; ``z = ±inf`` gives 0 and 1.
+
+    Shape: ``z`` and ``dof`` broadcast to one shape, that of the output.
+
+    Example:
+        >>> standard_t_cdf(torch.tensor([-1.0, 0.0, 1.0]), torch.tensor(1.0))  # Cauchy: ½ + atan(z)/π
+        tensor([0.2500, 0.5000, 0.7500], dtype=torch.float64)
     """
-    a, b, x = torch.broadcast_tensors(a.double(), b.double(), x.double().clamp(0.0, 1.0))
-    shape = x.shape
-    a, b, x = a.reshape(-1), b.reshape(-1), x.reshape(-1)
-    swap = x > (a + 1) / (a + b + 2)
-    aa = torch.where(swap, b, a)
-    bb = torch.where(swap, a, b)
-    xx = torch.where(swap, 1 - x, x)
-    log_front = (
-        torch.lgamma(aa + bb) - torch.lgamma(aa) - torch.lgamma(bb)
-        + aa * torch.log(xx.clamp_min(1e-300)) + bb * torch.log1p(-xx)
-    )
-    fraction = _lentz_fraction(aa, bb, xx)
-    result = torch.where(xx <= 0, torch.zeros_like(xx), torch.exp(log_front) * fraction / aa)
-    return torch.where(swap, 1 - result, result).reshape(shape)
+    from scipy.special import stdtr
+
+    z = torch.as_tensor(z)
+    z, dof = torch.broadcast_tensors(z, torch.as_tensor(dof, device=z.device))
+    return torch.from_numpy(stdtr(_float64_numpy(dof), _float64_numpy(z))).to(z.device)
 
 
-def _lentz_fraction(a: Tensor, b: Tensor, x: Tensor, max_terms: int = 400, tol: float = 1e-15) -> Tensor:
-    """The continued fraction of I_x(a, b) (flat float64 tensors), iterating only unconverged elements."""
-    tiny = 1e-300
+def standard_t_icdf(p: Tensor, dof: Tensor) -> Tensor:
+    """The z with P(T ≤ z) = p for the standard Student-t T with ``dof`` degrees of freedom, by
+    ``scipy.special.stdtrit`` on the lower tail (so that z(p) = −z(1−p) exactly).
 
-    def guard(t: Tensor) -> Tensor:
-        return torch.where(t.abs() < tiny, torch.full_like(t, tiny), t)
+    ``p`` must lie in [0, 1] (ValueError otherwise, NaN included); p = 0 and p = 1 give −inf and +inf.
+    Computed in float64 on the CPU without gradient; the result is float64 on ``p``'s device.
 
-    out = torch.empty_like(x)
-    active = torch.arange(x.numel(), device=x.device)
-    c = torch.ones_like(x)
-    d = 1 / guard(1 - (a + b) * x / (a + 1))
-    h = d.clone()
-    for m in range(1, max_terms + 1):
-        m2 = 2 * m
-        num = m * (b - m) * x / ((a + m2 - 1) * (a + m2))
-        d = 1 / guard(1 + num * d)
-        c = guard(1 + num / c)
-        h = h * d * c
-        num = -(a + m) * (a + b + m) * x / ((a + m2) * (a + m2 + 1))
-        d = 1 / guard(1 + num * d)
-        c = guard(1 + num / c)
-        step = d * c
-        h = h * step
-        done = (step - 1).abs() < tol
-        if bool(done.any()):
-            out[active[done]] = h[done]
-            keep = ~done
-            if not bool(keep.any()):
-                return out
-            active, a, b, x, c, d, h = (t[keep] for t in (active, a, b, x, c, d, h))
-    out[active] = h
-    return out
+    Shape: ``p`` and ``dof`` broadcast to one shape, that of the output.
 
+    Example:
+        >>> z = standard_t_icdf(torch.tensor([0.0, 0.75, 1.0]), torch.tensor(1.0))  # Cauchy: tan(π(p − ½))
+        >>> [round(v, 12) for v in z.tolist()]
+        [-inf, 1.0, inf]
+    """
+    from scipy.special import stdtrit
 
-def _student_t_standard_quantile(p: Tensor, nu: Tensor) -> Tensor:
-    """Standard Student-t quantile (float64) by bisection on the CDF followed by Newton polishing."""
-    upper_half = p >= 0.5
-    q = torch.where(upper_half, 1 - p, p)  # lower-tail probability in (0, 0.5]
-    # Solve 0.5·I_x(ν/2, ½) = q for x in (0, 1], then z = -sqrt(ν(1−x)/x) (lower tail).
-    lo = torch.zeros_like(q)
-    hi = torch.ones_like(q)
-    half = torch.full_like(q, 0.5)
-    for _ in range(60):
-        mid = (lo + hi) / 2
-        val = 0.5 * _betainc(nu / 2, half, mid)
-        go_up = val < q
-        lo = torch.where(go_up, mid, lo)
-        hi = torch.where(go_up, hi, mid)
-    x = (lo + hi) / 2
-    z = -torch.sqrt(nu * (1 - x) / x.clamp_min(1e-300))
-    # Newton steps on F(z) - q with the exact density, for full float64 accuracy.
-    for _ in range(3):
-        x = nu / (nu + z * z)
-        f = 0.5 * _betainc(nu / 2, half, x) - q
-        logpdf = (
-            torch.lgamma((nu + 1) / 2) - torch.lgamma(nu / 2) - 0.5 * torch.log(nu * math.pi)
-            - (nu + 1) / 2 * torch.log1p(z * z / nu)
-        )
-        z = z - f / torch.exp(logpdf)
-    return torch.where(upper_half, -z, z)
+    p = torch.as_tensor(p)
+    p, dof = torch.broadcast_tensors(p, torch.as_tensor(dof, device=p.device))
+    _check_probabilities(p)
+    p64, dof64 = _float64_numpy(p), _float64_numpy(dof)
+    lower = np.minimum(p64, 1 - p64)  # exact for p in [½, 1]
+    with np.errstate(invalid="ignore"):
+        z = stdtrit(dof64, lower)
+    z = np.where(lower == 0, -np.inf, z)  # stdtrit(ν, 0) is +inf in some scipy releases
+    z = np.where(p64 > 0.5, -z, z)
+    return torch.from_numpy(z).to(p.device)

@@ -212,3 +212,72 @@ def test_student_t_moments_in_every_regime_and_parameter_checks():
     with pytest.raises(ValueError, match="scale"):
         StudentTPredictive(torch.zeros(1), -torch.ones(1), torch.ones(1))
     assert StudentTPredictive(torch.zeros(1), -torch.ones(1), torch.ones(1), validate_args=False).scale.item() == -1
+
+
+def _closed_form_t(dof: float):
+    """(cdf, quantile) of the standard Student-t in closed form, ν=1 (Cauchy) or ν=2, written without
+    cancellation in the lower tail (F(z) for z < 0, and t(p) = −t(1 − p))."""
+    if dof == 1.0:  # F = ½ + atan(z)/π = atan(−1/z)/π for z < 0;  t(p) = tan(π(p − ½)) = −cot(πp)
+        def cdf(z):
+            return np.where(z < 0, np.arctan(-1 / np.minimum(z, -1e-300)) / np.pi, 0.5 + np.arctan(z) / np.pi)
+
+        def lower_quantile(p):
+            return -1 / np.tan(np.pi * p)
+    else:  # F = ½ + z/(2s) = 1/(s(s + |z|)) for z < 0, s = √(2 + z²);  t(p) = (2p − 1)/√(2p(1 − p))
+        def cdf(z):
+            s = np.sqrt(2 + z * z)
+            return np.where(z < 0, 1 / (s * (s + np.abs(z))), 0.5 + z / (2 * s))
+
+        def lower_quantile(p):
+            return (2 * p - 1) / np.sqrt(2 * p * (1 - p))
+
+    def quantile(p):
+        return np.where(p <= 0.5, lower_quantile(np.minimum(p, 0.5)), -lower_quantile(1 - np.maximum(p, 0.5)))
+
+    return cdf, quantile
+
+
+@pytest.mark.parametrize("dof", [1.0, 2.0])
+def test_student_t_cdf_and_icdf_match_closed_forms(dof):
+    cdf, quantile = _closed_form_t(dof)
+    loc, scale = 3.0, 1.5
+    t = StudentTPredictive(torch.tensor(loc, dtype=torch.float64), torch.tensor(scale, dtype=torch.float64),
+                           torch.tensor(dof, dtype=torch.float64))
+    p = np.array([1e-9, 1e-4, 0.01, 0.2, 0.5, 0.7, 0.975, 0.9999])
+    expected = loc + scale * quantile(p)
+    np.testing.assert_allclose(t.icdf(torch.from_numpy(p)).numpy(), expected, rtol=1e-12, atol=1e-12)
+    z = np.array([-1e6, -30.0, -2.5, -0.3, 0.0, 0.4, 3.0, 250.0])
+    np.testing.assert_allclose(t.cdf(torch.from_numpy(loc + scale * z)).numpy(), cdf(z), rtol=1e-12, atol=1e-15)
+
+
+def test_icdf_refuses_probabilities_outside_the_unit_interval():
+    nig = _nig(3)
+    for bad in (1.5, -0.25, math.nan, torch.tensor([0.2, 1.0 + 1e-12, 0.7], dtype=torch.float64)):
+        with pytest.raises(ValueError, match=r"probability must be in \[0, 1\]"):
+            nig.icdf(bad)
+    with pytest.raises(ValueError, match=r"probability must be in \[0, 1\], got 1.5"):
+        nig.predictive().icdf(torch.tensor([0.5, 1.5, 0.2]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_icdf_of_zero_and_one_is_minus_and_plus_infinity(dtype):
+    nig = _nig(4, dtype=dtype)
+    assert torch.equal(nig.icdf(0.0), torch.full((4,), -math.inf, dtype=dtype))
+    assert torch.equal(nig.icdf(1.0), torch.full((4,), math.inf, dtype=dtype))
+    ends = nig.icdf(torch.tensor([0.0, 0.5, 1.0, 0.0], dtype=torch.float64))
+    assert ends.dtype == dtype and ends[0] == -math.inf and ends[2] == math.inf and ends[3] == -math.inf
+    assert ends[1] == nig.delta[1]  # the median is δ
+
+
+def test_cdf_and_icdf_limits_symmetry_and_dtypes():
+    t = StudentTPredictive(torch.zeros(3), torch.ones(3), torch.tensor([0.5, 3.0, math.inf]))
+    assert torch.equal(t.cdf(torch.tensor(-math.inf)), torch.zeros(3))
+    assert torch.equal(t.cdf(torch.tensor(math.inf)), torch.ones(3))
+    p = torch.tensor([0.125, 0.25, 0.375], dtype=torch.float64)[:, None]
+    assert torch.equal(t.icdf(p), -t.icdf(1 - p))  # exact: both come from the lower tail
+    assert t.icdf(0.3).dtype == torch.float32 and t.cdf(torch.tensor(0.3)).dtype == torch.float32
+    # ν = ∞ is the normal; the standard library's NormalDist is an independent reference
+    from statistics import NormalDist
+
+    assert t.icdf(0.975)[2].item() == pytest.approx(NormalDist().inv_cdf(0.975), rel=1e-6)
+    assert t.cdf(torch.tensor(1.25))[2].item() == pytest.approx(NormalDist().cdf(1.25), rel=1e-6)
