@@ -453,7 +453,7 @@ def interval_maps(output: Any, name: str = FUSED, level: float = 0.9) -> tuple[T
     """The central predictive interval of probability ``level`` of one output of a
     :class:`~evidential_fusion.compose.FusionOutput` (recalibrated when the output carries a
     calibration): (lower, upper), each (B, H, W) float64 in px. The per-pixel Student-t quantiles come
-    from :func:`~evidential_fusion.metrics.calibration.standard_t_quantile` (relative error < 1e-5).
+    from :func:`~evidential_fusion.metrics.calibration.standard_t_quantile` (scipy's ``stdtrit``).
 
     Example:
         >>> import torch

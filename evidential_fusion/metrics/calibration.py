@@ -9,9 +9,8 @@ St(δ, β(1+γ)/(γα), 2α), evaluated in float64):
 * **Coverage error** (mean absolute coverage error): mean over the levels of |coverage(p) − p|, a
   fraction (× 100: percentage points). 0 for calibrated intervals at every level.
 * **Width** (sharpness) at p: the interval's length, 2·scale·t⁻¹_{2α}((1 + p)/2), in px, averaged
-  over the scored pixels. The Student-t quantile comes from a table of
-  :meth:`~evidential_fusion.nig.StudentT.icdf` over 1/ν (1025 points, ν ≥ 2) with linear
-  interpolation, relative error below 1e-5 (tested against scipy).
+  over the scored pixels. The Student-t quantile is scipy's ``stdtrit`` per pixel
+  (:func:`~evidential_fusion.nig.standard_t_icdf`), each lower-tail probability computed once.
 * **NLL**: mean −log p(y) of the Student-t predictive (nats).
 * **Recalibrated predictives.** Every function and :class:`IntervalCalibration` take an optional
   ``recalibration``: a monotone map R of PIT values (e.g.
@@ -34,11 +33,9 @@ from torch import Tensor
 
 from evidential_fusion.metrics.inputs import ArrayLike
 from evidential_fusion.metrics.uncertainty import NIGLike, _check_levels, _select
-from evidential_fusion.nig import NIG, StudentT
+from evidential_fusion.nig import NIG, standard_t_icdf
 
 DEFAULT_INTERVAL_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
-_TABLE_POINTS = 1025
-_TABLE_MAX_INVERSE_DOF = 0.5  # ν ≥ 2 (α ≥ 1)
 
 
 class PITMap(Protocol):
@@ -51,29 +48,19 @@ class PITMap(Protocol):
     def log_slope(self, u: Tensor) -> Tensor: ...
 
 
-_TABLES: dict[float, Tensor] = {}
-_TABLE_CACHE_SIZE = 512
-
-
-def _quantile_tables(probabilities: Sequence[float]) -> list[Tensor]:
-    """(points,) float64 standard Student-t quantiles at each probability for 1/ν on a uniform grid
-    of [0, 0.5] (1/ν = 0: the normal quantile); missing tables are computed in one batch and cached."""
-    missing = sorted({float(p) for p in probabilities} - set(_TABLES))
-    if missing:
-        if len(_TABLES) + len(missing) > _TABLE_CACHE_SIZE:
-            _TABLES.clear()
-        inverse_dof = torch.linspace(0.0, _TABLE_MAX_INVERSE_DOF, _TABLE_POINTS, dtype=torch.float64)
-        dof = (1 / inverse_dof[1:]).expand(len(missing), -1)
-        p = torch.tensor(missing, dtype=torch.float64)[:, None].expand_as(dof)
-        finite = StudentT(torch.zeros_like(dof), torch.ones_like(dof), dof).icdf(p)
-        normal = torch.special.ndtri(torch.tensor(missing, dtype=torch.float64))[:, None]
-        for probability, table in zip(missing, torch.cat([normal, finite], dim=1)):
-            _TABLES[probability] = table
-    return [_TABLES[float(p)] for p in probabilities]
+def _quantiles(probabilities: Sequence[float], dof: Tensor) -> list[Tensor]:
+    """t⁻¹_ν(p) for each p (float64, the shape of ``dof``): one scipy pass per distinct lower tail
+    min(p, 1 − p), the upper quantile being minus the lower one."""
+    tails = {tail: standard_t_icdf(torch.tensor(tail, dtype=torch.float64, device=dof.device), dof)
+             for tail in {min(p, 1 - p) for p in map(float, probabilities)}}
+    return [-tails[1 - p] if p > 0.5 else tails[p] for p in map(float, probabilities)]
 
 
 def standard_t_quantile(probability: float, dof: Tensor) -> Tensor:
-    """t⁻¹_ν(probability) of the standard Student-t, element-wise in ``dof`` (ν ≥ 2), float64.
+    """t⁻¹_ν(probability) of the standard Student-t, element-wise in ``dof`` (ν > 0; ∞: the normal),
+    float64 on ``dof``'s device, by scipy's ``stdtrit``.
+
+    Shape: the output has the shape of ``dof``.
 
     Example:
         >>> import torch
@@ -82,12 +69,7 @@ def standard_t_quantile(probability: float, dof: Tensor) -> Tensor:
     """
     if not 0.0 < probability < 1.0:
         raise ValueError(f"probability must be in (0, 1), got {probability}")
-    table = _quantile_tables([float(probability)])[0].to(dof.device)
-    inverse = (1 / dof.double()).clamp(0.0, _TABLE_MAX_INVERSE_DOF)
-    position = inverse * ((_TABLE_POINTS - 1) / _TABLE_MAX_INVERSE_DOF)
-    low = position.floor().long().clamp(max=_TABLE_POINTS - 2)
-    weight = position - low
-    return table[low] * (1 - weight) + table[low + 1] * weight
+    return _quantiles([probability], torch.as_tensor(dof))[0]
 
 
 def _interval_probabilities(level: float, recalibration: PITMap | None) -> tuple[float, float]:
@@ -111,8 +93,8 @@ def interval_width(nig: NIG, level: float, recalibration: PITMap | None = None) 
     _check_levels([level])
     predictive = nig.map(lambda f: torch.as_tensor(f).double()).predictive()
     low, high = _interval_probabilities(level, recalibration)
-    _quantile_tables([low, high])
-    return predictive.scale * (standard_t_quantile(high, predictive.dof) - standard_t_quantile(low, predictive.dof))
+    lower, upper = _quantiles([low, high], predictive.dof)
+    return predictive.scale * (upper - lower)
 
 
 def central_coverage(nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None,
@@ -194,10 +176,9 @@ class IntervalCalibration:
             u = recalibration(u)
         distance = (2 * u - 1).abs().cpu()
         covered = (distance[:, None] <= levels[None, :]).double()
-        bounds = [_interval_probabilities(p, recalibration) for p in self.levels]
-        _quantile_tables([q for pair in bounds for q in pair])
-        width = torch.stack([standard_t_quantile(high, predictive.dof) - standard_t_quantile(low, predictive.dof)
-                             for low, high in bounds], dim=1)
+        bounds = [q for level in self.levels for q in _interval_probabilities(level, recalibration)]
+        quantiles = _quantiles(bounds, predictive.dof)
+        width = torch.stack([high - low for low, high in zip(quantiles[0::2], quantiles[1::2])], dim=1)
         width = (predictive.scale[:, None] * width).cpu()
         nll = nll.cpu()
 

@@ -1,6 +1,7 @@
 """Interval calibration metrics against scipy's Student-t (quantiles, CDF, log-density)."""
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -35,10 +36,37 @@ def scipy_predictive(nig):
 
 
 @pytest.mark.parametrize("probability", [0.55, 0.75, 0.95, 0.975])
-def test_quantile_table_matches_scipy(probability):
+def test_quantile_matches_scipy(probability):
     dof = torch.tensor([2.0, 2.001, 2.3, 3.0, 5.5, 12.0, 40.0, 300.0, 1e4, 1e8], dtype=torch.float64)
     expected = stats.t.ppf(probability, dof.numpy())
-    np.testing.assert_allclose(standard_t_quantile(probability, dof).numpy(), expected, rtol=1e-5)
+    np.testing.assert_allclose(standard_t_quantile(probability, dof).numpy(), expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize("probability", [0.001, 0.3, 0.5, 0.55, 0.9, 0.975, 0.9995])
+def test_quantile_matches_closed_forms_and_the_normal(probability):
+    dof = torch.tensor([1.0, 2.0, math.inf], dtype=torch.float64)
+    cauchy = math.tan(math.pi * (probability - 0.5))
+    two = (2 * probability - 1) / math.sqrt(2 * probability * (1 - probability))
+    normal = NormalDist().inv_cdf(probability)  # the standard library's, independent of scipy
+    np.testing.assert_allclose(standard_t_quantile(probability, dof).numpy(), [cauchy, two, normal],
+                               rtol=1e-9, atol=1e-12)
+    assert standard_t_quantile(probability, dof[1:2]).shape == (1,)
+
+
+def test_quantile_refuses_probabilities_outside_the_open_interval():
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match=r"probability must be in \(0, 1\)"):
+            standard_t_quantile(bad, torch.tensor([3.0]))
+
+
+def test_width_is_the_closed_form_for_two_degrees_of_freedom():
+    # α = 1 (ν = 2) lies outside the NIG domain, but its Student-t and interval are defined
+    nig = NIG(torch.zeros(2), torch.ones(2), torch.ones(2), torch.tensor([0.5, 2.0]), validate_values=False)
+    scale = np.sqrt(np.array([0.5, 2.0]) * 2 / 1)  # β(1+γ)/(γα)
+    for level in (0.5, 0.9, 0.99):
+        high = (1 + level) / 2
+        expected = 2 * scale * (2 * high - 1) / np.sqrt(2 * high * (1 - high))
+        np.testing.assert_allclose(interval_width(nig, level).numpy(), expected, rtol=1e-12)
 
 
 def test_width_coverage_and_error_match_scipy():
@@ -46,7 +74,7 @@ def test_width_coverage_and_error_match_scipy():
     dist = scipy_predictive(nig)
     for level in (0.1, 0.5, 0.9, 0.95):
         low, high = dist.interval(level)
-        np.testing.assert_allclose(interval_width(nig, level).numpy(), high - low, rtol=1e-5)
+        np.testing.assert_allclose(interval_width(nig, level).numpy(), high - low, rtol=1e-10)
     u = dist.cdf(target.numpy())
     expected = [float(np.mean(np.abs(2 * u - 1) <= p)) for p in DEFAULT_INTERVAL_LEVELS]
     np.testing.assert_allclose(central_coverage(nig, target).numpy(), expected)
@@ -69,7 +97,7 @@ def test_streaming_metric_pools_and_averages_per_image():
     widths = np.stack([np.subtract(*dist.interval(p)[::-1]) for p in levels], axis=-1)
     nll = -dist.logpdf(target.numpy())
     np.testing.assert_allclose(out["coverage_pooled"], covered[keep].mean(0))
-    np.testing.assert_allclose(out["width_pooled"], widths[keep].mean(0), rtol=1e-5)
+    np.testing.assert_allclose(out["width_pooled"], widths[keep].mean(0), rtol=1e-10)
     assert out["nll_pooled"] == pytest.approx(nll[keep].mean())
     assert out["coverage_error_pooled"] == pytest.approx(np.abs(covered[keep].mean(0) - levels).mean())
     per_image = [covered[b][keep[b]].mean(0) for b in range(2)]
