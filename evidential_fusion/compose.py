@@ -98,8 +98,24 @@ class FusionOutput:
         return self.branches[branch]
 
 
+class BranchOutputError(TypeError):
+    """A branch returned something other than a :class:`BranchOutput` (e.g. a bare disparity tensor)."""
+
+
 BranchSpec = nn.Module | str | Mapping[str, Any]
-_RESERVED = {"fusion", "branch_names", "calibration", "shared"}
+_RESERVED = {"fusion", "branch_names", "calibration", "shared", "check_outputs"}
+
+
+def is_branch_name(name: str) -> bool:
+    """Whether ``name`` can name a branch: a Python identifier that is not an attribute of
+    :class:`EvidentialFusion` (``branch``, ``forward``, ``fusion``, ``training``, ...).
+
+    Example:
+        >>> is_branch_name("pcwnet"), is_branch_name("branch"), is_branch_name("my-net")
+        (True, False, False)
+    """
+    return (isinstance(name, str) and name.isidentifier() and name not in _RESERVED
+            and not hasattr(EvidentialFusion, name) and name not in _MODULE_ATTRIBUTES)
 
 
 def _build_branch(name: str, spec: BranchSpec) -> nn.Module:
@@ -167,8 +183,9 @@ class EvidentialFusion(nn.Module):
             raise ValueError("EvidentialFusion needs at least one branch")
         names = list(branches)
         for name in names:
-            if not name.isidentifier() or name in _RESERVED or "." in name:
-                raise ValueError(f"branch name {name!r} must be a Python identifier other than {sorted(_RESERVED)}")
+            if not is_branch_name(name):
+                raise ValueError(f"branch name {name!r} must be a Python identifier that is not an attribute of "
+                                 f"EvidentialFusion (such as {', '.join(sorted(_RESERVED | {'branch', 'forward'}))})")
             self.add_module(name, _build_branch(name, branches[name]))
         self.branch_names: tuple[str, ...] = tuple(names)
         self.fusion = fusion if fusion is not None else MoNIG()
@@ -200,7 +217,10 @@ class EvidentialFusion(nn.Module):
             outputs = {name: self.branch(name)(left, right, **kwargs) for name in self.branch_names}
         for name, out in outputs.items():
             if not isinstance(out, BranchOutput):
-                raise TypeError(f"branch {name!r} returned {type(out).__name__}; branches must return BranchOutput")
+                raise BranchOutputError(
+                    f"branch {name!r} ({type(self.branch(name)).__name__}) returned {type(out).__name__}, not a "
+                    "BranchOutput; a branch's forward must return BranchOutput(nig, extras): put an evidential head "
+                    "(e.g. NIGHead) on the network, or give a model of the zoo")
             if self.check_outputs:
                 check_finite(f"branch {name!r}", out.nig)
         fused = self.fusion([outputs[n].nig for n in self.branch_names])
@@ -214,6 +234,10 @@ class EvidentialFusion(nn.Module):
         if calibration is not None and getattr(calibration, "enabled", True):
             output = calibration(output)
         return output
+
+
+#: What every module has as an instance attribute (``training``, ``_parameters``, ...): no branch names.
+_MODULE_ATTRIBUTES = frozenset(vars(nn.Module()))
 
 
 def _has_size(value: Any, size: tuple[int, int]) -> bool:

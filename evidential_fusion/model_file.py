@@ -10,6 +10,12 @@ A model file is a ``torch.save`` of plain data, read back with ``weights_only=Tr
 size, and the rounding is the file's, the same for everyone who loads it); :func:`load_model_file`
 rebuilds the model with :func:`~evidential_fusion.zoo.create_model` and loads the weights in float32.
 
+Like ``weights_only`` for the tensors, a file runs only code the user already trusts: its ``model`` is
+a name of the zoo or the ``module:function`` of an installed entry point. A file naming any other
+import path is refused before anything is imported (:func:`check_builder_trusted`), unless the caller
+names that builder: ``load_model_file(path, trust_builder="my_pkg:build")``, or ``--trust-builder
+my_pkg:build`` on the command line. The ``config`` must fit the builder's signature before it runs.
+
 Example:
     >>> import tempfile, torch
     >>> from evidential_fusion.zoo import register_model, unregister_model
@@ -112,19 +118,67 @@ def _load_into(model: nn.Module, state: Mapping[str, Tensor], what: str) -> None
     load_matching_state_dict(model, float_state(state), what=what)
 
 
-def load_model_file(path: str | os.PathLike, payload: Any = None) -> tuple[nn.Module, dict[str, Any]]:
+class UntrustedBuilderError(CheckpointError):
+    """A model file names an import path the user has not trusted; nothing of it was imported."""
+
+
+def check_builder_trusted(spec: str, path: str | os.PathLike, trust_builder: str | None = None) -> None:
+    """Refuse, before anything is imported, a model file whose ``model`` entry is an import path other
+    than an installed entry point, unless ``trust_builder`` is that same ``package.module:function``
+    (the user naming the code to run, as ``weights_only`` refuses code in the tensors).
+
+    Raises:
+        UntrustedBuilderError: one line saying how to load the file deliberately.
+        ValueError: ``trust_builder`` is not of the form ``package.module:function``.
+
+    Example:
+        >>> check_builder_trusted("elfnet_lite", "lite.pt")  # a name of the zoo: trusted
+        >>> check_builder_trusted("my_pkg:build", "mine.pt", trust_builder="my_pkg:build")
+        >>> check_builder_trusted("subprocess:run", "evil.pt")
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.model_file.UntrustedBuilderError: model file 'evil.pt' names the builder 'subprocess:run', ...
+    """
+    from .zoo import is_callable_spec, is_trusted_spec
+
+    if trust_builder is not None and not is_callable_spec(trust_builder):
+        raise ValueError(f"trust_builder must be package.module:function, got {trust_builder!r}")
+    if is_trusted_spec(spec) or spec == trust_builder:
+        return
+    where = f"model file {str(path)!r} names the builder {spec!r}"
+    if trust_builder is not None:
+        raise UntrustedBuilderError(f"{where}, not the trusted {trust_builder!r}; nothing was imported. Trust the "
+                                    f"builder this file names (--trust-builder {spec}) only if you know that code")
+    raise UntrustedBuilderError(
+        f"{where}, an import path that is neither a model of the zoo nor an installed entry point, so nothing was "
+        f"imported; if you trust that code, load the file deliberately: --trust-builder {spec} on the command line, "
+        f"or load_model_file(path, trust_builder={spec!r})")
+
+
+def load_model_file(path: str | os.PathLike, payload: Any = None, *,
+                    trust_builder: str | None = None) -> tuple[nn.Module, dict[str, Any]]:
     """Rebuild the model a model file describes (eval mode, float32). Returns (model, metadata).
 
-    ``payload``: the file's content when the caller has read it already (files are read once)."""
+    ``payload``: the file's content when the caller has read it already (files are read once).
+    ``trust_builder``: the ``package.module:function`` the file names, when that is not a zoo name or
+    an installed entry point: the caller's statement that this code may run (see
+    :func:`check_builder_trusted`). The file's configuration must fit the builder's signature."""
     payload = check_model_file_payload(load_safely(path) if payload is None else payload, path)
-    return model_from_payload(payload, path), dict(payload.get("metadata", {}))
+    return model_from_payload(payload, path, trust_builder), dict(payload.get("metadata", {}))
 
 
-def model_from_payload(payload: Mapping[str, Any], path: str | os.PathLike) -> nn.Module:
-    """The model of a checked model-file payload (see :func:`check_model_file_payload`), eval mode."""
-    from .zoo import build_from_spec
+def model_from_payload(payload: Mapping[str, Any], path: str | os.PathLike,
+                       trust_builder: str | None = None) -> nn.Module:
+    """The model of a checked model-file payload (see :func:`check_model_file_payload`), eval mode:
+    its builder checked as trusted before any import, its configuration against the builder's
+    signature before the builder runs."""
+    from .zoo import ModelZooError, build_from_config
 
-    model = build_from_spec(payload["model"], **payload["config"])
+    check_builder_trusted(payload["model"], path, trust_builder)
+    try:
+        model = build_from_config(payload["model"], payload["config"])
+    except ModelZooError as err:
+        raise CheckpointError(f"model file {str(path)!r}: {err}") from None
     _load_into(model, payload["state_dict"], f"model file {path}")
     return model.eval()
 

@@ -137,6 +137,15 @@ def _entry_points() -> dict[str, metadata.EntryPoint]:
     return found
 
 
+def installed_builder_specs() -> dict[str, str]:
+    """``{"package.module:function": name}`` of the installed backbone entry points, read from the
+    packages' metadata (nothing is imported): the import paths a user trusted by installing them."""
+    found: dict[str, str] = {}
+    for name, ep in _entry_points().items():
+        found.setdefault(ep.value.strip(), name)
+    return found
+
+
 def _distribution_name(ep: metadata.EntryPoint) -> str:
     dist = getattr(ep, "dist", None)
     return f"{dist.name} {dist.version}" if dist is not None else "an unknown distribution"

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import fnmatch
 import importlib
+import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -38,7 +39,7 @@ from typing import Any
 
 from torch import nn
 
-from .registry import create_backbone, list_backbones
+from .registry import create_backbone, get_backbone_builder, installed_builder_specs, list_backbones
 
 MODEL_ENTRY_POINT_GROUP = "evidential_fusion.models"
 WEIGHT_KINDS = ("file", "download", "generated", "path")
@@ -206,6 +207,12 @@ def create_model(name: str, pretrained: bool | None = None, checkpoint_path: str
         (5, 'doc_linear', {'width': 5})
         >>> unregister_model("doc_linear")
     """
+    return _create_model(name, pretrained, checkpoint_path, config)
+
+
+def _create_model(name: str, pretrained: bool | None, checkpoint_path: str | None,
+                  config: Mapping[str, Any]) -> nn.Module:
+    """:func:`create_model` with the builder's configuration as one mapping."""
     base, tag = split_name(name)
     if base not in _models and base not in _model_entry_points() and base in list_backbones():
         if tag or pretrained:
@@ -234,29 +241,143 @@ def is_callable_spec(spec: str) -> bool:
     return bool(module and attribute) and all(part.isidentifier() for part in (*module.split("."), attribute))
 
 
-def build_from_spec(spec: str, **config: Any) -> nn.Module:
-    """``create_model(spec, **config)`` for a zoo name, or the module (``nn.Module``) that the callable
-    ``"package.module:function"`` returns when called with ``config``."""
-    if not is_callable_spec(spec):
-        return create_model(spec, **config)
+def is_trusted_spec(spec: str) -> bool:
+    """Whether a model file may name ``spec`` without the user vouching for it: a name of the zoo (its
+    own checks follow) or the exact ``module:function`` of an installed backbone entry point. Any other
+    import path is code nobody chose to run; nothing is imported to decide.
+
+    Example:
+        >>> is_trusted_spec("pcwnet"), is_trusted_spec("backbones.pcwnet:build_pcwnet"), is_trusted_spec("os:system")
+        (True, True, False)
+    """
+    return not is_callable_spec(spec) or spec in installed_builder_specs()
+
+
+def builder_for(spec: str) -> Callable[..., Any]:
+    """The callable that :func:`build_from_spec` calls for ``spec``: a zoo model's builder, a backbone's,
+    or the function ``"package.module:function"`` names (imported)."""
+    if is_callable_spec(spec):
+        return _import_callable(spec)
+    base = split_name(spec)[0]
+    if base not in _models and base not in _model_entry_points() and base in list_backbones():
+        return get_backbone_builder(base)
+    return _entry(base).builder
+
+
+def _import_callable(spec: str) -> Callable[..., Any]:
+    """The function ``spec`` names, or :class:`ModelZooError` in one line: the module fails to import,
+    lacks it, or it is not a builder (not callable, or one of Python's built-in functions)."""
     module_name, _, attribute = spec.partition(":")
     try:
-        function = getattr(importlib.import_module(module_name), attribute)
-    except (ImportError, AttributeError) as err:
-        raise ModelZooError(f"cannot import {spec!r} ({type(err).__name__}: {err}); give package.module:function "
-                            "of an importable module (is it on PYTHONPATH?)") from None
-    model = function(**config)
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ModelZooError(f"cannot import {spec!r} ({type(err).__name__}: {_one_line(err)}); give "
+                            "package.module:function of an importable module (is it on PYTHONPATH?)") from None
+    except Exception as err:  # the module's own code failed while it was imported
+        raise ModelZooError(f"importing the module {module_name!r} of {spec!r} failed ({type(err).__name__}: "
+                            f"{_one_line(err)}); fix that module or give another package.module:function") from None
+    function = getattr(module, attribute, None)
+    if function is None:
+        raise ModelZooError(f"cannot import {spec!r} (module {module_name!r} has no attribute {attribute!r}); give "
+                            "package.module:function of a function the module defines")
+    if not callable(function) or inspect.isbuiltin(function):
+        kind = "a built-in function of Python" if callable(function) else f"a {type(function).__name__}, not callable"
+        raise ModelZooError(f"{spec!r} is {kind}, not a model builder; give package.module:function of a function "
+                            "(or class) that returns the model, an nn.Module")
+    return function
+
+
+def check_builder_config(spec: str, builder: Callable[..., Any], config: Mapping[str, Any]) -> None:
+    """Refuse, in one line, a ``config`` that ``builder``'s signature cannot take: keys that are not
+    strings or not parameters (unless it takes ``**kwargs``), and missing required parameters. A
+    builder without a readable signature is not checked.
+
+    Example:
+        >>> def build(width: int, depth: int = 2): ...
+        >>> check_builder_config("pkg:build", build, {"width": 3, "shell": "rm"})
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.zoo.ModelZooError: the configuration for 'pkg:build' has unknown keys 'shell'; it takes ...
+    """
+    strange = [key for key in config if not isinstance(key, str)]
+    if strange:
+        raise ModelZooError(f"the configuration for {spec!r} has keys that are not names: {strange[:5]!r}")
+    try:
+        signature = inspect.signature(builder)
+    except (TypeError, ValueError):
+        return  # a callable without a Python signature: nothing to check against
+    params = signature.parameters.values()
+    named = {p.name: p for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    takes_any = any(p.kind is p.VAR_KEYWORD for p in params)
+    unknown = [key for key in config if key not in named and not takes_any]
+    missing = [name for name, p in named.items() if p.default is p.empty and name not in config]
+    problems = ([f"unknown keys {', '.join(map(repr, unknown))}"] if unknown else []) + (
+        [f"no value for {', '.join(map(repr, missing))}"] if missing else [])
+    if problems:
+        title = getattr(builder, "__name__", spec)
+        raise ModelZooError(f"the configuration for {spec!r} has {' and '.join(problems)}; it takes {title}{signature}")
+
+
+def build_from_spec(spec: str, **config: Any) -> nn.Module:
+    """``create_model(spec, **config)`` for a zoo name, or the module (``nn.Module``) that the callable
+    ``"package.module:function"`` returns when called with ``config`` (see :func:`build_from_config`)."""
+    return build_from_config(spec, config)
+
+
+def build_from_config(spec: str, config: Mapping[str, Any]) -> nn.Module:
+    """The model ``spec`` (a zoo name or ``"package.module:function"``) builds with the keyword
+    configuration ``config``, which is checked against the builder's signature first (unknown keys are
+    refused, never passed on as :func:`create_model`'s own options); a builder that fails, or returns
+    something other than an ``nn.Module``, is one :class:`ModelZooError`.
+
+    Example:
+        >>> build_from_config("torch.nn:Linear", {"in_features": 2, "out_features": 1}).model_name
+        'torch.nn:Linear'
+        >>> build_from_config("torch.nn:Linear", {"in_features": 2, "bias": False, "outs": 1})
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.zoo.ModelZooError: the configuration for 'torch.nn:Linear' has unknown keys 'outs' and ...
+    """
+    if not is_callable_spec(spec):
+        check_builder_config(spec, builder_for(spec), config)
+        return _built(spec, lambda: _create_model(spec, None, None, config))
+    function = _import_callable(spec)
+    check_builder_config(spec, function, config)
+    model = _built(spec, lambda: function(**config))
     if not isinstance(model, nn.Module):
-        raise ModelZooError(f"{spec!r} returned {type(model).__name__}, not an nn.Module")
+        raise ModelZooError(f"{spec!r} returned {type(model).__name__}, not an nn.Module; give package.module:function "
+                            "of a function that builds the model")
     return _remember(model, spec, None, config)
 
 
-def resolve_model(spec: str, **config: Any) -> nn.Module:
+def _built(spec: str, build: Callable[[], Any]) -> Any:
+    """``build()``, its failure (other than the zoo's and the weights' own errors) as one line."""
+    from .checkpoint import CheckpointError
+
+    try:
+        return build()
+    except (ModelZooError, WeightsNotAvailableError, CheckpointError):
+        raise
+    except Exception as err:  # the builder's own bug or a value it refuses
+        raise ModelZooError(f"building the model {spec!r} failed ({type(err).__name__}: {_one_line(err)}); fix the "
+                            "builder or its configuration") from err
+
+
+def _one_line(err: BaseException, limit: int = 240) -> str:
+    """An exception's message on one line, at most ``limit`` characters."""
+    text = " ".join(str(err).split())
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def resolve_model(spec: str, *, trust_builder: str | None = None, **config: Any) -> nn.Module:
     """The model a command-line ``--model`` names: ``NAME`` or ``NAME.TAG`` of the zoo (a tag loads
-    its weights), a model file of :mod:`evidential_fusion.model_file`, or ``package.module:function``.
+    its weights), a model file of :mod:`evidential_fusion.model_file`, or ``package.module:function``
+    (typed by the user, so trusted). A model file naming any other import path than an installed entry
+    point loads only when ``trust_builder`` names that same builder.
 
     Raises:
         ModelZooError: an unknown name or tag, a file that is not a model file, an import that fails.
+        CheckpointError: a model file that cannot be read, names an untrusted builder or does not fit.
     """
     from pathlib import Path
 
@@ -268,7 +389,7 @@ def resolve_model(spec: str, **config: Any) -> nn.Module:
         if not is_model_file_payload(payload):
             raise ModelZooError(f"{spec} is not a model file of evidential-fusion; pass --model NAME and the file "
                                 "as --checkpoint (a model's own checkpoint formats), or save one with save_model")
-        return load_model_file(spec, payload)[0]
+        return load_model_file(spec, payload, trust_builder=trust_builder)[0]
     return build_from_spec(spec, **config)
 
 
@@ -341,10 +462,15 @@ __all__ = [
     "ModelZooError",
     "WeightSet",
     "WeightsNotAvailableError",
+    "build_from_config",
     "build_from_spec",
+    "builder_for",
+    "check_builder_config",
     "create_model",
     "default_model",
     "describe_weights",
+    "is_callable_spec",
+    "is_trusted_spec",
     "list_models",
     "register_model",
     "register_weights",

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..checkpoint import CheckpointError
-from ..compose import NonFiniteOutputError
+from ..compose import BranchOutputError, NonFiniteOutputError
 from ..data.errors import DataFormatError
 from ..data.optional import MissingOptionalDependencyError
 from ..engine.evaluate import NoGroundTruthError
@@ -18,7 +18,7 @@ from ..registry import BackboneRegistryError
 from ..validation import StereoInputError
 from . import calibrate, demo, evaluate, models_command, predict, train
 from .arguments import OneLineArgumentParser, UsageError
-from .models import Command, ToolProfile
+from .models import Command, ToolProfile, trusting_builder
 
 EXAMPLES = """examples:
   {prog} predict LEFT RIGHT -o OUT          # two files, two folders or two quoted glob patterns
@@ -40,7 +40,7 @@ COMMANDS: dict[str, Command] = {
 }
 USER_ERRORS = (UsageError, CheckpointError, FileNotFoundError, DataFormatError, MissingOptionalDependencyError,
                NotADirectoryError, PermissionError, MemoryBudgetError, NonFiniteOutputError, NoGroundTruthError,
-               StereoInputError, BackboneRegistryError)
+               StereoInputError, BackboneRegistryError, BranchOutputError)
 
 
 #: The tool's own profile (``evidential-fusion``).
@@ -73,7 +73,8 @@ def main(argv: Sequence[str] | None = None, profile: ToolProfile = DEFAULT_PROFI
     """Run one command; returns the exit status (0 ok, 2 bad input, 130 interrupted)."""
     args = build_parser(profile).parse_args(None if argv is None else list(argv))
     try:
-        return _commands(profile)[args.command][1](args)
+        with trusting_builder(getattr(args, "trust_builder", None)):  # --trust-builder, for every command
+            return _commands(profile)[args.command][1](args)
     except PredictionInputError as err:
         _report(profile.prog, args.command, err.problems)
     except USER_ERRORS as err:

@@ -45,6 +45,15 @@ non_negative_int = _number(int, 0, True)
 positive_float = _number(float, 0, False)
 
 
+def callable_spec(text: str) -> str:
+    """An argparse type: ``package.module:function`` (checked for its form only, nothing imported)."""
+    from ..zoo import is_callable_spec
+
+    if not is_callable_spec(text):
+        raise argparse.ArgumentTypeError(f"expected package.module:function, got {text!r}")
+    return text
+
+
 def parse_size(text: str) -> tuple[int, int]:
     """``"HxW"`` → (H, W)."""
     try:
@@ -58,12 +67,15 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def add_model_options(parser: argparse.ArgumentParser, model_help: str, inference: bool = True,
                       device: bool = True) -> None:
-    """``--model``, ``--checkpoint``, ``--device`` (unless the command has its own), ``--no-memory-check``
-    (and, for the commands that run a model on images, ``--raw-uncertainty``)."""
+    """``--model``, ``--checkpoint``, ``--trust-builder``, ``--device`` (unless the command has its own),
+    ``--no-memory-check`` (and, for the commands that run a model on images, ``--raw-uncertainty``)."""
     group = parser.add_argument_group("model")
     group.add_argument("--model", metavar="NAME[.TAG]|FILE|MODULE:FUNCTION", default=None, help=model_help)
     group.add_argument("--checkpoint", help="weights to load into --model (a model file, a training checkpoint "
                        "of `train`, or a format the model registers, e.g. an official release)")
+    group.add_argument("--trust-builder", metavar="MODULE:FUNCTION", type=callable_spec, default=None,
+                       help="let a model file built by this package.module:function load (a file may otherwise "
+                       "name only a model of the zoo or an installed entry point: nothing else is imported)")
     if device:
         group.add_argument("--device", default="auto", help="auto (CUDA when available), cpu, cuda, cuda:N")
     if inference:

@@ -1,6 +1,10 @@
 """Which model a command runs: ``--model`` (a zoo name, a model file or ``package.module:function``),
 ``--checkpoint`` (weights for it), or the default model, always as an :class:`EvidentialFusion`.
 
+A model file may name only a model of the zoo or an installed entry point; one that names another
+``package.module:function`` loads only with ``--trust-builder`` naming it (:func:`trusting_builder`,
+set by the tool for the command it runs).
+
 A :class:`ToolProfile` is what a package that ships its own console script (an alias of this tool)
 changes: the program name, the default model, short names for models, and how a ``--checkpoint``
 given without ``--model`` is read.
@@ -9,8 +13,10 @@ given without ``--model`` is read.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +24,7 @@ from typing import Any
 from torch import nn
 
 from ..calibration import set_calibration_enabled
-from ..compose import EvidentialFusion
+from ..compose import EvidentialFusion, is_branch_name
 from ..engine.predict import Log
 from ..zoo import (
     ModelZooError,
@@ -71,19 +77,36 @@ class ToolProfile:
         return self.model_aliases.get(spec, spec)
 
 
+#: The ``--trust-builder`` of the command being run (see :func:`trusting_builder`).
+_TRUSTED_BUILDER: ContextVar[str | None] = ContextVar("trusted_builder", default=None)
+
+
+@contextlib.contextmanager
+def trusting_builder(spec: str | None) -> Iterator[None]:
+    """Within the block, :func:`load_model` lets a model file built by ``spec`` (``package.module:function``,
+    the user's ``--trust-builder``) load; ``None`` trusts nothing beyond the zoo and the entry points."""
+    token = _TRUSTED_BUILDER.set(spec)
+    try:
+        yield
+    finally:
+        _TRUSTED_BUILDER.reset(token)
+
+
 def load_model(profile: ToolProfile, spec: str | None, checkpoint: str | None, *, raw_uncertainty: bool = False,
-               log: Log | None = print) -> EvidentialFusion:
+               log: Log | None = print, trust_builder: str | None = None) -> EvidentialFusion:
     """The model a command runs (eval mode), its calibration off for ``raw_uncertainty``; logs one line
-    saying which model and weights, and how long loading took."""
+    saying which model and weights, and how long loading took. ``trust_builder``: the builder a model
+    file may name beyond the zoo (default: the command's ``--trust-builder``, :func:`trusting_builder`)."""
     started = time.perf_counter()
+    trust = trust_builder or _TRUSTED_BUILDER.get()
     if checkpoint is not None and not Path(checkpoint).is_file():
         raise UsageError(f"checkpoint file not found: {checkpoint}")
     try:
         if spec is None and checkpoint is not None:
-            model, note = _checkpoint_alone(profile, checkpoint), f"weights: {checkpoint}"
+            model, note = _checkpoint_alone(profile, checkpoint, trust), f"weights: {checkpoint}"
         else:
             spec = profile.model_spec(spec)
-            model, note = _model_from_spec(spec, checkpoint), describe_model(spec, checkpoint)
+            model, note = _model_from_spec(spec, checkpoint, trust), describe_model(spec, checkpoint)
     except (ModelZooError, WeightsNotAvailableError) as err:
         raise UsageError(str(err)) from None
     model = as_composition(model).eval()
@@ -107,20 +130,20 @@ def describe_model(spec: str, checkpoint: str | None) -> str:
     return f"model: {spec}; weights: {weights.source}; trained on {weights.trained_on}"
 
 
-def _checkpoint_alone(profile: ToolProfile, checkpoint: str) -> nn.Module:
+def _checkpoint_alone(profile: ToolProfile, checkpoint: str, trust: str | None) -> nn.Module:
     if profile.load_checkpoint is not None:
         return profile.load_checkpoint(checkpoint)
     try:
-        return resolve_model(checkpoint)
+        return resolve_model(checkpoint, trust_builder=trust)
     except ModelZooError:
         raise UsageError(f"{checkpoint} is not a model file; give --model NAME as well, the model whose weights "
                          "it holds") from None
 
 
-def _model_from_spec(spec: str, checkpoint: str | None) -> nn.Module:
+def _model_from_spec(spec: str, checkpoint: str | None, trust: str | None) -> nn.Module:
     """``--model SPEC [--checkpoint FILE]`` → the model."""
     if checkpoint is None:
-        return resolve_model(spec)
+        return resolve_model(spec, trust_builder=trust)
     if Path(spec).is_file():
         raise UsageError("a model file carries its weights; give it as --model alone, without --checkpoint")
     if is_callable_spec(spec):
@@ -131,12 +154,28 @@ def _model_from_spec(spec: str, checkpoint: str | None) -> nn.Module:
 
 
 def as_composition(model: nn.Module) -> EvidentialFusion:
-    """``model`` itself when it is a composition; a single branch runs as a one-branch fusion."""
+    """``model`` itself when it is a composition; a single branch runs as a one-branch fusion, named
+    after its zoo name or its builder (``backbones.pcwnet:build_pcwnet`` → ``pcwnet``), else ``net``."""
     if isinstance(model, EvidentialFusion):
         return model
-    name = getattr(model, "model_name", "branch")
-    name = name if name.isidentifier() else "branch"
-    return EvidentialFusion({name: model}, calibration=getattr(model, "composition_calibration", None))
+    return EvidentialFusion({branch_name(model): model},
+                            calibration=getattr(model, "composition_calibration", None))
+
+
+def branch_name(model: nn.Module) -> str:
+    """The name a single network gets as the branch of a one-branch fusion (its outputs' label).
+
+    Example:
+        >>> from torch import nn
+        >>> model = nn.Identity()
+        >>> model.model_name = "backbones.pcwnet:build_pcwnet"
+        >>> branch_name(model), branch_name(nn.Identity())
+        ('pcwnet', 'net')
+    """
+    name = getattr(model, "model_name", None) or "net"
+    if is_callable_spec(name):
+        name = name.partition(":")[2].removeprefix("build_")
+    return name if is_branch_name(name) else "net"
 
 
 def output_labels(model: nn.Module, **extra: str) -> dict[str, str]:

@@ -84,12 +84,14 @@ def test_any_composition_trains_resumes_evaluates_predicts_and_round_trips(outsi
     trained.load_state_dict(torch.load(checkpoint, weights_only=True)["model"])
     path = save_model(trained.eval(), outside / "tiny_model.pt", metadata={"trained_on": "3 synthetic scenes"},
                       dtype=torch.float32)
-    again, metadata = load_model_file(path)
+    again, metadata = load_model_file(path, trust_builder="outside_pkg:build")  # not an entry point: named
     assert metadata["trained_on"] == "3 synthetic scenes"
     for key, value in trained.state_dict().items():
         assert torch.equal(again.state_dict()[key], value), key
     capsys.readouterr()
-    assert tool(["predict", "left.png", "right.png", "-o", "pred", "--model", str(path), "--device", "cpu"]) == 0
+    trust = ["--trust-builder", "outside_pkg:build"]
+    assert tool(["predict", "left.png", "right.png", "-o", "pred", "--model", str(path), "--device", "cpu",
+                 *trust]) == 0
     assert (outside / "pred" / "left_disp.pfm").is_file()
     from evidential_fusion.data.image_io import read_rgb
     from evidential_fusion.data.normalize import normalize_images
@@ -101,8 +103,8 @@ def test_any_composition_trains_resumes_evaluates_predicts_and_round_trips(outsi
     np.testing.assert_allclose(read_pfm(outside / "pred" / "left_disp.pfm")[0], expected, rtol=1e-6, atol=1e-5)
 
     assert tool(["calibrate", "--model", str(path), "-o", "calibrated.pt", "--num-scenes", "2", "--size", "48x64",
-                 "--disparity", "1", "8", "--device", "cpu"]) == 0
-    calibrated, metadata = load_model_file(outside / "calibrated.pt")
+                 "--disparity", "1", "8", "--device", "cpu", *trust]) == 0
+    calibrated, metadata = load_model_file(outside / "calibrated.pt", trust_builder="outside_pkg:build")
     assert calibrated.calibration is not None and calibrated.calibration.outputs == ("a", "b", "fused")
     assert metadata["calibration"]["data"]["num_scenes"] == 2
     with torch.inference_mode():  # the calibration leaves the disparity as it is
