@@ -23,7 +23,9 @@ class CheckpointError(RuntimeError):
     """An unreadable, unsafe or mismatched checkpoint."""
 
 
-_GLOBAL_NEEDED = re.compile(r"GLOBAL (\S+) was not an allowed global")
+#: torch's weights_only refusals of a pickle that names code: a global it does not allow, or one of a
+#: module it blocks outright (``os``, ``subprocess``, ...; "... GLOBAL posix.system whose module posix is blocked").
+_GLOBAL_NEEDED = re.compile(r"GLOBAL (\S+) (?:was not an allowed global|whose module \S+ is blocked)")
 _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
 
 
@@ -65,9 +67,10 @@ def load_safely(path: str | os.PathLike, map_location: str | torch.device = "cpu
         needed = _GLOBAL_NEEDED.search(str(err))
         if needed:
             raise CheckpointError(
-                f"checkpoint {str(path)!r} stores a Python object of class {needed.group(1)}, which would run "
-                "code to load; this project loads only plain tensors and containers. Re-save its tensors "
-                "with the trusted code that wrote it, e.g. torch.save({'state_dict': model.state_dict()}, path)"
+                f"checkpoint {str(path)!r} contains code objects: it stores the Python object {needed.group(1)} "
+                "(a class or function), which would run code to load, so it is refused for safety; this project "
+                "loads only plain tensors and containers. Re-save its tensors with the trusted code that wrote it, "
+                "e.g. torch.save({'state_dict': model.state_dict()}, path)"
             ) from None
         raise CheckpointError(
             f"cannot read checkpoint {str(path)!r}: it is corrupt, truncated or not a PyTorch checkpoint "

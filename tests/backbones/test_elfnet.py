@@ -96,7 +96,7 @@ def test_wrong_and_unsafe_checkpoints_are_refused(elfnet, tmp_path):
         load_official_checkpoint(elfnet, {"state_dict": partial})
     path = tmp_path / "pickled.tar"
     torch.save({"state_dict": official_state_dict(elfnet), "args": Opaque()}, path)
-    with pytest.raises(CheckpointError, match=r"object of class .*Opaque, which would run code"):
+    with pytest.raises(CheckpointError, match=r"code objects: .*Opaque .*which would run code"):
         load_official_checkpoint(elfnet, path)
 
 

@@ -47,7 +47,7 @@ def test_atomic_save_round_trip_and_no_partial_file_on_failure(tmp_path, monkeyp
 def test_pickled_objects_are_refused(tmp_path):
     path = tmp_path / "evil.pt"
     torch.save({"state_dict": {"w": torch.ones(1)}, "extra": NeedsCode()}, path)
-    with pytest.raises(CheckpointError, match=r"object of class .*NeedsCode, which would run code") as caught:
+    with pytest.raises(CheckpointError, match=r"code objects: .*NeedsCode .*which would run code") as caught:
         load_safely(path)
     assert "weights_only=False" not in str(caught.value) and "\x1b" not in str(caught.value)
 
