@@ -54,6 +54,22 @@ def _as_mask(index: int, mask: Tensor | None) -> Tensor | None:
     return mask
 
 
+def _check_shapes(nigs: Sequence[NIG], masks: Sequence[Tensor | None] | None,
+                  weights: Sequence[float | Tensor] | None) -> None:
+    """Refuse sources, masks and tensor weights that do not broadcast to one shape, naming each shape
+    (instead of torch's error from deep inside the arithmetic)."""
+    shapes = [(f"source {i}", tuple(nig.shape)) for i, nig in enumerate(nigs)]
+    for kind, values in (("mask", masks), ("weight", weights)):
+        shapes += [(f"{kind} of source {i}", tuple(v.shape)) for i, v in enumerate(values or ())
+                   if isinstance(v, Tensor)]
+    try:
+        torch.broadcast_shapes(*(shape for _, shape in shapes))
+    except RuntimeError:
+        listed = ", ".join(f"{name} {shape}" for name, shape in shapes)
+        raise ValueError(f"MoNIG's inputs do not broadcast to one shape: {listed}; give sources (and masks, "
+                         "weights) of one shape, or shapes that broadcast (e.g. (B, H, W) and (1, H, W))") from None
+
+
 def _compute_precision(nig: NIG) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The fields in float32 (float64 kept), so that γ·δ and γ(δi−δ)² cannot overflow half precision."""
     return tuple(f.float() if f.dtype in (torch.float16, torch.bfloat16) else f for f in nig.as_tuple())
@@ -75,6 +91,10 @@ def moe_nig(
             scales the source's evidence: it enters as NIG(δi, wᵢγi, wᵢ(αi−1)+1, wᵢβi), i.e. wᵢ = 1 is
             the source itself and wᵢ → 0 removes its evidence (but not its presence in the α count).
 
+    Raises:
+        TypeError: ``nigs`` is a single NIG, not a sequence of them (``[nig]`` fuses one source).
+        ValueError: no source, or sources/masks/weights whose shapes do not broadcast (each named).
+
     Returns:
         The fused NIG. At an element where no source is present: δ = unweighted mean of all δi,
         γ = 0, α = 1, β = 0 — an explicitly "no evidence" result (not a valid NIG; callers that mask every
@@ -93,6 +113,9 @@ def moe_nig(
         >>> moe_nig([a, b], masks=[None, torch.tensor([False])]).delta  # b left out: a alone
         tensor([10.])
     """
+    if isinstance(nigs, NIG) or not isinstance(nigs, Sequence):
+        raise TypeError(f"MoNIG fuses a list (or other sequence) of NIGs, got {type(nigs).__name__}; pass one, "
+                        "e.g. MoNIG()([nig_a, nig_b]) (a single source is MoNIG()([nig]), which returns it)")
     if len(nigs) == 0:
         raise ValueError("moe_nig needs at least one NIG")
     if masks is not None and len(masks) != len(nigs):
@@ -110,6 +133,7 @@ def moe_nig(
             gamma, alpha, beta = w * gamma, w * (alpha - 1) + 1, w * beta
         mask = None if masks is None else _as_mask(i, masks[i])
         sources.append((delta, gamma, alpha, beta, mask))
+    _check_shapes(nigs, masks, weights)
 
     if masks is None and weights is None and len(nigs) == 2:
         return _fuse_pair(*sources[0][:4], *sources[1][:4])
@@ -174,6 +198,9 @@ def _safe_ratio(numerator: Tensor, denominator: Tensor, fallback: Tensor) -> Ten
 
 class MoNIG(nn.Module):
     """``nn.Module`` form of :func:`moe_nig`: ``MoNIG()([nig_a, nig_b, nig_c], masks=..., weights=...)``.
+
+    It takes a list (or other sequence) of NIGs, never a bare NIG: ``MoNIG()(nig)`` is a
+    ``TypeError`` saying so, since a single source is most likely a forgotten list (``[nig]`` fuses one).
 
     ``weights`` given to the constructor are used when a call passes none (e.g. fixed source trust).
 

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Iterator
 
 import torch
@@ -18,6 +19,12 @@ from torch import Tensor, nn
 from .nig import NIG
 
 DEFAULT_MIN_EVIDENCE = 1e-6
+
+
+def _check_count(name: str, value: int, low: int) -> None:
+    """Refuse a layer size that is not a whole number >= ``low`` (torch would build an empty layer)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+        raise ValueError(f"NIGHead's {name} must be a whole number >= {low}, got {value!r}")
 
 
 def _compute_dtype(x: Tensor) -> torch.dtype:
@@ -67,6 +74,8 @@ class NIGHead(nn.Module):
     1×1 projection), then a 1×1 conv to 4 logits (δ, γ, α, β), or to 3 logits (γ, α, β) when
     ``predict_delta=False``: then ``forward`` takes the disparity δ (B, H, W) from elsewhere (e.g. an
     optimal-transport regression), as a transformer branch's uncertainty head does.
+    ``in_channels`` and (with layers) ``hidden_channels`` are at least 1, ``num_layers`` at least 0;
+    anything else is a ``ValueError``.
 
     Shape:
         features (B, C, H, W) [, delta (B, H, W)] → NIG with fields (B, H, W).
@@ -90,6 +99,10 @@ class NIGHead(nn.Module):
         min_evidence: float = DEFAULT_MIN_EVIDENCE,
     ) -> None:
         super().__init__()
+        _check_count("in_channels", in_channels, 1)
+        _check_count("num_layers", num_layers, 0)
+        if num_layers:
+            _check_count("hidden_channels", hidden_channels, 1)
         layers: list[nn.Module] = []
         channels = in_channels
         for _ in range(num_layers):

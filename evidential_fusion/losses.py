@@ -2,11 +2,13 @@
 
 All losses are computed in float32 (float64 stays float64) even when the NIG comes from bf16/half
 autocast, and masked elements never produce NaN — neither in the value nor in the gradient — whatever
-the target holds there (e.g. +inf for invalid ground truth).
+the target holds there (e.g. +inf for invalid ground truth). :class:`EvidentialLoss` treats a
+non-finite target as invalid even without a mask.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
@@ -23,15 +25,17 @@ def _loss_dtype(x: Tensor) -> torch.dtype:
     return torch.float64 if x.dtype == torch.float64 else torch.float32
 
 
-def _prepare(nig: NIG, target: Tensor, valid_mask: Tensor | None) -> tuple[NIG, Tensor, Tensor | None]:
-    """Upcast to the loss dtype and replace masked-out targets by δ (detached) so nothing overflows."""
+def _prepare(nig: NIG, target: Tensor, valid_mask: Tensor | None) -> tuple[NIG, Tensor, Tensor]:
+    """Upcast to the loss dtype; the valid elements are the mask's (all without one) whose target is
+    finite, and the others' targets become δ (detached) so nothing overflows or turns NaN."""
     dtype = _loss_dtype(nig.delta)
     nig = nig.to(dtype)
     target = target.to(dtype)
+    valid = torch.isfinite(target)  # NaN/Inf ground truth is invalid, with or without a mask
     if valid_mask is not None:
-        valid_mask = valid_mask.to(torch.bool)
-        target = torch.where(valid_mask, target, nig.delta.detach())
-    return nig, target, valid_mask
+        valid = valid & valid_mask.to(torch.bool)
+    target = torch.where(valid, target, nig.delta.detach())
+    return nig, target, valid
 
 
 def nig_nll(nig: NIG, target: Tensor) -> Tensor:
@@ -116,6 +120,8 @@ class EvidentialLoss(nn.Module):
         ``loss(nig, target, valid_mask=None)`` with fields, target and mask broadcastable to one shape S
         (e.g. (B, H, W)); returns a float32 scalar (float64 for float64 fields), or S for 'none'.
         Targets at masked elements may hold anything (inf, NaN): they affect neither value nor gradient.
+        A non-finite target (NaN, ±inf) is invalid ground truth whether or not a mask is given: it is
+        left out like a masked element (so an unmasked NaN target never makes the loss NaN).
 
     Example:
         >>> nig = NIG(torch.zeros(1, 2, 2), torch.ones(1, 2, 2), torch.full((1, 2, 2), 2.0), torch.ones(1, 2, 2))
@@ -131,8 +137,8 @@ class EvidentialLoss(nn.Module):
 
     def __init__(self, tau: float = 0.5, reduction: Reduction = "mean", detach_error: bool = False) -> None:
         super().__init__()
-        if tau < 0:
-            raise ValueError(f"tau must be >= 0, got {tau}")
+        if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau >= 0):
+            raise ValueError(f"tau must be a finite number >= 0 (the weight of the evidence regulariser), got {tau!r}")
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         self.tau = float(tau)
