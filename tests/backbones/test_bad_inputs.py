@@ -7,6 +7,7 @@ inputs" table is rendered from these cases and their real answers:
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import struct
@@ -49,6 +50,7 @@ def make_workspace(root: Path) -> Path:
     from backbones.elfnet.pretrained import DEFAULT_MODEL, export_model, read_model_file
     from evidential_fusion.data import load_sample
     from evidential_fusion.data.pfm import write_pfm
+    from evidential_fusion.model_file import MODEL_FILE_FORMAT, MODEL_FILE_VERSION
 
     motorcycle = load_sample("motorcycle")
     left = cv2.resize(motorcycle.left, (185, 125), interpolation=cv2.INTER_AREA)
@@ -66,6 +68,9 @@ def make_workspace(root: Path) -> Path:
     export_model(broken, payload["config"], root / "nan_sttr.pt")
     (root / "noise.pt").write_bytes(bytes(range(256)) * 40)
     torch.save({"state_dict": {}, "args": Opaque()}, root / "needs_code.pt")
+    torch.save({"state_dict": {}, "hook": CallsSystem()}, root / "calls_system.pt")
+    torch.save({"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": "subprocess:run",
+                "config": {"args": ["touch", "PWNED"]}, "state_dict": {}, "metadata": {}}, root / "hostile.pt")
     (root / "a_file").write_text("not a folder")
     (root / "picture.png").mkdir()
     (root / "taken" / "left_disp.png").mkdir(parents=True)
@@ -81,6 +86,13 @@ def make_workspace(root: Path) -> Path:
 
 class Opaque:
     """Pickled into a checkpoint: loading it would need this class's code."""
+
+
+class CallsSystem:
+    """Pickled into a checkpoint: unpickling it without ``weights_only`` would call ``os.system``."""
+
+    def __reduce__(self) -> tuple:
+        return os.system, ("touch PWNED",)
 
 
 @dataclass(frozen=True)
@@ -111,6 +123,14 @@ CASES = (
     Case("a checkpoint that needs code to unpickle",
          "predict left.png right.png -o out_code --checkpoint needs_code.pt", 2, "which would run code",
          creates="out_code"),
+    Case("a checkpoint whose pickle calls os.system",
+         "predict left.png right.png -o out_system --checkpoint calls_system.pt", 2, "contains code objects",
+         creates="PWNED"),
+    Case("a model file naming subprocess:run with arguments that would create a file",
+         "predict left.png right.png -o out_run --model hostile.pt", 2, "--trust-builder subprocess:run",
+         creates="PWNED"),
+    Case("a built-in function as the model", "predict left.png right.png -o out_builtin --model os:system", 2,
+         "is a built-in function", creates="out_builtin"),
     Case("a negative sample limit", "evaluate --limit -1 -o out_eval", 2, "must be >= 1"),
     Case("a zero scale", "evaluate --scale 0 -o out_eval", 2, "must be > 0"),
     Case("a zero demo scale", "demo --scale 0", 2, "must be > 0"),
@@ -137,7 +157,7 @@ def answer_line(stdout: str, stderr: str, case: Case) -> str:
 def normalise(line: str) -> str:
     """The answer without what changes from machine to machine (free memory, the scale that fits)."""
     line = re.sub(r"[0-9.]+ GB is free", "N GB is free", line)
-    line = re.sub(r"class [\w.]*\.Opaque", "class Opaque", line)  # __main__ or the test module
+    line = re.sub(r"object [\w.]*\.Opaque", "object Opaque", line)  # __main__ or the test module
     return re.sub(r"--scale [0-9.e-]+ or less", "--scale S or less", line)
 
 
@@ -229,7 +249,6 @@ def test_ctrl_c_exits_130_with_one_line(workspace, capsys, monkeypatch, command)
 def _write_readme(workspace_root: Path) -> None:
     import contextlib
     import io
-    import os
 
     workspace = make_workspace(workspace_root)
     answers = {}
