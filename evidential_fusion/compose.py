@@ -111,7 +111,7 @@ def is_branch_name(name: str) -> bool:
     :class:`EvidentialFusion` (``branch``, ``forward``, ``fusion``, ``training``, ...).
 
     Example:
-        >>> is_branch_name("pcwnet"), is_branch_name("branch"), is_branch_name("my-net")
+        >>> is_branch_name("local"), is_branch_name("branch"), is_branch_name("my-net")
         (True, False, False)
     """
     return (isinstance(name, str) and name.isidentifier() and name not in _RESERVED

@@ -132,7 +132,7 @@ def check_builder_trusted(spec: str, path: str | os.PathLike, trust_builder: str
         ValueError: ``trust_builder`` is not of the form ``package.module:function``.
 
     Example:
-        >>> check_builder_trusted("elfnet_lite", "lite.pt")  # a name of the zoo: trusted
+        >>> check_builder_trusted("mynet", "mynet.pt")  # a name of the zoo: trusted (the zoo checks it)
         >>> check_builder_trusted("my_pkg:build", "mine.pt", trust_builder="my_pkg:build")
         >>> check_builder_trusted("subprocess:run", "evil.pt")
         Traceback (most recent call last):

@@ -247,8 +247,8 @@ def is_trusted_spec(spec: str) -> bool:
     import path is code nobody chose to run; nothing is imported to decide.
 
     Example:
-        >>> is_trusted_spec("pcwnet"), is_trusted_spec("backbones.pcwnet:build_pcwnet"), is_trusted_spec("os:system")
-        (True, True, False)
+        >>> is_trusted_spec("mynet.kitti"), is_trusted_spec("my_pkg.nets:build"), is_trusted_spec("os:system")
+        (True, False, False)
     """
     return not is_callable_spec(spec) or spec in installed_builder_specs()
 

@@ -155,7 +155,7 @@ def _model_from_spec(spec: str, checkpoint: str | None, trust: str | None) -> nn
 
 def as_composition(model: nn.Module) -> EvidentialFusion:
     """``model`` itself when it is a composition; a single branch runs as a one-branch fusion, named
-    after its zoo name or its builder (``backbones.pcwnet:build_pcwnet`` → ``pcwnet``), else ``net``."""
+    after its zoo name or its builder (``my_pkg.nets:build_stereo`` → ``stereo``), else ``net``."""
     if isinstance(model, EvidentialFusion):
         return model
     return EvidentialFusion({branch_name(model): model},
@@ -168,9 +168,9 @@ def branch_name(model: nn.Module) -> str:
     Example:
         >>> from torch import nn
         >>> model = nn.Identity()
-        >>> model.model_name = "backbones.pcwnet:build_pcwnet"
+        >>> model.model_name = "my_pkg.nets:build_stereo"
         >>> branch_name(model), branch_name(nn.Identity())
-        ('pcwnet', 'net')
+        ('stereo', 'net')
     """
     name = getattr(model, "model_name", None) or "net"
     if is_callable_spec(name):
