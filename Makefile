@@ -31,8 +31,11 @@ test-main: $(STAMP) weights
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest
 
+# The pinned, checksum-verified downloads: PSMNet's public weights and the photographs of the
+# photo-based training scenes (evidential_fusion/data/photos.py); each is fetched once into ~/.cache.
 weights: $(STAMP)
 	$(PY) -m backbones.psmnet
+	$(PY) -m evidential_fusion.data.photos
 
 # Retrain the shipped default model from scratch (ELFNet-lite on synthetic scenes, about 90 minutes
 # on 2 CPU cores) and export it to backbones/elfnet/default/. RUN is the run folder (resumable).

@@ -39,6 +39,8 @@ from torch import Tensor
 from backbones.psmnet.train_head import photometric_augmentation
 from evidential_fusion.checkpoint import load_safely, save_atomic
 from evidential_fusion.compose import BranchOutput, EvidentialFusion, FusionOutput
+from evidential_fusion.data.photo_scenes import PhotoSceneConfig, photo_scene_item
+from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
 from evidential_fusion.engine.state import capture_rng_state, restore_rng_state
 
@@ -77,10 +79,30 @@ class PSMRecipe:
     seed: int = 0
     shard_size: int = 100
     checkpoint_every: int = 250
+    #: ``"flat"``: flat textured layers (disparities ``disparity_low``–``disparity_high``); ``"photo"``: pairs
+    #: made from the training split's photographs (:mod:`evidential_fusion.data.photo_scenes`, below
+    #: ``max_disparity``).
+    scene_kind: str = "flat"
+    max_disparity: float = 48.0
+    #: PSMNet's evidence-head file (``save_evidence_head``); empty: the head shipped with backbones/psmnet.
+    psmnet_head: str = ""
 
     def scene_config(self) -> SyntheticSceneConfig:
         return SyntheticSceneConfig(height=self.height, width=self.width,
                                     disparity_range=(self.disparity_low, self.disparity_high))
+
+    def scene(self, index: int, transform: Callable | None = None) -> StereoSample:
+        """Training scene ``index`` of the recipe, augmented by ``transform``."""
+        if self.scene_kind == "photo":
+            config = PhotoSceneConfig(height=self.height, width=self.width, max_disparity=self.max_disparity)
+            return photo_scene_item(config, self.scene_seed, index, transform)
+        if self.scene_kind != "flat":
+            raise ValueError(f"scene_kind must be 'flat' or 'photo', got {self.scene_kind!r}")
+        return synthetic_item(self.scene_config(), self.scene_seed, index, transform)
+
+    def head(self) -> str | None:
+        """PSMNet's evidence head as :func:`~.psm.build_elfnet_psm` takes it (None: the shipped one)."""
+        return self.psmnet_head or None
 
     def learning_rate_at(self, step: int) -> float:
         """Linear warm-up, then cosine decay to 5 % of the peak at ``steps``."""
@@ -102,7 +124,7 @@ def cache_scenes(model: EvidentialFusion, recipe: PSMRecipe, indices: Sequence[i
     augmentation = photometric_augmentation()
     rows: dict[str, list[Tensor]] = {name: [] for name in CACHE_FIELDS}
     for index in indices:
-        view = synthetic_item(recipe.scene_config(), recipe.scene_seed, index, augmentation).to_tensors()
+        view = recipe.scene(index, augmentation).to_tensors()
         left, right = view["left"][None], view["right"][None]
         features = model.shared["features"](left, right)
         nig = model.branch(LOCAL)(left, right, features=features).nig
@@ -154,7 +176,8 @@ def load_or_build_cache(model: EvidentialFusion, recipe: PSMRecipe, folder: Path
     start = time.time()
     for first in range(0, recipe.scenes, recipe.shard_size):
         indices = range(first, min(recipe.scenes, first + recipe.shard_size))
-        path = folder / f"scenes_{recipe.scene_seed}_{indices.start:06d}_{indices.stop:06d}.pt"
+        kind = "" if recipe.scene_kind == "flat" else f"{recipe.scene_kind}_"
+        path = folder / f"scenes_{kind}{recipe.scene_seed}_{indices.start:06d}_{indices.stop:06d}.pt"
         if path.is_file():
             shards.append(load_safely(path))
             continue
@@ -223,7 +246,7 @@ def train(output_dir: str | os.PathLike, recipe: PSMRecipe = PSMRecipe(), max_st
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(recipe.seed)
-    model = build_elfnet_psm(config, psmnet_weights=psmnet_weights)
+    model = build_elfnet_psm(config, psmnet_weights=psmnet_weights, psmnet_head=recipe.head())
     model.eval()
     parameters = trainable_parameters(model)
     optimizer = torch.optim.AdamW(parameters, lr=recipe.learning_rate, weight_decay=recipe.weight_decay)
@@ -342,7 +365,7 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     records = read_log(run_dir / LOG_NAME)
     if state["step"] != recipe.steps or len(records) != recipe.steps:
         raise ValueError(f"the run in {run_dir} stopped at step {state['step']} of {recipe.steps}; resume it first")
-    model = build_elfnet_psm(PSM_CONFIG, psmnet_weights=True)
+    model = build_elfnet_psm(PSM_CONFIG, psmnet_weights=True, psmnet_head=recipe.head())
     model.load_state_dict(state["model"], strict=False)
     stage = load_safely(run_dir / FUSION_STAGE_FILE) if (run_dir / FUSION_STAGE_FILE).is_file() else None
     if stage is not None:

@@ -37,6 +37,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from evidential_fusion.data.photo_scenes import PhotoSceneConfig, photo_scene_item
+from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
 from evidential_fusion.data.transforms import BrightnessContrast, ColourShift, Compose, GaussianNoise, OneOf
 from evidential_fusion.losses import EvidentialLoss, nig_nll
@@ -63,8 +65,22 @@ class HeadRecipe:
     tau: float = 0.05
     seed: int = 0
 
+    #: ``"flat"``: flat textured layers (:mod:`evidential_fusion.data.synthetic`); ``"photo"``: pairs made
+    #: from the training split's photographs (:mod:`evidential_fusion.data.photo_scenes`).
+    scene_kind: str = "flat"
+    max_disparity: float = 64.0
+
     def scene_config(self) -> SyntheticSceneConfig:
         return SyntheticSceneConfig(height=self.height, width=self.width)
+
+    def scene(self, index: int, transform: Callable | None = None) -> StereoSample:
+        """Training scene ``index`` of the recipe, augmented by ``transform``."""
+        if self.scene_kind == "photo":
+            config = PhotoSceneConfig(height=self.height, width=self.width, max_disparity=self.max_disparity)
+            return photo_scene_item(config, self.scene_seed, index, transform)
+        if self.scene_kind != "flat":
+            raise ValueError(f"scene_kind must be 'flat' or 'photo', got {self.scene_kind!r}")
+        return synthetic_item(self.scene_config(), self.scene_seed, index, transform)
 
 
 def photometric_augmentation() -> Compose:
@@ -123,8 +139,7 @@ def build_cache(branch: EvidentialPSMNet, recipe: HeadRecipe, log: Callable[[str
     cache = []
     start = time.time()
     for index in range(recipe.num_scenes):
-        sample = synthetic_item(recipe.scene_config(), recipe.scene_seed, index, augmentation)
-        view = sample.to_tensors()
+        view = recipe.scene(index, augmentation).to_tensors()
         cache.append(cache_scene(branch, view["left"][None], view["right"][None], view["disp"], view["valid"],
                                  recipe.pixels_per_scene, generator))
         log(f"cached scene {index + 1}/{recipe.num_scenes} ({time.time() - start:.0f} s)")

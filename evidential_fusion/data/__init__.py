@@ -1,5 +1,6 @@
-"""Stereo data: readers for the real formats, dataset classes, a bundled real pair, synthetic scenes
-and seeded augmentations — all producing one :class:`StereoSample` (see :mod:`.sample`)."""
+"""Stereo data: readers for the real formats, dataset classes, a bundled real pair, synthetic scenes (flat
+textured layers, and pairs made from real photographs by forward warping) and seeded augmentations, all
+producing one :class:`StereoSample` (see :mod:`.sample`)."""
 
 from evidential_fusion.data.bundled import available_samples, load_sample
 from evidential_fusion.data.datasets import (
@@ -10,6 +11,7 @@ from evidential_fusion.data.datasets import (
     StereoFileDataset,
 )
 from evidential_fusion.data.errors import DataFormatError
+from evidential_fusion.data.forward_warp import fill_disocclusions, left_occlusion, render_right_view
 from evidential_fusion.data.geometry import (
     left_out_of_view,
     occlusion_from_consistency,
@@ -29,6 +31,13 @@ from evidential_fusion.data.middlebury import (
 from evidential_fusion.data.normalize import IMAGENET_MEAN, IMAGENET_STD, normalize_images
 from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.data.pfm import encode_pfm, parse_pfm, read_pfm, write_pfm
+from evidential_fusion.data.photo_scenes import (
+    PhotoSceneConfig,
+    PhotoStereoDataset,
+    generate_photo_scene,
+    photo_scene_item,
+)
+from evidential_fusion.data.photos import PHOTO_SOURCES, Photo, PhotoSource, fetch_photos, load_photo_bank
 from evidential_fusion.data.sample import StereoSample, collate_stereo
 from evidential_fusion.data.synthetic import (
     InfiniteSyntheticStereoDataset,
@@ -53,6 +62,7 @@ from evidential_fusion.data.transforms import (
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
+    "PHOTO_SOURCES",
     "BrightnessContrast",
     "ColourShift",
     "Compose",
@@ -66,6 +76,10 @@ __all__ = [
     "MiddleburyCalib",
     "MissingOptionalDependencyError",
     "OneOf",
+    "Photo",
+    "PhotoSceneConfig",
+    "PhotoSource",
+    "PhotoStereoDataset",
     "RandomCrop",
     "RightShiftRotate",
     "SceneFlowDataset",
@@ -77,15 +91,21 @@ __all__ = [
     "available_samples",
     "collate_stereo",
     "encode_pfm",
+    "fetch_photos",
+    "fill_disocclusions",
+    "generate_photo_scene",
     "generate_scene",
     "kitti_training_augmentation",
+    "left_occlusion",
     "left_out_of_view",
     "load_middlebury_scene",
+    "load_photo_bank",
     "load_sample",
     "normalize_images",
     "occlusion_from_consistency",
     "parse_middlebury_calib",
     "parse_pfm",
+    "photo_scene_item",
     "read_gray_u8",
     "read_kitti_disparity",
     "read_middlebury_calib",
@@ -93,6 +113,7 @@ __all__ = [
     "read_pfm",
     "read_pfm_disparity",
     "read_rgb",
+    "render_right_view",
     "right_out_of_view",
     "sceneflow_training_augmentation",
     "warp_right_to_left",

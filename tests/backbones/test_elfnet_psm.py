@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -182,3 +183,16 @@ def test_the_recipe_reproduces_the_recorded_curve(tmp_path):
     for mine, theirs in zip(rerun, recorded):
         for key in ("loss", "epe_local", "epe_global", "epe_fused"):
             assert mine[key] == pytest.approx(theirs[key], rel=1e-3, abs=1e-3), (mine["step"], key)
+
+
+def test_recipes_draw_photo_scenes_when_asked():
+    from backbones.psmnet.train_head import HeadRecipe
+
+    for recipe in (PSMRecipe(scene_kind="photo", height=64, width=96, max_disparity=12.0),
+                   HeadRecipe(scene_kind="photo", height=64, width=96, max_disparity=12.0)):
+        sample = recipe.scene(3)
+        assert sample.meta["dataset"] == "photo_scenes" and sample.left.shape == (64, 96, 3)
+        assert sample.disparity.max() < 12.0
+        np.testing.assert_array_equal(sample.left, recipe.scene(3).left)
+    with pytest.raises(ValueError, match="scene_kind"):
+        PSMRecipe(scene_kind="mesh").scene(0)
