@@ -637,8 +637,9 @@ def standard_t_cdf(z: Tensor, dof: Tensor) -> Tensor:
     from scipy.special import stdtr
 
     z = torch.as_tensor(z)
-    z, dof = torch.broadcast_tensors(z, torch.as_tensor(dof, device=z.device))
-    return torch.from_numpy(stdtr(_float64_numpy(dof), _float64_numpy(z))).to(z.device)
+    shape = torch.broadcast_shapes(z.shape, torch.as_tensor(dof).shape)
+    cdf = np.asarray(stdtr(_float64_numpy(torch.as_tensor(dof)), _float64_numpy(z)), dtype=np.float64)
+    return torch.from_numpy(cdf.reshape(shape)).to(z.device)
 
 
 def standard_t_icdf(p: Tensor, dof: Tensor) -> Tensor:
@@ -658,12 +659,13 @@ def standard_t_icdf(p: Tensor, dof: Tensor) -> Tensor:
     from scipy.special import stdtrit
 
     p = torch.as_tensor(p)
-    p, dof = torch.broadcast_tensors(p, torch.as_tensor(dof, device=p.device))
-    _check_probabilities(p)
+    dof = torch.as_tensor(dof)
+    shape = torch.broadcast_shapes(p.shape, dof.shape)
+    _check_probabilities(p)  # before broadcasting: a scalar p is checked once, not once per pixel
     p64, dof64 = _float64_numpy(p), _float64_numpy(dof)
     lower = np.minimum(p64, 1 - p64)  # exact for p in [½, 1]
     with np.errstate(invalid="ignore"):
-        z = stdtrit(dof64, lower)
+        z = np.asarray(stdtrit(dof64, lower), dtype=np.float64).reshape(shape)
     z = np.where(lower == 0, -np.inf, z)  # stdtrit(ν, 0) is +inf in some scipy releases
     z = np.where(p64 > 0.5, -z, z)
     return torch.from_numpy(z).to(p.device)

@@ -64,13 +64,11 @@ from evidential_fusion.metrics import (
     OcclusionMaskIoU,
     UncertaintyMetrics,
     bad_pixel_rate,
-    central_coverage,
     coverage_error,
     d1_error,
     end_point_error,
     occlusion_mask_iou,
     pearson_correlation,
-    predictive_nll,
     sparsification,
 )
 from evidential_fusion.nig import NIG
@@ -109,6 +107,9 @@ class EvaluationConfig:
         occlusion_threshold: an occlusion probability (:data:`~evidential_fusion.compose.OCCLUSION_EXTRA`)
             above it counts as occluded.
         pooled_sparsification: compute the pooled AUSE/AURG (keeps every scored pixel on the CPU).
+        predictive_metrics: score the Student-t predictive (NLL, coverage, calibration and coverage
+            error, interval widths, reliability curves). Off, those keys are absent (tables show
+            "—"); the demo turns it off, since its table shows none of them.
         ground_truth_to_model: pass the ground truth the model declares in ``ground_truth_inputs``
             (``disp``, ``occ_mask``, ``occ_mask_right``; all three when it declares none) to the model,
             as some official evaluations do (a branch's prediction may then depend on the truth).
@@ -122,6 +123,7 @@ class EvaluationConfig:
     interval_levels: tuple[float, ...] = DEFAULT_INTERVAL_LEVELS
     occlusion_threshold: float = 0.5
     pooled_sparsification: bool = True
+    predictive_metrics: bool = True
     ground_truth_to_model: bool = False
     batch_size: int = 1
 
@@ -272,27 +274,40 @@ class SourceMetrics:
                                      f"pixel(s) of {truth.names}; its NIG needs alpha > 1 and gamma > 0 (a head "
                                      "with min_evidence > 0 guarantees it)")
             recalibration = prediction.recalibration
-            self.uncertainty.update(nig, target, scored, recalibration)
-            self.intervals.update(nig, target, scored, recalibration)
-            if recalibration is not None:
-                self.has_raw = True
-                self.raw_intervals.update(nig, target, scored)
+            if self.config.predictive_metrics:
+                sums = self._update_predictive(nig, target, scored, recalibration)
+            else:  # the sparsification and correlations alone: no Student-t CDF, quantile or density
+                sums = {}
+                for kind, metric in self.uncertainty.sparsification.items():
+                    metric.update(error, maps[kind], scored)
             for b, record in enumerate(records):
-                self._uncertainty_record(record, nig[b], error[b], {k: v[b] for k, v in maps.items()},
-                                         target[b], scored[b], recalibration)
-                self._calibration_record(record, "", nig[b], target[b], scored[b], recalibration)
-                if recalibration is not None:
-                    self._calibration_record(record, "raw/", nig[b], target[b], scored[b], None)
+                self._uncertainty_record(record, error[b], {k: v[b] for k, v in maps.items()}, scored[b])
+                for prefix, batch_sums in sums.items():
+                    self._calibration_record(record, prefix, batch_sums, b)
         return records
 
-    def _calibration_record(self, record: dict[str, float], prefix: str, nig: NIG, target: Tensor,
-                            scored: Tensor, recalibration: Any) -> None:
+    def _update_predictive(self, nig: NIG, target: Tensor, scored: Tensor,
+                           recalibration: Any) -> dict[str, dict[str, Tensor]]:
+        """The streaming uncertainty metrics with the predictive's, and the interval calibration (raw
+        too, under ``raw/``); returns the interval calibration's per-image sums by record prefix."""
+        self.uncertainty.update(nig, target, scored, recalibration)
+        sums = {"": self.intervals.update(nig, target, scored, recalibration)}
+        if recalibration is not None:
+            self.has_raw = True
+            sums["raw/"] = self.raw_intervals.update(nig, target, scored)
+        return sums
+
+    def _calibration_record(self, record: dict[str, float], prefix: str, sums: Mapping[str, Tensor], b: int) -> None:
+        """Image ``b``'s NLL and coverage error (``prefix`` ``""`` or ``"raw/"``) from the per-image sums
+        of :meth:`IntervalCalibration.update`; NaN for an image without scored pixels."""
+        count = float(sums["count"][b])
+        nll = float(sums["nll"][b]) / count if count else math.nan
+        if not prefix:
+            record["nll"] = nll
         levels = self.config.interval_levels
-        record[f"{prefix}coverage_error"] = (
-            coverage_error(central_coverage(nig, target, scored, levels, recalibration), levels)
-            if bool(scored.any()) else math.nan)
+        record[f"{prefix}coverage_error"] = coverage_error(sums["covered"][b] / count, levels) if count else math.nan
         if prefix:
-            record[f"{prefix}nll"] = predictive_nll(nig, target, scored, recalibration)
+            record[f"{prefix}nll"] = nll
 
     def _disparity_record(self, pred: Tensor, target: Tensor, scored: Tensor) -> dict[str, float]:
         return {
@@ -303,8 +318,8 @@ class SourceMetrics:
             "num_pixels": int(scored.sum()),
         }
 
-    def _uncertainty_record(self, record: dict[str, float], nig: NIG, error: Tensor, maps: Mapping[str, Tensor],
-                            target: Tensor, scored: Tensor, recalibration: Any = None) -> None:
+    def _uncertainty_record(self, record: dict[str, float], error: Tensor, maps: Mapping[str, Tensor],
+                            scored: Tensor) -> None:
         count = int(scored.sum())
         means = [float(error[scored].mean()) if count else math.nan]
         for kind in UNCERTAINTIES:
@@ -317,7 +332,6 @@ class SourceMetrics:
             record[f"{kind}/pearson"] = pearson_correlation(values, error, scored)
             record[f"mean_{kind}"] = float(values[scored].mean()) if count else math.nan
             means.append(record[f"mean_{kind}"])
-        record["nll"] = predictive_nll(nig, target, scored, recalibration)
         if count:
             self.image_means.append((means[0], means[1], means[2]))
             stacked = torch.stack([error[scored], maps["aleatoric"][scored], maps["epistemic"][scored]], dim=1)
@@ -346,13 +360,19 @@ class SourceMetrics:
                 per_image[f"{kind}/spearman"] = values[f"{kind}/spearman_per_image"]
                 image_level[f"{kind}/pearson"] = values[f"{kind}/pearson_image_level"]
                 curves[kind] = self._curves(values, kind)
-            for key in ("nll", "calibration_error", *(f"coverage_{c:g}" for c in self.config.coverage_levels)):
-                pooled[key], per_image[key] = values[f"{key}_pooled"], values[f"{key}_per_image"]
-            reliability = self._calibration_summary(pooled, per_image)
+            reliability = self._predictive_summary(values, pooled, per_image) if self.config.predictive_metrics else {}
         else:
             reliability = {}
         return {"pooled": pooled, "per_image_mean": per_image, "image_level": image_level, "sparsification": curves,
                 "reliability": reliability}
+
+    def _predictive_summary(self, values: Mapping[str, Any], pooled: dict[str, Any],
+                            per_image: dict[str, Any]) -> dict[str, Any]:
+        """Add NLL, calibration error and coverage (from ``values``, the uncertainty metrics) and the
+        interval calibration to the flat dicts; return the pooled reliability curves."""
+        for key in ("nll", "calibration_error", *(f"coverage_{c:g}" for c in self.config.coverage_levels)):
+            pooled[key], per_image[key] = values[f"{key}_pooled"], values[f"{key}_per_image"]
+        return self._calibration_summary(pooled, per_image)
 
     def _calibration_summary(self, pooled: dict[str, Any], per_image: dict[str, Any]) -> dict[str, Any]:
         """Add the calibration metrics (and their ``raw/`` twins) to the flat dicts; return the pooled

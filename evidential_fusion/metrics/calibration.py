@@ -142,15 +142,18 @@ class IntervalCalibration:
     ``levels``; ``coverage_pooled``/``coverage_per_image`` and ``width_pooled``/``width_per_image``
     (lists, one value per level); ``coverage_error_pooled`` (from the pooled coverages) and
     ``coverage_error_per_image`` (mean of each image's error); ``nll_pooled``/``nll_per_image``;
-    ``num_pixels``; ``num_images``. See the module docstring for the conventions.
+    ``num_pixels``; ``num_images``. See the module docstring for the conventions. ``update`` also
+    returns the batch's per-image sums (float64, CPU): ``count`` (B,) scored pixels, ``covered``
+    (B, L) pixels inside each interval, ``width`` (B, L) and ``nll`` (B,) summed over the pixels, so
+    that per-image values need no second pass over the predictive.
 
     Example:
         >>> import torch
         >>> metric = IntervalCalibration(levels=(0.5, 0.9))
         >>> nig = NIG(torch.zeros(1, 2, 2), torch.ones(1, 2, 2), torch.full((1, 2, 2), 3.0), torch.ones(1, 2, 2))
-        >>> metric.update(nig, torch.tensor([[[0.0, 0.1], [5.0, -9.0]]]))
-        >>> metric.compute()["coverage_pooled"]
-        [0.5, 0.5]
+        >>> sums = metric.update(nig, torch.tensor([[[0.0, 0.1], [5.0, -9.0]]]))
+        >>> metric.compute()["coverage_pooled"], sums["count"].tolist(), sums["covered"].tolist()
+        ([0.5, 0.5], [4.0], [[2.0, 2.0]])
     """
 
     def __init__(self, levels: Sequence[float] = DEFAULT_INTERVAL_LEVELS) -> None:
@@ -164,7 +167,7 @@ class IntervalCalibration:
         self._nll: list[Tensor] = []  # (B,)
 
     def update(self, nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None,
-               recalibration: PITMap | None = None) -> None:
+               recalibration: PITMap | None = None) -> dict[str, Tensor]:
         selected, y, image_index, batch = _select(nig, target, mask)
         image_index = image_index.cpu()
         predictive = selected.predictive()
@@ -185,10 +188,13 @@ class IntervalCalibration:
         def per_image(values: Tensor) -> Tensor:
             return torch.zeros((batch, *values.shape[1:]), dtype=torch.float64).index_add_(0, image_index, values)
 
-        self._count.append(per_image(torch.ones_like(nll)))
-        self._covered.append(per_image(covered))
-        self._width.append(per_image(width))
-        self._nll.append(per_image(nll))
+        sums = {"count": per_image(torch.ones_like(nll)), "covered": per_image(covered), "width": per_image(width),
+                "nll": per_image(nll)}
+        self._count.append(sums["count"])
+        self._covered.append(sums["covered"])
+        self._width.append(sums["width"])
+        self._nll.append(sums["nll"])
+        return sums
 
     def compute(self) -> dict[str, object]:
         count_levels = len(self.levels)

@@ -85,9 +85,12 @@ class DemoRun:
 
 
 def evaluate_demo(model: EvidentialFusion, sample: StereoSample, device: torch.device,
-                  sgbm_max_disparity: float = MAX_DISPARITY) -> DemoRun:
-    """Run ``model`` and OpenCV SGBM on ``sample`` and score every branch, the fusion and SGBM."""
-    evaluator = Evaluator(EvaluationConfig(max_disparity=MAX_DISPARITY), output_labels(model, sgbm=SGBM_LABEL))
+                  sgbm_max_disparity: float = MAX_DISPARITY, predictive_metrics: bool = True) -> DemoRun:
+    """Run ``model`` and OpenCV SGBM on ``sample`` and score every branch, the fusion and SGBM;
+    ``predictive_metrics=False`` leaves out NLL, coverage and interval widths (the ``demo`` command's
+    table shows none of them)."""
+    config = EvaluationConfig(max_disparity=MAX_DISPARITY, predictive_metrics=predictive_metrics)
+    evaluator = Evaluator(config, output_labels(model, sgbm=SGBM_LABEL))
     truth = evaluator.ground_truth([sample], ["Motorcycle"])
     inputs = [imagenet_preprocess(image[None]).to(device) for image in (sample.left, sample.right)]
     model_started = time.perf_counter()
@@ -136,7 +139,8 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     note = small_input_note(model, sample.height, sample.width)
     if note:
         print(note)
-    demo = evaluate_demo(model, sample, device, sgbm_max_disparity=MAX_DISPARITY * args.scale)
+    demo = evaluate_demo(model, sample, device, sgbm_max_disparity=MAX_DISPARITY * args.scale,
+                         predictive_metrics=False)  # compute only what the table shows
     write_files_atomically({picture_path: encode_png(demo_picture(sample, demo.output))})
     print(demo.result.table(DEMO_COLUMNS))
     print(f"model forward {demo.model_seconds:.1f} s, SGBM {demo.sgbm_seconds:.2f} s on {device}; picture: "

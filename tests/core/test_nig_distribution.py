@@ -276,6 +276,8 @@ def test_cdf_and_icdf_limits_symmetry_and_dtypes():
     p = torch.tensor([0.125, 0.25, 0.375], dtype=torch.float64)[:, None]
     assert torch.equal(t.icdf(p), -t.icdf(1 - p))  # exact: both come from the lower tail
     assert t.icdf(0.3).dtype == torch.float32 and t.cdf(torch.tensor(0.3)).dtype == torch.float32
+    scalar = StudentTPredictive(torch.tensor(0.0), torch.tensor(1.0), torch.tensor(3.0))
+    assert scalar.cdf(torch.tensor(0.5)).shape == scalar.icdf(0.5).shape == ()
     # ν = ∞ is the normal; the standard library's NormalDist is an independent reference
     from statistics import NormalDist
 
