@@ -35,7 +35,7 @@ test-main: $(STAMP) weights
 # photo-based training scenes (evidential_fusion/data/photos.py); each is fetched once into ~/.cache.
 weights: $(STAMP)
 	$(PY) -m backbones.psmnet
-	$(PY) -m evidential_fusion.data.photos
+	$(PY) -m evidential_fusion.data.fetch_photos
 
 # Retrain the shipped default model from scratch (ELFNet-lite on synthetic scenes, about 90 minutes
 # on 2 CPU cores) and export it to backbones/elfnet/default/. RUN is the run folder (resumable).

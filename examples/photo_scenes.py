@@ -4,7 +4,7 @@
     python examples/photo_scenes.py -o docs/photo_scenes.png --seed 7 --scenes 4
 
 The photographs come from the pinned sources of ``evidential_fusion.data.photos`` (fetch them once with
-``python -m evidential_fusion.data.photos``); the scenes use the held-out split unless ``--split`` says
+``python -m evidential_fusion.data.fetch_photos``); the scenes use the held-out split unless ``--split`` says
 otherwise.
 """
 

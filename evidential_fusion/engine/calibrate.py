@@ -276,6 +276,42 @@ class SyntheticScenes:
                 "size": list(self.size), "disparity_range": list(self.disparity)}
 
 
+@dataclass(frozen=True)
+class PhotoScenes:
+    """Calibration scenes made from photographs (:mod:`evidential_fusion.data.photo_scenes`):
+    ``num_scenes`` scenes of ``seed`` from the photographs of ``split``, ``size`` (H, W) in px and
+    disparities below ``max_disparity`` px. The same protocol as :class:`SyntheticScenes`.
+
+    Example:
+        >>> scenes = PhotoScenes(num_scenes=4, seed=7, size=(32, 48), max_disparity=8.0)
+        >>> scenes.describe()["dataset"], scenes.describe()["split"]
+        ('PhotoStereoDataset', 'train')
+    """
+
+    num_scenes: int
+    seed: int
+    size: tuple[int, int]
+    max_disparity: float
+    split: str = "train"
+
+    @property
+    def disparity(self) -> tuple[float, float]:
+        """(0, ``max_disparity``): the range the scenes' disparities lie in, as :class:`SyntheticScenes` has it."""
+        return 0.0, float(self.max_disparity)
+
+    def dataset(self):
+        from evidential_fusion.data.photo_scenes import PhotoSceneConfig, PhotoStereoDataset
+
+        config = PhotoSceneConfig(height=self.size[0], width=self.size[1], max_disparity=float(self.max_disparity),
+                                  split=self.split)
+        return PhotoStereoDataset(self.num_scenes, config, seed=self.seed)
+
+    def describe(self) -> dict[str, Any]:
+        """The JSON record of these scenes (``report["data"]`` of the fit)."""
+        return {"dataset": "PhotoStereoDataset", "num_scenes": self.num_scenes, "seed": self.seed,
+                "size": list(self.size), "max_disparity": float(self.max_disparity), "split": self.split}
+
+
 def _commit() -> str | None:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,

@@ -90,16 +90,17 @@ def test_an_archive_that_is_not_the_pinned_one_is_refused(tmp_path):
 
 def test_a_missing_source_names_the_fetch_command(tmp_path):
     source = PhotoSource("fake", "deb", "x.deb", "0" * 64, "unused", ("*",), "test", "test")
-    with pytest.raises(PhotosUnavailableError, match=r"python -m evidential_fusion\.data\.photos"):
+    with pytest.raises(PhotosUnavailableError, match=r"python -m evidential_fusion\.data\.fetch_photos"):
         fetch_source(source, tmp_path, download=False)
 
 
 def test_the_command_answers_a_missing_cache_in_one_line(tmp_path):
     env = {"EVIDENTIAL_FUSION_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
-    result = subprocess.run([sys.executable, "-m", "evidential_fusion.data.photos", "--check"], env=env,
+    result = subprocess.run([sys.executable, "-m", "evidential_fusion.data.fetch_photos", "--check"], env=env,
                             capture_output=True, text=True, check=False)
     assert result.returncode == 2
-    assert len(result.stderr.strip().splitlines()) == 1 and "python -m evidential_fusion.data.photos" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "python -m evidential_fusion.data.fetch_photos" in result.stderr
 
 
 def test_the_bank_holds_every_pinned_source_and_no_evaluation_pair():
@@ -123,3 +124,13 @@ def test_the_split_is_fixed_and_keeps_the_views_of_a_place_together():
             assert split_of(photo.key) == split_of(photo.key.replace("_left", "_right"))
     splits = {split_of(p.key) for p in bank}
     assert splits == {"train", "held_out"}
+
+
+def test_the_data_card_names_every_photograph_and_its_licence():
+    card = (Path(__file__).resolve().parents[2] / "docs" / "photo_scenes.md").read_text(encoding="utf-8")
+    for photo in load_photo_bank():
+        assert photo.name.removesuffix("_left").removesuffix("_right") in card, photo.key
+    for source in PHOTO_SOURCES:
+        assert f"`{source.name}`" in card and source.licence.split(" ")[0] in card
+        if source.archive:
+            assert source.archive in card and source.sha256[:8] in card and source.sha256[-4:] in card
