@@ -10,6 +10,7 @@ calibrated or selected on, at the demo's size (250×370) and the training dispar
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from collections.abc import Sequence
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 import torch
 
 from evidential_fusion.compose import EvidentialFusion
-from evidential_fusion.engine.calibrate import SyntheticScenes
+from evidential_fusion.engine.calibrate import PhotoScenes, SyntheticScenes
 from evidential_fusion.engine.predict import imagenet_preprocess
 from evidential_fusion.metrics import pearson_correlation
 from evidential_fusion.metrics.uncertainty import sparsification
@@ -25,6 +26,11 @@ from evidential_fusion.metrics.uncertainty import sparsification
 HELD_OUT = SyntheticScenes(num_scenes=16, seed=3002, size=(250, 370), disparity=(1.0, 44.0))
 #: Scenes for choices made while developing (a seed of its own, never the report's).
 SELECTION = SyntheticScenes(num_scenes=16, seed=3001, size=(250, 370), disparity=(1.0, 44.0))
+#: The same three roles for photo-based scenes: held-out photographs for scoring and choosing, training
+#: photographs (another seed) for the post-hoc calibration.
+PHOTO_HELD_OUT = PhotoScenes(num_scenes=16, seed=3002, size=(250, 370), max_disparity=48.0, split="held_out")
+PHOTO_SELECTION = PhotoScenes(num_scenes=16, seed=3001, size=(250, 370), max_disparity=48.0, split="held_out")
+PHOTO_CALIBRATION = PhotoScenes(num_scenes=64, seed=2104, size=(250, 370), max_disparity=48.0, split="train")
 
 
 @torch.no_grad()
@@ -78,10 +84,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m backbones.elfnet.psm_report", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", required=True, help="a zoo name or a model file")
-    parser.add_argument("--seed", type=int, default=HELD_OUT.seed)
-    parser.add_argument("--num-scenes", type=int, default=HELD_OUT.num_scenes)
+    parser.add_argument("--scenes", choices=("flat", "photo"), default="flat",
+                        help="flat synthetic layers, or photo-based scenes of the held-out photographs (default flat)")
+    parser.add_argument("--seed", type=int, default=HELD_OUT.seed, help=f"scene seed (default {HELD_OUT.seed})")
+    parser.add_argument("--num-scenes", type=int, default=HELD_OUT.num_scenes,
+                        help=f"scenes to score (default {HELD_OUT.num_scenes})")
     args = parser.parse_args(argv)
-    scenes = SyntheticScenes(args.num_scenes, args.seed, HELD_OUT.size, HELD_OUT.disparity)
+    if args.scenes == "photo":
+        scenes: Any = dataclasses.replace(PHOTO_HELD_OUT, num_scenes=args.num_scenes, seed=args.seed)
+    else:
+        scenes = SyntheticScenes(args.num_scenes, args.seed, HELD_OUT.size, HELD_OUT.disparity)
     report: dict[str, Any] = held_out_report(resolve_model(args.model), scenes)
     print(json.dumps({"scenes": scenes.describe(), "report": report}))
     print(report_table(report))

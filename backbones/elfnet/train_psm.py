@@ -55,6 +55,7 @@ MODEL_FILE_NAME = "elfnet_psm_synthetic.pt"
 RECORD_DIR = Path(__file__).with_name("psm_run")
 COMMAND = "python -m backbones.elfnet.train_psm --output-dir RUN --export"
 FUSION_STAGE_FILE = "fusion_stage.pt"
+SHIPPED_HEAD = "backbones/psmnet/evidence_head_kitti2015.pt"
 CACHE_FIELDS = ("left", "right", "feat_left", "feat_right", "psm", "disp", "occ", "occ_right")
 
 
@@ -99,6 +100,31 @@ class PSMRecipe:
         if self.scene_kind != "flat":
             raise ValueError(f"scene_kind must be 'flat' or 'photo', got {self.scene_kind!r}")
         return synthetic_item(self.scene_config(), self.scene_seed, index, transform)
+
+    def evaluation_scenes(self) -> tuple[Any, Any]:
+        """(calibration scenes, held-out scenes) of the export, both of the recipe's scene kind at the demo's
+        size: photo scenes fit on training photographs (seed 2104) and score on held-out ones (seed 3002)."""
+        from evidential_fusion.tool.calibrate import SCENES
+
+        from .psm_report import HELD_OUT, PHOTO_CALIBRATION, PHOTO_HELD_OUT
+
+        return (PHOTO_CALIBRATION, PHOTO_HELD_OUT) if self.scene_kind == "photo" else (SCENES, HELD_OUT)
+
+    def describe_scenes(self) -> str:
+        """The training scenes in words, for the model card."""
+        if self.scene_kind == "photo":
+            return (f"{self.scenes} photo-based scenes ({self.height}x{self.width}, disparities below "
+                    f"{self.max_disparity:g} px, seed {self.scene_seed}, training photographs; docs/photo_scenes.md)")
+        return (f"{self.scenes} synthetic scenes ({self.height}x{self.width}, disparities "
+                f"{self.disparity_low:g}-{self.disparity_high:g} px, seed {self.scene_seed})")
+
+    def title(self) -> str:
+        """The exported model's name."""
+        return "ELFNet-PSM (photo scenes)" if self.scene_kind == "photo" else "ELFNet-PSM (synthetic)"
+
+    def model_file_name(self) -> str:
+        """The exported model file's name."""
+        return "elfnet_psm_photo.pt" if self.scene_kind == "photo" else MODEL_FILE_NAME
 
     def head(self) -> str | None:
         """PSMNet's evidence head as :func:`~.psm.build_elfnet_psm` takes it (None: the shipped one)."""
@@ -353,15 +379,15 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     from backbones.psmnet.weights import WEIGHTS_SHA256
     from evidential_fusion.engine.calibrate import fit_on_synthetic_scenes
     from evidential_fusion.model_file import load_model_file, write_model_file
-    from evidential_fusion.tool.calibrate import SCENES as CALIBRATION_SCENES
 
-    from .psm_report import HELD_OUT, held_out_report
+    from .psm_report import held_out_report
     from .train_default import git_commit, machine_description
 
     run_dir = Path(run_dir)
     destination = run_dir / "export" if destination is None else Path(destination)
     state = load_safely(run_dir / "checkpoint.pt")
     recipe = PSMRecipe(**state["recipe"])
+    calibration_scenes, held_out_scenes = recipe.evaluation_scenes()
     records = read_log(run_dir / LOG_NAME)
     if state["step"] != recipe.steps or len(records) != recipe.steps:
         raise ValueError(f"the run in {run_dir} stopped at step {state['step']} of {recipe.steps}; resume it first")
@@ -371,13 +397,12 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     if stage is not None:
         load_evidence_heads(model, stage["heads"])
     metadata: dict[str, Any] = {
-        "name": "ELFNet-PSM (synthetic)",
-        "trained_on": f"{recipe.scenes} synthetic scenes ({recipe.height}x{recipe.width}, disparities "
-                      f"{recipe.disparity_low:g}-{recipe.disparity_high:g} px, seed {recipe.scene_seed})",
+        "name": recipe.title(), "file": recipe.model_file_name(), "scene_kind": recipe.scene_kind,
+        "trained_on": recipe.describe_scenes(),
         "command": COMMAND, "recipe": dataclasses.asdict(recipe), "seed": recipe.seed, "steps": recipe.steps,
         "training_seconds": round(sum(float(r["time_s"]) for r in records), 1),
         "psmnet_weights": f"PSMNet KITTI 2015 (pretrained_model_KITTI2015.tar, sha256 {WEIGHTS_SHA256}), frozen, "
-                          "with the shipped evidence head backbones/psmnet/evidence_head_kitti2015.pt",
+                          f"with the evidence head {recipe.psmnet_head or SHIPPED_HEAD}",
         "fusion_stage": None if stage is None else stage["record"],
         "machine": machine_description(), "commit": git_commit(),
         "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -386,11 +411,12 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     model, _ = load_model_file(raw_file)  # the float16-rounded weights, as shipped
     log("fitting the post-hoc calibration")
     model.calibration, metadata["calibration"] = fit_on_synthetic_scenes(
-        model, CALIBRATION_SCENES, command="part of " + COMMAND, log=log)
-    log("scoring the held-out synthetic scenes")
-    metadata["held_out"] = {"scenes": HELD_OUT.describe(), "report": held_out_report(model, HELD_OUT)}
+        model, calibration_scenes, command="part of " + COMMAND, log=log)
+    log("scoring the held-out scenes")
+    metadata["held_out"] = {"scenes": held_out_scenes.describe(), "report": held_out_report(model, held_out_scenes)}
     destination.mkdir(parents=True, exist_ok=True)
-    written = write_model_file(destination / MODEL_FILE_NAME, MODEL_NAME, PSM_CONFIG, model.state_dict(), metadata)
+    written = write_model_file(destination / recipe.model_file_name(), MODEL_NAME, PSM_CONFIG, model.state_dict(),
+                               metadata)
     save_atomic_text(destination / "training_log.jsonl", "".join(json.dumps(r) + "\n" for r in records))
     save_atomic_text(destination / "MODEL_CARD.md", model_card(metadata, records))
     return written
@@ -421,19 +447,28 @@ def model_card(metadata: dict[str, Any], records: list[dict[str, Any]]) -> str:
             f"{_window_mean(records, i, key):.2f}" for key in ("loss", "epe_local", "epe_global", "epe_fused")) + " |"
         for i in marks)
     held, calibration = metadata["held_out"], metadata["calibration"]["data"]
-    held_scenes = (f"{held['scenes']['num_scenes']} scenes of seed {held['scenes']['seed']} (never used in training, "
-                   f"calibration or any choice), {held['scenes']['size'][0]}x{held['scenes']['size'][1]}, "
-                   f"disparities {held['scenes']['disparity_range'][0]:g}-{held['scenes']['disparity_range'][1]:g} px")
-    calibration_scenes = (f"{calibration['num_scenes']} synthetic scenes of seed {calibration['seed']} "
+    photo = metadata.get("scene_kind") == "photo"
+    file_name = metadata.get("file", MODEL_FILE_NAME)
+    scene = held["scenes"]
+    if "disparity_range" in scene:
+        kind, disparities = "", f"disparities {scene['disparity_range'][0]:g}-{scene['disparity_range'][1]:g} px"
+    else:
+        kind = "photo-based "
+        disparities = f"disparities below {scene['max_disparity']:g} px, {scene['split']} photographs"
+    held_scenes = (f"{scene['num_scenes']} {kind}scenes of seed {scene['seed']} (never used in training, "
+                   f"calibration or any choice), {scene['size'][0]}x{scene['size'][1]}, {disparities}")
+    calibration_kind = "photo-based" if calibration.get("dataset") == "PhotoStereoDataset" else "synthetic"
+    calibration_scenes = (f"{calibration['num_scenes']} {calibration_kind} scenes of seed {calibration['seed']} "
                           f"({calibration['size'][0]}x{calibration['size'][1]})")
     rows = [
-        ("file", f"`{MODEL_FILE_NAME}` (float16 weights, calibration maps float64, "
+        ("file", f"`{file_name}` (float16 weights, calibration maps float64, "
                  "`torch.load(..., weights_only=True)`)"),
         ("configuration", f"`{json.dumps(PSM_CONFIG)}`"),
         ("initialisation", f"{metadata['psmnet_weights']}; the attention branch from its fresh initialisation, "
                            f"seed {metadata['seed']}"),
-        ("data", f"{metadata['trained_on']}, photometric augmentation of PSMNet's head recipe; textures include "
-                 "scikit-image's photographs (not Motorcycle)"),
+        ("data", f"{metadata['trained_on']}, photometric augmentation of PSMNet's head recipe; "
+                 + ("photographs listed in docs/photo_scenes.md (not Motorcycle)" if photo else
+                    "textures include scikit-image's photographs (not Motorcycle)")),
         ("recipe", f"`PSMRecipe` in `backbones/elfnet/train_psm.py`: `{json.dumps(recipe)}`; ELFNet's loss preset "
                    f"`{recipe['loss_preset']}` with PSMNet as the local branch"),
         ("command", f"`make psm-model` (= `{metadata['command']}`)"),
@@ -443,6 +478,10 @@ def model_card(metadata: dict[str, Any], records: list[dict[str, Any]]) -> str:
         ("exported at commit", f"`{metadata['commit']}`"),
     ]
     table = "\n".join(f"| {name} | {value} |" for name, value in rows)
+    head = metadata["psmnet_weights"].rsplit("with the evidence head ", 1)[-1]
+    seen = ("It was trained on stereo pairs made from single real photographs (docs/photo_scenes.md), never on a "
+            "real stereo pair, nor on the Motorcycle evaluation pair." if photo else
+            "It never saw a real image in training, nor the Motorcycle evaluation pair.")
     return f"""# {metadata['name']}
 
 **Not the paper's model.** ELFNet's composition (a cost-volume branch ⊕ an attention branch, each
@@ -450,14 +489,12 @@ predicting a Normal-Inverse-Gamma, fused by MoNIG) built on the one real-image s
 weights are available offline (`backbones/elfnet/psm.py`):
 
 * local branch `psmnet`: PSMNet with its public KITTI 2015 weights, **frozen**, and the evidence head
-  shipped with this project (`backbones/psmnet/evidence_head_kitti2015.pt`, trained post hoc on synthetic
-  scenes); its disparity is PSMNet's own;
+  `{head}` (trained post hoc with PSMNet frozen); its disparity is PSMNet's own;
 * global branch `sttr`: STTR-lite (`backbones/sttr/feature_branch.py`: a small tokenizer, STTR's row
   transformer, optimal-transport regression, context adjustment and evidential heads) on PSMNet's
   1/4-resolution features, computed once per pair and shared by both branches; trained here.
 
-It never saw a real image in training, nor the Motorcycle evaluation pair. The paper's model is the
-official Scene Flow checkpoint: `elfnet demo --checkpoint elfnet_pretrain.tar`.
+{seen} The paper's model is the official Scene Flow checkpoint: `elfnet demo --checkpoint elfnet_pretrain.tar`.
 
 | | |
 |---|---|
@@ -470,10 +507,10 @@ Training curve (means of the 50 steps up to each mark, on the training crops; th
 |---|---|---|---|---|
 {curve}
 
-## Held-out synthetic scenes
+## Held-out {"photo-based" if photo else "synthetic"} scenes
 
 {held_scenes}, pooled over the pixels with ground truth
-(`python -m backbones.elfnet.psm_report --model {MODEL_FILE_NAME}`):
+(`python -m backbones.elfnet.psm_report --model {file_name}{" --scenes photo" if photo else ""}`):
 
 {report_table(held['report'])}
 
