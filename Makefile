@@ -3,9 +3,10 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-# torch 2.13.0 is the CPU build the CI machines carry on local disk (installs in seconds); the optional
-# timm path needs torch 2.14.1 + torchvision 0.29.1 instead (see README, "Pinned versions").
-TORCH  ?= torch==2.13.0
+# constraints-cpu.txt pins torch 2.13.0's CPU build (on the CI machines' local disk: installs in seconds;
+# elsewhere from PyTorch's CPU index); the optional timm path needs torch 2.14.1 + torchvision 0.29.1
+# instead (see README, "Pinned versions").
+CONSTRAINTS ?= constraints-cpu.txt
 STAMP  := $(VENV)/.installed
 
 TIMM_VENV  ?= .venv-timm
@@ -13,11 +14,10 @@ TIMM_STAMP := $(TIMM_VENV)/.installed
 
 .PHONY: demo test test-main test-timm weights default-model psm-model lint format bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet "$(TORCH)"
-	$(PY) -m pip install --quiet -e ".[test,sample]"
+	$(PY) -m pip install --quiet -c $(CONSTRAINTS) -e ".[test,sample]"
 	touch $(STAMP)
 
 demo: $(STAMP)
