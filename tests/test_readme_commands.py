@@ -4,6 +4,7 @@ is one or the other. CI's script must run the README's two set-up commands as wr
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -49,6 +50,10 @@ NOT_RUN = {
     "elfnet train --dataset sceneflow --root FlyingThings3D --output-dir runs/elfnet": "needs Scene Flow",
     "make default-model": "90 minutes of training; tests/backbones/test_default_model.py reruns its first steps",
     "make bench": "the whole benchmark set (hours); its scripts run below at a reduced size",
+    "python -m venv .venv && . .venv/bin/activate": "the CPU install recipe: `make` builds .venv/ the same way",
+    'pip install -c constraints-cpu.txt --extra-index-url https://download.pytorch.org/whl/cpu ".[sample]"':
+        "the CPU install recipe: `make` installs with the same constraints file; "
+        "test_the_cpu_install_resolves_no_cuda_wheels checks what it resolves",
 }
 ORDER = [  # the resume needs the run before it
     "elfnet train ... --gradient-checkpointing all", "elfnet train ... --resume latest",
@@ -74,6 +79,18 @@ def test_every_readme_command_is_run_here_or_says_why_not():
     unknown = [c for c in commands if c not in REDUCED and c not in NOT_RUN]
     assert not unknown, f"README commands neither run by this test nor listed in NOT_RUN: {unknown}"
     assert set(REDUCED) | set(NOT_RUN) <= set(commands), "commands listed here that the README no longer has"
+
+
+def test_the_cpu_install_resolves_no_cuda_wheels(tmp_path):
+    # pip's own resolution of the README's recipe (a dry run: nothing is installed)
+    report = tmp_path / "report.json"
+    command = [sys.executable, "-m", "pip", "install", "--dry-run", "--ignore-installed", "--quiet", "--report",
+               str(report), "-c", str(ROOT / "constraints-cpu.txt"), f"{ROOT}[sample]"]
+    subprocess.run(command, check=True, capture_output=True, text=True)
+    resolved = {item["metadata"]["name"].lower(): item["metadata"]["version"]
+                for item in json.loads(report.read_text())["install"]}
+    assert resolved["torch"].endswith("+cpu")
+    assert not [name for name in resolved if name.startswith("nvidia")]
 
 
 def test_ci_runs_the_two_setup_commands_as_written_in_order():
