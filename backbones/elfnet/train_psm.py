@@ -39,9 +39,10 @@ from torch import Tensor
 from backbones.psmnet.train_head import photometric_augmentation
 from evidential_fusion.checkpoint import load_safely, save_atomic
 from evidential_fusion.compose import BranchOutput, EvidentialFusion, FusionOutput
-from evidential_fusion.data.photo_scenes import PhotoSceneConfig, photo_scene_item
+from evidential_fusion.data.generated import generated_item
+from evidential_fusion.data.photo_scenes import PhotoSceneConfig
 from evidential_fusion.data.sample import StereoSample
-from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
+from evidential_fusion.data.synthetic import SyntheticSceneConfig
 from evidential_fusion.engine.state import capture_rng_state, restore_rng_state
 
 from .objective import ELFNetLoss
@@ -94,12 +95,9 @@ class PSMRecipe:
 
     def scene(self, index: int, transform: Callable | None = None) -> StereoSample:
         """Training scene ``index`` of the recipe, augmented by ``transform``."""
-        if self.scene_kind == "photo":
-            config = PhotoSceneConfig(height=self.height, width=self.width, max_disparity=self.max_disparity)
-            return photo_scene_item(config, self.scene_seed, index, transform)
-        if self.scene_kind != "flat":
-            raise ValueError(f"scene_kind must be 'flat' or 'photo', got {self.scene_kind!r}")
-        return synthetic_item(self.scene_config(), self.scene_seed, index, transform)
+        photo = PhotoSceneConfig(height=self.height, width=self.width, max_disparity=self.max_disparity)
+        return generated_item(self.scene_kind, self.scene_seed, index, flat=self.scene_config(), photo=photo,
+                              transform=transform)
 
     def evaluation_scenes(self) -> tuple[Any, Any]:
         """(calibration scenes, held-out scenes) of the export, both of the recipe's scene kind at the demo's

@@ -37,9 +37,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from evidential_fusion.data.photo_scenes import PhotoSceneConfig, photo_scene_item
+from evidential_fusion.data.generated import generated_item
+from evidential_fusion.data.photo_scenes import PhotoSceneConfig
 from evidential_fusion.data.sample import StereoSample
-from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
+from evidential_fusion.data.synthetic import SyntheticSceneConfig
 from evidential_fusion.data.transforms import BrightnessContrast, ColourShift, Compose, GaussianNoise, OneOf
 from evidential_fusion.losses import EvidentialLoss, nig_nll
 from evidential_fusion.metrics import pearson_correlation
@@ -75,12 +76,9 @@ class HeadRecipe:
 
     def scene(self, index: int, transform: Callable | None = None) -> StereoSample:
         """Training scene ``index`` of the recipe, augmented by ``transform``."""
-        if self.scene_kind == "photo":
-            config = PhotoSceneConfig(height=self.height, width=self.width, max_disparity=self.max_disparity)
-            return photo_scene_item(config, self.scene_seed, index, transform)
-        if self.scene_kind != "flat":
-            raise ValueError(f"scene_kind must be 'flat' or 'photo', got {self.scene_kind!r}")
-        return synthetic_item(self.scene_config(), self.scene_seed, index, transform)
+        photo = PhotoSceneConfig(height=self.height, width=self.width, max_disparity=self.max_disparity)
+        return generated_item(self.scene_kind, self.scene_seed, index, flat=self.scene_config(), photo=photo,
+                              transform=transform)
 
 
 def photometric_augmentation() -> Compose:

@@ -28,6 +28,7 @@ import tarfile
 import tempfile
 from pathlib import Path
 
+from evidential_fusion.integrity import sha256_of
 from evidential_fusion.zoo import WeightsNotAvailableError
 
 CACHE_ENV = "EVIDENTIAL_FUSION_PSMNET_CACHE"
@@ -51,15 +52,6 @@ def default_cache_dir() -> Path:
         return Path(override).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base).expanduser() / "evidential_fusion" / "psmnet"
-
-
-def sha256_of(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for chunk in iter(lambda: stream.read(_CHUNK), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _verified(path: Path, expected: str) -> bool:

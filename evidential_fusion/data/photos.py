@@ -36,10 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..integrity import sha256_of
 from .image_io import read_rgb
 
 CACHE_ENV = "EVIDENTIAL_FUSION_CACHE"
-_CHUNK = 1 << 20
 
 
 class PhotosUnavailableError(RuntimeError):
@@ -114,15 +114,6 @@ def cache_dir() -> Path:
     default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "evidential_fusion"
     base = Path(root) if root else default
     return base.expanduser() / "photos"
-
-
-def sha256_of(path: str | os.PathLike) -> str:
-    """Hex sha256 of a file, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as stream:
-        for chunk in iter(lambda: stream.read(_CHUNK), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _write_atomic(data: bytes, destination: Path) -> None:
