@@ -46,6 +46,8 @@ from .checkpoint import CheckpointError, extract_state_dict, load_matching_state
 
 MODEL_FILE_FORMAT = "evidential_fusion.model"
 MODEL_FILE_VERSION = 1
+#: The name ending of a model file (what the tool writes and the shipped files have).
+MODEL_FILE_SUFFIX = ".pt"
 
 
 def _json_safe(value: Any, what: str) -> Any:
@@ -97,6 +99,39 @@ def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str,
         if not isinstance(payload.get(key), kind):
             raise CheckpointError(f"model file {str(path)!r} has no valid {key!r} entry; the file is incomplete")
     return dict(payload)
+
+
+def model_file_destination_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` may not receive a model file, in one line, or ``None`` when it may: its name must
+    end in :data:`MODEL_FILE_SUFFIX`, and a file already there is replaced only when it is a model
+    file itself (read with ``weights_only=True``), so an image, a checkpoint or notes are never lost.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     fresh = model_file_destination_problem(f"{folder}/model.pt")
+        ...     _ = Path(folder, "left.pt").write_bytes(b"not a model file")
+        ...     taken = model_file_destination_problem(f"{folder}/left.pt")
+        >>> fresh is None, "is not a model file" in taken, model_file_destination_problem("left.png")[:39]
+        (True, True, "cannot write a model file to 'left.png'")
+    """
+    path = Path(path)
+    where = f"cannot write a model file to {str(path)!r}"
+    if path.suffix != MODEL_FILE_SUFFIX:
+        return f"{where}: a model file's name ends in {MODEL_FILE_SUFFIX}; choose a name like {path.stem or 'model'}" \
+               f"{MODEL_FILE_SUFFIX}"
+    if path.is_dir():
+        return f"{where}: a folder of that name exists; choose another name"
+    if not path.exists():
+        return None
+    try:
+        payload = load_safely(path)
+    except CheckpointError:
+        payload = None
+    if not is_model_file_payload(payload):
+        return f"{where}: that file exists and is not a model file, so it is not replaced; choose another name " \
+               "or move the file"
+    return None
 
 
 def _castable(key: str, value: Tensor) -> bool:

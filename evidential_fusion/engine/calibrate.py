@@ -358,6 +358,26 @@ def _size(text: str) -> tuple[int, int]:
     return int(height), int(width)
 
 
+def positive_count(text: str) -> int:
+    """An argparse type: a whole number >= 1 (scenes, pixels, threads), refused at parsing otherwise.
+
+    Example:
+        >>> positive_count("3")
+        3
+        >>> positive_count("0")
+        Traceback (most recent call last):
+        ...
+        argparse.ArgumentTypeError: must be a whole number >= 1, got '0'
+    """
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}")
+    return value
+
+
 def add_synthetic_calibration_arguments(parser: argparse.ArgumentParser, defaults: SyntheticScenes,
                                         family: str = DEFAULT_FAMILY) -> argparse.ArgumentParser:
     """The options of a one-command calibration on synthetic scenes, with a backbone's ``defaults``:
@@ -372,14 +392,14 @@ def add_synthetic_calibration_arguments(parser: argparse.ArgumentParser, default
     """
     parser.add_argument("--family", choices=FAMILIES, default=family,
                         help=f"family of the PIT map (default {family}; see evidential_fusion.calibration)")
-    parser.add_argument("--num-scenes", type=int, default=defaults.num_scenes)
+    parser.add_argument("--num-scenes", type=positive_count, default=defaults.num_scenes)
     parser.add_argument("--seed", type=int, default=defaults.seed, help="synthetic scene seed (never one used in "
                         "training)")
     parser.add_argument("--size", type=_size, default=defaults.size, metavar="HxW")
     parser.add_argument("--disparity", type=float, nargs=2, default=defaults.disparity, metavar=("LOW", "HIGH"))
-    parser.add_argument("--pixels-per-image", type=int, default=DEFAULT_PIXELS_PER_IMAGE)
+    parser.add_argument("--pixels-per-image", type=positive_count, default=DEFAULT_PIXELS_PER_IMAGE)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--threads", type=positive_count, default=2, help="torch CPU threads")
     return parser
 
 

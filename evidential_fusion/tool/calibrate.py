@@ -18,11 +18,20 @@ from ..engine.calibrate import (
     scenes_from_arguments,
 )
 from ..engine.predict import check_output_dir, destination_problems
-from ..model_file import save_model
+from ..model_file import model_file_destination_problem, save_model
 from . import models
-from .arguments import UsageError, add_model_options
+from .arguments import UsageError, add_model_options, describe_options
 from .models import ToolProfile
 from .predict import MODEL_HELP
+
+#: Help texts of the calibration options that engine.calibrate adds without one.
+CALIBRATION_HELP = {
+    "num_scenes": "number of held-out synthetic scenes to fit on",
+    "size": "size of the scenes in pixels",
+    "disparity": "range of the scenes' disparities in pixels",
+    "pixels_per_image": "pixels drawn from each scene for the fit",
+    "device": "where the model runs: cpu, cuda, cuda:N",
+}
 
 #: The default scenes: a seed no shipped model was trained on, the demo's size and a 1-44 px range.
 SCENES = SyntheticScenes(num_scenes=64, seed=2104, size=(250, 370), disparity=(1.0, 44.0))
@@ -34,6 +43,7 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
                                   "synthetic scenes and write it with the model as a model file")
     command.add_argument("-o", "--output", required=True, help="model file to write (.pt)")
     add_synthetic_calibration_arguments(command, SCENES)
+    describe_options(command, CALIBRATION_HELP)
     add_model_options(command, MODEL_HELP, inference=False, device=False)
 
 
@@ -51,8 +61,9 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     output = Path(args.output)
     check_output_dir(output.parent)
     problems = destination_problems([output])
-    if problems:
-        raise UsageError(problems[0])
+    problem = problems[0] if problems else model_file_destination_problem(output)
+    if problem is not None:
+        raise UsageError(problem)
     try:
         scenes = scenes_from_arguments(args)
         scenes.dataset()  # checks the size and the disparity range before the model loads
@@ -66,6 +77,9 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     command = f"{profile.prog} calibrate " + " ".join(sys.argv[2:])
     model.calibration, record = fit_on_synthetic_scenes(model, scenes, family=args.family, device=args.device,
                                                         pixels_per_image=args.pixels_per_image, command=command)
+    problem = model_file_destination_problem(output)  # again: the fit took a while, the folder may have changed
+    if problem is not None:
+        raise UsageError(problem)
     save_model(model, output, metadata={"calibrated_from": args.model or profile.model_spec(None),
                                         "calibration": record}, dtype=_lossless_dtype(model))
     print(f"written to {output}")
