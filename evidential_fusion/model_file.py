@@ -218,13 +218,25 @@ def model_from_payload(payload: Mapping[str, Any], path: str | os.PathLike,
     return model.eval()
 
 
-def load_weights_file(model: nn.Module, path: str | os.PathLike) -> nn.Module:
-    """Load a model file's weights, or a plain state dict (``{"state_dict": ...}`` or the tensors
-    themselves, ``module.`` prefixes removed), into ``model`` strictly."""
+def load_weights_file(model: nn.Module, path: str | os.PathLike, *, branch: str | None = None) -> nn.Module:
+    """Load a model file's weights, or a plain state dict (``{"state_dict": ...}``, a training
+    checkpoint's ``"model"`` or the tensors themselves, ``module.`` prefixes removed), into ``model``
+    strictly. ``branch``: ``model`` is that branch of a one-branch composition too, so a state whose
+    every key starts with ``branch.`` (what training it as such writes) loads with that prefix removed."""
     payload = load_safely(path)
     if is_model_file_payload(payload):
         state = check_model_file_payload(payload, path)["state_dict"]
     else:
         state = {key.removeprefix("module."): value for key, value in extract_state_dict(payload).items()}
+    if branch is not None:
+        state = _without_branch_prefix(state, model, f"{branch}.")
     _load_into(model, state, f"checkpoint {path}")
     return model
+
+
+def _without_branch_prefix(state: Mapping[str, Tensor], model: nn.Module, prefix: str) -> Mapping[str, Tensor]:
+    """``state`` with ``prefix`` removed when every key has it and none of the model's does."""
+    own = model.state_dict()
+    if state and all(key.startswith(prefix) for key in state) and not any(key.startswith(prefix) for key in own):
+        return {key.removeprefix(prefix): value for key, value in state.items()}
+    return state

@@ -35,6 +35,7 @@ import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 from torch import nn
@@ -70,7 +71,8 @@ class WeightSet:
         kind: one of ``file`` (shipped in a package), ``download`` (pinned and checksum-verified),
             ``generated`` (made by code, e.g. deterministic reference weights) or ``path`` (a user file).
         licence: the weights' licence.
-        trained_on: what they were trained on ("untrained" for generated reference weights).
+        trained_on: what they were trained on, read after "trained on" ("nothing (untrained): ..." for
+            generated reference weights).
         load: ``load(model)`` puts the weights into a freshly built model (fetching them if needed); it
             may instead return the module to use (e.g. a file that carries a calibrator as well).
         config: the configuration these weights need, merged under the caller's keyword arguments.
@@ -214,10 +216,19 @@ def _create_model(name: str, pretrained: bool | None, checkpoint_path: str | Non
                   config: Mapping[str, Any]) -> nn.Module:
     """:func:`create_model` with the builder's configuration as one mapping."""
     base, tag = split_name(name)
+    if checkpoint_path is not None and not Path(checkpoint_path).is_file():  # before any (slow) build
+        from .checkpoint import CheckpointError
+
+        raise CheckpointError(f"checkpoint {str(checkpoint_path)!r} does not exist or is not a file")
     if base not in _models and base not in _model_entry_points() and base in list_backbones():
         if tag or pretrained:
             raise ModelZooError(f"{base!r} is a backbone without registered weight sets; create it without a tag")
-        return _remember(create_backbone(base, **config), base, None, config)
+        model = create_backbone(base, **config)
+        if checkpoint_path is not None:  # its own state dict, or a one-branch composition's (train --model NAME)
+            from .model_file import load_weights_file
+
+            load_weights_file(model, checkpoint_path, branch=base)
+        return _remember(model, base, None, config)
     entry = _entry(base)
     chosen = weight_set(name) if (tag or pretrained) else None
     merged = {**(dict(chosen.config) if chosen else {}), **config}
