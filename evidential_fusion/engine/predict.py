@@ -290,6 +290,56 @@ def destination_problems(paths: Sequence[Path]) -> list[str]:
     return problems
 
 
+def _identity(path: Path) -> tuple[int, int] | Path:
+    """What makes two paths one file: device and inode where it exists (links, ``..``, hard links),
+    else the resolved path."""
+    try:
+        found = path.stat()
+    except OSError:
+        return path.resolve()
+    return found.st_dev, found.st_ino
+
+
+def input_folders(left: str | os.PathLike, right: str | os.PathLike, pairs: Sequence[StereoPairFiles]) -> list[Path]:
+    """The folders whose images are inputs: the two folders given, or those holding the files two
+    glob patterns matched (two named files name no folder of inputs)."""
+    left_text, right_text = str(left), str(right)
+    if _is_pattern(left_text) or _is_pattern(right_text):
+        return list(dict.fromkeys(path.parent for pair in pairs for path in (pair.left, pair.right)))
+    return [Path(text) for text in (left_text, right_text) if Path(text).is_dir()]
+
+
+def input_overwrite_problems(pairs: Sequence[StereoPairFiles], folders: Sequence[Path], output_dir: Path,
+                             targets: Sequence[Path]) -> list[str]:
+    """One line per way the outputs would destroy an input: the output folder is an input folder
+    (outputs would mix with the images and be read as inputs next time), or an output would replace
+    an input file (the same file by name, link or hard link).
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as root:
+        ...     pair = StereoPairFiles("a", Path(root, "a.png"), Path(root, "b.png"))
+        ...     for path in (pair.left, pair.right):
+        ...         _ = path.write_bytes(b"image")
+        ...     problems = input_overwrite_problems([pair], [], Path(root), [Path(root, "b.png")])
+        >>> "would replace the input image" in problems[0]
+        True
+    """
+    problems = []
+    out = _identity(output_dir)
+    for folder in dict.fromkeys(folders):
+        if _identity(folder) == out:
+            problems.append(f"output folder {output_dir} is the input folder {folder}: the outputs would mix with "
+                            "the input images (and could replace them); choose another output folder")
+            return problems
+    inputs = {_identity(path): path for pair in pairs for path in (pair.left, pair.right)}
+    for target in targets:
+        replaced = inputs.get(_identity(target))
+        if replaced is not None:
+            problems.append(f"output {target} would replace the input image {replaced}; choose another output folder")
+    return problems
+
+
 def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
     """Write every ``path → content`` all or nothing: each destination is checked first, the folders are
     created, every file goes to a temporary file beside its destination, then all are renamed into place.
@@ -536,8 +586,9 @@ def validate_prediction_inputs(
         problems += err.problems
     else:
         out = Path(output_dir)
-        problems += destination_problems([out / name for pair in pairs
-                                          for name in output_names(pair.name, interval).values()])
+        targets = [out / name for pair in pairs for name in output_names(pair.name, interval).values()]
+        problems += destination_problems(targets)
+        problems += input_overwrite_problems(pairs, input_folders(left, right, pairs), out, targets)
     if problems:
         raise PredictionInputError(problems)
     return pairs, sizes, torch_device
