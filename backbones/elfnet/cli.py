@@ -33,10 +33,14 @@ def _load_checkpoint(path: str) -> Any:
 
 
 def _add_calibrate(commands: Any) -> None:
+    from evidential_fusion.tool.arguments import describe_options
+    from evidential_fusion.tool.calibrate import CALIBRATION_HELP
+
     from .calibrate import add_arguments
 
-    add_arguments(commands.add_parser("calibrate", help="fit the post-hoc calibration of an ELFNet model file on "
-                                      "held-out synthetic scenes and store it in the file (weights unchanged)"))
+    command = commands.add_parser("calibrate", help="fit the post-hoc calibration of an ELFNet model file on "
+                                  "held-out synthetic scenes and store it in the file (weights unchanged)")
+    describe_options(add_arguments(command), CALIBRATION_HELP)
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:

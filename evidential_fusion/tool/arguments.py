@@ -16,8 +16,35 @@ class UsageError(ValueError):
     """A problem with what the user asked for; printed as one line, exit status 2."""
 
 
+class DefaultsHelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Help with every option's default: ``(default: X)`` is appended to a help text that does not
+    already state it; no default (None) and off-by-default flags get nothing (there is none to state)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if default is None or default is False or default == argparse.SUPPRESS or _states_default(text):
+            return text
+        if isinstance(default, (tuple, list)):  # as typed: (256, 512) -> "256x512" for HxW, else "256 512"
+            values = [f"{value:g}" if isinstance(value, float) else str(value) for value in default]
+            shown = ("x" if action.metavar == "HxW" else " ").join(values)
+        else:
+            shown = f"{default:g}" if isinstance(default, float) else str(default)
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+
+def _states_default(text: str) -> bool:
+    """Whether a help text already says what the default is ("default: ...", "(default X ...")."""
+    return any(mark in text for mark in ("default:", "(default ", "%(default)"))
+
+
 class OneLineArgumentParser(argparse.ArgumentParser):
-    """An argument parser whose errors are one line (problem, then where to read more), exit 2."""
+    """An argument parser whose errors are one line (problem, then where to read more), exit 2, and
+    whose help states each option's default (:class:`DefaultsHelpFormatter`)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", DefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
@@ -89,13 +116,24 @@ def add_model_options(parser: argparse.ArgumentParser, model_help: str, inferenc
 def add_dataset_options(parser: argparse.ArgumentParser, default: str | None) -> None:
     """``--dataset`` and the options that locate or generate its samples."""
     group = parser.add_argument_group("data")
-    group.add_argument("--dataset", choices=DATASETS, default=default, required=default is None)
+    group.add_argument("--dataset", choices=DATASETS, default=default, required=default is None,
+                       help="dataset to read by name" + ("" if default else " (required)"))
     group.add_argument("--root", help="dataset folder (all but motorcycle and synthetic)")
     group.add_argument("--split", help="dataset split (default: test for sceneflow, train/training otherwise)")
-    group.add_argument("--sceneflow-pass", default="final", choices=("clean", "final"))
+    group.add_argument("--sceneflow-pass", default="final", choices=("clean", "final"), help="Scene Flow render pass")
     group.add_argument("--resolution", default="Q", choices=("Q", "H", "F"), help="Middlebury 2014 resolution")
     group.add_argument("--num-samples", type=positive_int, default=8, help="synthetic: number of scenes")
-    group.add_argument("--synthetic-size", type=parse_size, default=(256, 512), metavar="HxW")
+    group.add_argument("--synthetic-size", type=parse_size, default=(256, 512), metavar="HxW",
+                       help="synthetic: scene size in pixels")
     group.add_argument("--synthetic-disparity", type=float, nargs=2, default=(1.0, 64.0), metavar=("LOW", "HIGH"),
                        help="synthetic: range of the scenes' disparities in pixels")
-    group.add_argument("--seed", type=int, default=0)
+    group.add_argument("--seed", type=int, default=0, help="seed of the synthetic scenes (and, for train, of the "
+                       "fresh weights and the data order)")
+
+
+def describe_options(parser: argparse.ArgumentParser, texts: dict[str, str]) -> None:
+    """Give the options named by ``texts`` (dest -> help) that have no help text yet that help (options
+    that a shared helper adds without one)."""
+    for action in parser._actions:
+        if action.dest in texts and not action.help:
+            action.help = texts[action.dest]

@@ -24,10 +24,11 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
     command = commands.add_parser("evaluate", help="metrics table, JSON, Markdown and plots on a dataset")
     add_dataset_options(command, default="motorcycle")
     command.add_argument("-o", "--output", default=f"{profile.prog}_eval", help="output folder")
-    command.add_argument("--limit", type=positive_int, default=None, help="only the first N samples")
+    command.add_argument("--limit", type=positive_int, default=None, help="only the first N samples (default: all)")
     command.add_argument("--scale", type=positive_float, default=1.0, help="resize every sample by this factor")
-    command.add_argument("--crop", type=parse_size, default=None, metavar="HxW", help="centre crop")
-    command.add_argument("--batch-size", type=positive_int, default=1)
+    command.add_argument("--crop", type=parse_size, default=None, metavar="HxW",
+                         help="centre crop after scaling (default: none)")
+    command.add_argument("--batch-size", type=positive_int, default=1, help="samples of one size per forward pass")
     command.add_argument("--max-disp", type=positive_float, default=MAX_DISPARITY, help="score only d < this")
     command.add_argument("--exclude-occluded", action="store_true", help="do not score occluded pixels")
     command.add_argument("--ground-truth-to-model", action="store_true",
@@ -35,8 +36,9 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
     command.add_argument("--no-pooled-sparsification", action="store_true",
                          help="skip pooled AUSE/AURG (they keep every pixel in memory)")
     command.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM as a reference")
-    command.add_argument("--no-plots", action="store_true")
-    command.add_argument("--plot-backend", choices=("auto", "matplotlib", "opencv"), default="auto")
+    command.add_argument("--no-plots", action="store_true", help="write the table, JSON and Markdown only")
+    command.add_argument("--plot-backend", choices=("auto", "matplotlib", "opencv"), default="auto",
+                         help="what draws the plots: auto is matplotlib when installed, else OpenCV")
     add_model_options(command, MODEL_HELP)
 
 
