@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -74,7 +75,11 @@ def main(argv: Sequence[str] | None = None, profile: ToolProfile = DEFAULT_PROFI
     args = build_parser(profile).parse_args(None if argv is None else list(argv))
     try:
         with trusting_builder(getattr(args, "trust_builder", None)):  # --trust-builder, for every command
-            return _commands(profile)[args.command][1](args)
+            status = _commands(profile)[args.command][1](args)
+        sys.stdout.flush()  # a reader that went away (| head) shows here, not as a traceback at exit
+        return status
+    except BrokenPipeError:
+        return _reader_gone()
     except PredictionInputError as err:
         _report(profile.prog, args.command, err.problems)
     except USER_ERRORS as err:
@@ -83,6 +88,17 @@ def main(argv: Sequence[str] | None = None, profile: ToolProfile = DEFAULT_PROFI
         print(f"{profile.prog} {args.command}: interrupted{_interrupted_detail(args)}", file=sys.stderr)
         return 130
     return 2
+
+
+def _reader_gone() -> int:
+    """The reader of stdout closed it (``... | head``): stop quietly, as tools killed by SIGPIPE do, with
+    their status 141 (128 + SIGPIPE); stdout goes to /dev/null so that the exit's flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout is no file (e.g. captured in a test): nothing is left to flush
+        pass
+    return 141
 
 
 def _report(prog: str, command: str, lines: Sequence[str]) -> None:

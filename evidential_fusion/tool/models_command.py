@@ -8,19 +8,23 @@ import json
 from typing import Any
 
 from ..zoo import describe_weights, list_models
+from .arguments import UsageError
 from .models import ToolProfile
 
 
 def add_command(commands: Any, profile: ToolProfile) -> None:
     """The ``models`` sub-command and its options."""
     command = commands.add_parser("models", help="list the models of the zoo and their weight sets")
-    command.add_argument("pattern", nargs="?", default="*", help="shell-style filter on the names (default: all)")
+    command.add_argument("pattern", nargs="?", default="*",
+                         help="shell-style filter on the names, e.g. 'elfnet*' (default: *, all)")
     command.add_argument("--json", action="store_true", help="one JSON object per weight set instead of a table")
 
 
 def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     """Print every weight set (``NAME.TAG``) matching the pattern, then the models without one."""
     rows = describe_weights(args.pattern)
+    if not rows and not list_models(args.pattern):
+        raise UsageError(f"no model or weight set matches {args.pattern!r}; {profile.prog} models lists them all")
     if args.json:
         for row in rows:
             print(json.dumps(row, sort_keys=True))
