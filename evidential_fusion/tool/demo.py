@@ -125,12 +125,12 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     picture_path = _picture_path(args.output)
+    sample = demo_sample(args.scale, args.crop)  # before the model: a missing [sample] extra is said at once
     model = models.load_model(profile, args.model, args.checkpoint, raw_uncertainty=args.raw_uncertainty).to(device)
     if not args.no_memory_check:
         height, width = (max(1, round(side * args.scale)) for side in FULL_SIZE)
         check_inference_memory(model, height, width, device=device, what=f"the demo pair at --scale {args.scale:g}",
                                current_scale=args.scale)
-    sample = demo_sample(args.scale, args.crop)
     resized = f" (--scale {args.scale:g}" + (f", --crop {args.crop[0]}x{args.crop[1]}" if args.crop else "") + ")" \
         if args.scale != 1.0 or args.crop else ""
     name = ".".join(filter(None, (getattr(model, "model_name", None), getattr(model, "model_tag", None))))
