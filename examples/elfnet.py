@@ -47,11 +47,26 @@ def main() -> int:
         out = model(normalize_images(pair.left[None]), normalize_images(pair.right[None]))
 
     truth, valid = torch.from_numpy(pair.disparity), torch.from_numpy(pair.valid)
-    print(f"{'output':<8} {'EPE (px)':>9} {'mean aleatoric':>15} {'mean epistemic':>15}")
+    rows = []
     for name, nig in [(n, out[n].nig) for n in out.branches] + [("fused", out.fused)]:
         epe = (nig.delta[0] - truth).abs()[valid].mean()
-        print(f"{name:<8} {epe:9.3f} {nig.aleatoric[0][valid].mean():15.3f} {nig.epistemic[0][valid].mean():15.3f}")
+        rows.append((name, float(epe), float(nig.aleatoric[0][valid].mean()), float(nig.epistemic[0][valid].mean())))
+    print("\n".join(table(rows)))
     return 0
+
+
+#: The columns of the table: a name and its unit (variances are in px², as the model predicts them).
+COLUMNS = (("EPE", "px"), ("mean aleatoric variance", "px²"), ("mean epistemic variance", "px²"))
+
+
+def table(rows: list[tuple[str, float, float, float]]) -> list[str]:
+    """The printed table: a header naming each column with its unit, then one line per output
+    (name, EPE, mean aleatoric and epistemic variance over the pixels with ground truth)."""
+    headers = [f"{name} ({unit})" for name, unit in COLUMNS]
+    lines = [f"{'output':<8} " + " ".join(f"{header:>{len(header)}}" for header in headers)]
+    for name, *values in rows:
+        lines.append(f"{name:<8} " + " ".join(f"{value:>{len(header)}.3f}" for header, value in zip(headers, values)))
+    return lines
 
 
 if __name__ == "__main__":
