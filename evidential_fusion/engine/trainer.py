@@ -6,7 +6,10 @@
 * ``model(left, right, **ground_truth)`` is called on each micro-batch, with the ground truth the model
   declares in ``ground_truth_inputs`` (see :func:`model_inputs_for`).
 * ``objective(output, batch)`` returns a 0-dim loss tensor, or a mapping with the loss under
-  ``"aggregated"`` (or ``"loss"``) and any other 0-dim values, which are logged as metrics.
+  ``"aggregated"`` (or ``"loss"``) and any other 0-dim values, which are logged as metrics; an
+  objective's ``log_aliases`` ({name: key}) logs some of them under a second, explicit name as well.
+* Before the first step the run says (stderr, rank 0, with ``progress``) how many steps it takes and
+  where it resumes from; one that stops short of ``max_steps`` because its epochs ended says so.
 * One optimiser step = ``grad_accum_steps`` micro-batches (losses divided by that count, gradients
   summed; under DDP the gradients are averaged over processes as well, synchronised on the last
   micro-batch only), then gradient clipping and AdamW. A step whose gradient norm is not finite is
@@ -25,6 +28,7 @@ import functools
 import math
 import os
 import random
+import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping
@@ -189,6 +193,9 @@ class Trainer:
         self.device = self.context.device
         self.model = model.to(self.device)
         self.objective = objective
+        # Names the objective gives some of its logged values as well ({new name: logged key}), e.g.
+        # explicit names beside terse ones that older readers of the log still use.
+        self.log_aliases: dict[str, str] = dict(getattr(objective, "log_aliases", None) or {})
         self.dataset = dataset
         self.transform = transform
         self.collate_fn = collate_fn
@@ -318,6 +325,7 @@ class Trainer:
                 if str(resume) != "latest":
                     raise
                 raise CheckpointError(f"{err}; {self._previous_checkpoint_hint(resume_path)}") from None
+        self._say(self._opening_line(resume, resume_path))
         jsonl, board, bar = self._open_logs()
         record: dict[str, Any] = {}
         try:
@@ -342,8 +350,37 @@ class Trainer:
                 jsonl.close()
             if board is not None:
                 board.close()
+        note = self._stopped_by_epochs_note()
+        if note is not None:
+            self._say(note)
         return TrainResult(self.progress.step, self.progress.epoch, dict(record), list(self.history),
                            self.last_checkpoint)
+
+    def _say(self, message: str) -> None:
+        """One line on stderr beside the progress display (rank 0, when progress is on)."""
+        if self.context.is_main and self.config.progress:
+            print(message, file=sys.stderr, flush=True)
+
+    def _opening_line(self, resume: str | Path | None, resume_path: Path | None) -> str:
+        """What the run is about to do, said before its first step: the steps, the data and the device,
+        and whether (from which checkpoint and step) it resumes."""
+        plan = (f"{self.total_steps} steps ({self.config.epochs} epochs of {self.steps_per_epoch} steps, "
+                f"{self.plan.global_batch_size} samples per step, {len(self.dataset)} samples) on {self.device}")
+        if resume_path is not None:
+            return f"resuming from {resume_path} at step {self.progress.step} (epoch {self.progress.epoch}) of {plan}"
+        if resume is not None:  # "latest" in a folder without a checkpoint yet
+            return f"no checkpoint in {self.output_dir} to resume from yet: training {plan} from step 0"
+        return f"training {plan}"
+
+    def _stopped_by_epochs_note(self) -> str | None:
+        """Why a run with ``max_steps`` stopped short of it (its epochs ended first), and the fix."""
+        wanted = self.config.max_steps
+        if wanted is None or self.progress.step >= wanted:
+            return None
+        epochs = math.ceil(wanted / self.steps_per_epoch)
+        return (f"stopped at step {self.progress.step}, not max_steps {wanted}: the run's {self.config.epochs} "
+                f"epoch(s) of {self.steps_per_epoch} steps ended first; for {wanted} steps set epochs to {epochs} "
+                f"(--epochs {epochs}) or give more samples")
 
     def _epoch_loader(self):
         return epoch_loader(
@@ -421,6 +458,8 @@ class Trainer:
         elapsed = time.perf_counter() - started
         record: dict[str, Any] = {"step": self.progress.step, "epoch": epoch}
         record.update({name: value for name, value in zip(names, reduced[:-1])})
+        record.update({alias: record[key] for alias, key in self.log_aliases.items()
+                       if key in record and alias not in record})
         record["grad_norm"] = reduced[-1]
         record.update({f"lr/{name}": lr for name, lr in learning_rates.items()})
         if not finite:
@@ -467,6 +506,11 @@ class BatchObjective:
 
     def __call__(self, output: Any, batch: Mapping[str, Any]) -> Any:
         return self.loss(output, *(batch.get(key) for key in self.keys))
+
+    @property
+    def log_aliases(self) -> dict[str, str]:
+        """The loss's own ``log_aliases`` (explicit names of logged values, see :class:`Trainer`)."""
+        return dict(getattr(self.loss, "log_aliases", None) or {})
 
     def __repr__(self) -> str:
         return f"BatchObjective({self.loss!r}, keys={self.keys})"

@@ -16,10 +16,19 @@ from ..compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing
 from ..engine.predict import check_output_dir, resolve_device
 from . import models
 from .arguments import UsageError, add_dataset_options, add_model_options, non_negative_int, positive_int
-from .datasets import training_dataset
+from .datasets import dataset_name, training_dataset
 from .models import ToolProfile
 
-_CONFIG_OPTIONS = ("epochs", "max_steps", "batch_size", "grad_accum_steps", "checkpoint_every", "log_every")
+#: The recipe's values that the command line may override, with their help texts.
+_CONFIG_HELP = {
+    "epochs": "passes over the dataset",
+    "max_steps": "stop after this many optimiser steps in all (the epochs may end the run first)",
+    "batch_size": "samples per optimiser step and process (before --grad-accum-steps)",
+    "grad_accum_steps": "micro-batches accumulated into one optimiser step",
+    "checkpoint_every": "write a checkpoint every N steps (one is always written at the end)",
+    "log_every": "write a log.jsonl record every N steps",
+}
+_CONFIG_OPTIONS = tuple(_CONFIG_HELP)
 
 
 def add_command(commands: Any, profile: ToolProfile) -> None:
@@ -31,12 +40,14 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
                          "default: the model's own (training_recipe), else the engine's defaults")
     command.add_argument("--loss", default=None, help="a loss preset the model declares (objective_presets); "
                          "default: its default objective, or the generic evidential one")
-    for option in _CONFIG_OPTIONS:
-        command.add_argument(f"--{option.replace('_', '-')}", type=positive_int)
+    for option, text in _CONFIG_HELP.items():
+        command.add_argument(f"--{option.replace('_', '-')}", type=positive_int,
+                             help=f"{text} (default: the recipe's, see --recipe)")
     command.add_argument("--train-crop", type=positive_int, nargs=2, metavar=("H", "W"),
                          help="random crop of the augmentation (default 360 640; KITTI 256 512; synthetic: none)")
     command.add_argument("--bf16", action="store_true", help="bf16 autocast")
-    command.add_argument("--num-workers", type=non_negative_int, default=0)
+    command.add_argument("--num-workers", type=non_negative_int, default=0,
+                         help="data-loading worker processes (0: load in the training process)")
     command.add_argument("--resume", help="a training checkpoint, or 'latest' in --output-dir")
     command.add_argument("--gradient-checkpointing", choices=CHECKPOINTING_CHOICES, default="default",
                          help="recompute activations in backward: default (each part's own setting), all (lowest "
@@ -93,6 +104,8 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     from ..engine.objective import objective_for
 
     _check_destination(args)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(_plan_line(args, profile), flush=True)  # before the data and the model, which take a while
     dataset, augmentation = training_dataset(args)
     model = _model(args, profile)
     config = _config(args, model)
@@ -106,6 +119,22 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
         print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
               f"log: {Path(args.output_dir) / 'log.jsonl'}")
     return 0
+
+
+def _plan_line(args: argparse.Namespace, profile: ToolProfile) -> str:
+    """What the run trains, on what and where, said before anything slow (the trainer then says the
+    steps, and where it resumes)."""
+    model = args.model or profile.train_model or args.checkpoint
+    model = profile.model_aliases.get(model, model)
+    data = dataset_name(args)
+    if args.dataset == "synthetic":
+        (height, width), (low, high) = args.synthetic_size, args.synthetic_disparity
+        data += f" ({args.num_samples} scenes of {height}x{width}, disparities {low:g}-{high:g} px, seed {args.seed})"
+    elif args.root:
+        data += f" from {args.root}"
+    start = f" from {args.checkpoint}" if args.checkpoint and args.model else ""
+    return (f"{profile.prog} train: model {model}{start}; data: {data}; device: {args.device}; log and checkpoints "
+            f"in {args.output_dir}" + ("; resuming: " + args.resume if args.resume else ""))
 
 
 def _pad_small_samples(args: argparse.Namespace, model: nn.Module, augmentation: Callable | None) -> Callable:
