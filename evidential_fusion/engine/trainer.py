@@ -147,6 +147,55 @@ def latest_checkpoint(output_dir: str | Path) -> Path | None:
     return found[-1] if found else None
 
 
+def _step_of(path: Path) -> int:
+    """The step a ``step_NNNNNNNN.pt`` name carries (-1 for a name that carries none)."""
+    digits = path.stem.removeprefix("step_")
+    return int(digits) if digits.isdigit() else -1
+
+
+#: What a run writes into its folder (:func:`run_entries`, :func:`remove_run`).
+RUN_ENTRIES = (LOG_FILE, CHECKPOINT_DIR, "tensorboard")
+_TRASH_PREFIX = ".overwritten-"
+
+
+def run_entries(output_dir: str | Path) -> list[Path]:
+    """The entries of a run in ``output_dir`` (its log, checkpoints, TensorBoard events) that exist."""
+    return [Path(output_dir) / name for name in RUN_ENTRIES if os.path.lexists(Path(output_dir) / name)]
+
+
+def remove_run(output_dir: str | Path) -> list[str]:
+    """Remove the run in ``output_dir`` (see :data:`RUN_ENTRIES`; other files stay) to start a fresh one;
+    returns the names removed. The checkpoints go first, each entry by one rename into a hidden
+    folder that is then deleted, so a crash leaves the old run's entries or none of them in place,
+    never a mix of old and new (a trash folder a crash left is deleted the next time).
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     checkpoint_path(folder, 3).parent.mkdir()
+        ...     _ = Path(folder, LOG_FILE).write_text("{}")
+        ...     _ = Path(folder, "notes.txt").write_text("mine")
+        ...     removed = remove_run(folder)
+        ...     left = sorted(p.name for p in Path(folder).iterdir())
+        >>> removed, left
+        (['checkpoints', 'log.jsonl'], ['notes.txt'])
+    """
+    import shutil
+    import tempfile
+
+    folder = Path(output_dir)
+    for stale in folder.glob(f"{_TRASH_PREFIX}*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    entries = sorted(run_entries(folder), key=lambda p: p.name != CHECKPOINT_DIR)  # the resumable part first
+    if not entries:
+        return []
+    trash = Path(tempfile.mkdtemp(prefix=_TRASH_PREFIX, dir=folder))
+    for entry in entries:
+        os.replace(entry, trash / entry.name)
+    shutil.rmtree(trash, ignore_errors=True)
+    return [entry.name for entry in entries]
+
+
 @dataclass
 class TrainResult:
     """What :meth:`Trainer.fit` returns (``history`` holds this process's logged records)."""
@@ -297,10 +346,15 @@ class Trainer:
         return "no earlier intact checkpoint exists: delete the broken one to start afresh"
 
     def _prune_checkpoints(self) -> None:
+        """Keep the newest ``keep_checkpoints``: the one just written always, then the latest others
+        below this run's step (a higher step is another run's, so it goes first)."""
         keep = self.config.keep_checkpoints
         if keep is None or self.output_dir is None:
             return
-        for old in list_checkpoints(self.output_dir)[:-keep]:
+        step = self.progress.step
+        others = [path for path in list_checkpoints(self.output_dir) if path != self.last_checkpoint]
+        others.sort(key=lambda path: (_step_of(path) <= step, _step_of(path)))
+        for old in others[:max(0, len(others) - (keep - 1))]:
             old.unlink(missing_ok=True)
 
     def _warn_config_changes(self, saved: Mapping[str, Any], path: str | Path) -> None:
@@ -325,6 +379,7 @@ class Trainer:
                 if str(resume) != "latest":
                     raise
                 raise CheckpointError(f"{err}; {self._previous_checkpoint_hint(resume_path)}") from None
+            self.last_checkpoint = resume_path  # what the run stands on until it writes one
         self._say(self._opening_line(resume, resume_path))
         jsonl, board, bar = self._open_logs()
         record: dict[str, Any] = {}

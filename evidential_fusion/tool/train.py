@@ -14,6 +14,7 @@ from torch import nn
 
 from ..compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing
 from ..engine.predict import check_output_dir, resolve_device
+from ..engine.trainer import remove_run
 from . import models
 from .arguments import UsageError, add_dataset_options, add_model_options, non_negative_int, positive_int
 from .datasets import dataset_name, training_dataset
@@ -49,6 +50,8 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
     command.add_argument("--num-workers", type=non_negative_int, default=0,
                          help="data-loading worker processes (0: load in the training process)")
     command.add_argument("--resume", help="a training checkpoint, or 'latest' in --output-dir")
+    command.add_argument("--overwrite", action="store_true", help="start afresh in an --output-dir that holds "
+                         "a run: its log, checkpoints and TensorBoard events are removed first")
     command.add_argument("--gradient-checkpointing", choices=CHECKPOINTING_CHOICES, default="default",
                          help="recompute activations in backward: default (each part's own setting), all (lowest "
                          "memory, slower), none (fastest, most memory)")
@@ -90,12 +93,29 @@ def _model(args: argparse.Namespace, profile: ToolProfile) -> nn.Module:
 
 
 def _check_destination(args: argparse.Namespace) -> None:
+    """Refuse, before anything is built, a resume file that is missing and a folder that is a file or
+    holds files without ``--resume`` or ``--overwrite`` (a new run would mix with, and prune, the old)."""
     if args.resume not in (None, "latest") and not Path(args.resume).is_file():
         raise UsageError(f"training checkpoint to resume from not found: {args.resume}")
+    if args.overwrite and args.resume is not None:
+        raise UsageError("--overwrite starts afresh and --resume continues: give one of them")
     output_dir = Path(args.output_dir)
     if output_dir.exists() and not output_dir.is_dir():
         raise UsageError(f"--output-dir {output_dir} exists and is not a folder; name a folder (created if missing)")
     check_output_dir(output_dir)
+    held = sorted(entry.name for entry in output_dir.iterdir()) if output_dir.is_dir() else []
+    if held and args.resume is None and not args.overwrite:
+        shown = ", ".join(held[:3]) + (f" and {len(held) - 3} more" if len(held) > 3 else "")
+        raise UsageError(f"--output-dir {output_dir} is not empty (it holds {shown}); continue its run with --resume "
+                         "latest, start afresh with --overwrite (removes its log and checkpoints), or name a new "
+                         "folder")
+
+
+def _last_checkpoint_note(checkpoint: Path | None) -> str:
+    """``last checkpoint: PATH`` when one exists, else what was written."""
+    if checkpoint is None or not Path(checkpoint).is_file():
+        return "no checkpoint written"
+    return f"last checkpoint: {checkpoint}"
 
 
 def run(args: argparse.Namespace, profile: ToolProfile) -> int:
@@ -114,9 +134,13 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     transform = _pad_small_samples(args, model, augmentation)
+    if args.overwrite and int(os.environ.get("RANK", "0")) == 0:  # only now: every input has been checked
+        removed = remove_run(args.output_dir)
+        if removed:
+            print(f"--overwrite: removed {', '.join(removed)} of the earlier run in {args.output_dir}")
     result = train(model, objective, dataset, config, resume=args.resume, transform=transform)
     if int(os.environ.get("RANK", "0")) == 0:
-        print(f"trained to step {result.step} (epoch {result.epoch}); last checkpoint: {result.checkpoint}; "
+        print(f"trained to step {result.step} (epoch {result.epoch}); {_last_checkpoint_note(result.checkpoint)}; "
               f"log: {Path(args.output_dir) / 'log.jsonl'}")
     return 0
 

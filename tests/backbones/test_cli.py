@@ -185,8 +185,10 @@ def test_train_runs_the_engine_and_writes_log_and_checkpoint(tiny, tmp_path, cap
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step_00000002.pt"]
     assert "trained to step 2" in capsys.readouterr().out
     assert tiny == [("elfnet", None)]  # elfnet train: the official configuration by default
-    assert cli.main(["train", "--dataset", "sceneflow", "--output-dir", str(out)]) == 2
+    assert cli.main(["train", "--dataset", "sceneflow", "--output-dir", str(tmp_path / "run_sceneflow")]) == 2
     assert "--root" in error_lines(capsys.readouterr().err, "train")[0]
+    assert cli.main(["train", "--dataset", "synthetic", "--output-dir", str(out)]) == 2  # a run is there already
+    assert "--resume latest" in error_lines(capsys.readouterr().err, "train")[0]
 
 
 def test_gradient_checkpointing_option_switches_every_branch():
