@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 
 from backbones.elfnet.cli import PROFILE as ELFNET_PROFILE
 from evidential_fusion.data.optional import MissingOptionalDependencyError
@@ -224,3 +225,27 @@ def test_an_objective_names_its_logged_values_explicitly_beside_the_old_keys(tmp
                                                                          output_dir=tmp_path))
     for record in result.history:
         assert record["epe_fused"] == record["epe"] and "absent_name" not in record
+
+
+def _readme_python(title: str) -> str:
+    """The first ```python block after the README heading ``title``."""
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    section = text[text.index(f"\n{title}\n"):]
+    return section[section.index("```python\n") + len("```python\n"):section.index("\n```", section.index("```python"))]
+
+
+def test_the_readme_core_example_runs_as_written():
+    names: dict = {}
+    exec(compile(_readme_python("## The core in five lines"), "README core example", "exec"), names)
+    assert names["fused"].delta.shape == (1, 32, 48) and torch.isfinite(names["loss"])
+
+
+def test_the_readme_elfnet_example_runs_as_written_and_marks_its_download():
+    code = _readme_python("## ELFNet")
+    needing = [line for line in code.splitlines() if "elfnet_pretrain.tar" in line or "path/to" in line]
+    assert needing and all(line.lstrip().startswith("#") for line in needing), needing  # not run; said why
+    assert "# NEEDS A DOWNLOAD" in code
+    names: dict = {}
+    exec(compile(code, "README ELFNet example", "exec"), names)
+    assert names["out"].disparity.shape == (1, 96, 128)
+    assert torch.equal(names["official_outputs"](names["out"])["disp_pred"], names["out"].branches["sttr"].nig.delta)
