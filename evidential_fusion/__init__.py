@@ -12,7 +12,6 @@ from .losses import EvidentialLoss, evidence_regularizer, nig_nll
 from .nig import (
     NIG,
     NIGValidationError,
-    StudentT,
     StudentTPredictive,
     Uncertainty,
     UncertaintyDecomposition,
@@ -47,7 +46,6 @@ __all__ = [
     "NIGHead",
     "NIGValidationError",
     "StereoInputError",
-    "StudentT",
     "StudentTPredictive",
     "Uncertainty",
     "UncertaintyDecomposition",

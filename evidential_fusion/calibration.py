@@ -52,7 +52,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .nig import NIG, StudentT
+from .nig import NIG, StudentTPredictive
 
 FUSED = "fused"
 CALIBRATION_PREFIX = "calibration."
@@ -271,14 +271,14 @@ class RecalibratedStudentT:
 
     Example:
         >>> import torch
-        >>> base = StudentT(torch.zeros(1), torch.ones(1), torch.full((1,), 4.0))
+        >>> base = StudentTPredictive(torch.zeros(1), torch.ones(1), torch.full((1,), 4.0))
         >>> identity = QuantileRecalibration(torch.tensor([0.0, 1.0]), torch.tensor([0.0, 1.0]))
         >>> same = RecalibratedStudentT(base, identity)
         >>> torch.allclose(same.cdf(torch.tensor([0.7])), base.cdf(torch.tensor([0.7])).double())
         True
     """
 
-    base: StudentT
+    base: StudentTPredictive
     recalibration: QuantileRecalibration
 
     @property
@@ -302,7 +302,7 @@ class RecalibratedStudentT:
         return self.icdf((1 - level) / 2), self.icdf((1 + level) / 2)
 
 
-Predictive = StudentT | RecalibratedStudentT
+Predictive = StudentTPredictive | RecalibratedStudentT
 
 
 class OutputCalibration(nn.Module):

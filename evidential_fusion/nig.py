@@ -532,9 +532,6 @@ class StudentTPredictive(_TorchStudentT):
         return self.icdf((1 - level) / 2), self.icdf((1 + level) / 2)
 
 
-StudentT = StudentTPredictive  # the name this class had before it became a torch Distribution
-
-
 # --------------------------------------------------------------------------- uncertainty decomposition
 class Uncertainty(NamedTuple):
     """The uncertainty of a NIG, each of shape S (the NIG's shape), float32 at least.

@@ -6,7 +6,7 @@ import torch
 from scipy import stats
 from torch import nn
 
-from evidential_fusion import NIG, BranchOutput, EvidentialFusion, NIGHead, StudentT
+from evidential_fusion import NIG, BranchOutput, EvidentialFusion, NIGHead, StudentTPredictive
 from evidential_fusion.calibration import (
     FAMILIES,
     OutputCalibration,
@@ -84,7 +84,7 @@ def test_fit_makes_fresh_pits_uniform():
 
 
 def test_recalibrated_student_t_is_a_distribution():
-    base = StudentT(torch.full((7,), 2.0, dtype=torch.float64), torch.full((7,), 1.5, dtype=torch.float64),
+    base = StudentTPredictive(torch.full((7,), 2.0, dtype=torch.float64), torch.full((7,), 1.5, dtype=torch.float64),
                     torch.linspace(3, 12, 7, dtype=torch.float64))
     dist = RecalibratedStudentT(base, some_map())
     y = torch.linspace(-3, 7, 7, dtype=torch.float64) + 0.13  # no PIT on a knot (kinks)
@@ -125,7 +125,7 @@ def test_composition_attaches_calibration_without_touching_any_nig():
         assert torch.equal(x, y)
     y = torch.randn(2, 8, 12) + out.disparity
     assert torch.equal(out.predictive("fused").cdf(y), some_map()(raw.fused.predictive().cdf(y)))
-    assert isinstance(out.predictive("b"), StudentT)  # no map: the raw Student-t
+    assert isinstance(out.predictive("b"), StudentTPredictive)  # no map: the raw Student-t
     assert set_calibration_enabled(model, False) and model(left, right).calibration is None
     set_calibration_enabled(model, True)
     with uncalibrated(model):
@@ -212,7 +212,7 @@ def test_symmetric_fit_matches_the_closed_form_and_cannot_shift(bias):
 def test_symmetric_predictive_is_a_symmetric_distribution_about_delta():
     pit = torch.rand(30000, generator=torch.Generator().manual_seed(2), dtype=torch.float64) ** 1.5
     r = fit_quantile_recalibration(pit, family="symmetric")
-    base = StudentT(torch.full((5,), 3.0, dtype=torch.float64), torch.full((5,), 0.7, dtype=torch.float64),
+    base = StudentTPredictive(torch.full((5,), 3.0, dtype=torch.float64), torch.full((5,), 0.7, dtype=torch.float64),
                     torch.full((5,), 6.0, dtype=torch.float64))
     dist = RecalibratedStudentT(base, r)
     offsets = torch.tensor([0.05, 0.3, 1.0, 2.5, 6.0], dtype=torch.float64)
