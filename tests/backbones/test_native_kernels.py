@@ -1,6 +1,7 @@
 """The fused CPU kernels against their PyTorch forms (float64 references), and their build and fallback."""
 
 import doctest
+import hashlib
 import subprocess
 import sys
 
@@ -165,6 +166,28 @@ def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) 
     assert first.stdout.strip() == second.stdout.strip() == "True"
     assert first.stderr == second.stderr == ""  # built silently, then loaded from the cache
     assert [built] == list((tmp_path / "native").glob("kernels-*.so")) and built.stat().st_mtime_ns == stamp
+
+
+@pytest.mark.parametrize("damage", ["truncated", "flipped", "no checksum"])
+def test_a_damaged_cached_library_is_rebuilt_not_loaded(tmp_path, damage) -> None:
+    """A cached library that does not match the checksum recorded at its build (cut short, a byte
+    changed, or no record) is rebuilt; loading a truncated one would end the process with SIGBUS."""
+    probe = "from backbones.common import native; print(native.available())"
+    env = {"EVIDENTIAL_FUSION_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    (built,) = (tmp_path / "native").glob("kernels-*.so")
+    record = built.with_name(f"{built.name}.sha256")
+    whole = built.read_bytes()
+    assert record.read_text().split()[0] == hashlib.sha256(whole).hexdigest()
+    if damage == "truncated":
+        built.write_bytes(whole[:1000])
+    elif damage == "flipped":
+        built.write_bytes(whole[:4000] + bytes([whole[4000] ^ 0xFF]) + whole[4001:])
+    else:
+        record.unlink()
+    again = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and again.stdout.strip() == "True" and again.stderr == "", again
+    assert built.read_bytes() == whole and record.read_text().split()[0] == hashlib.sha256(whole).hexdigest()
 
 
 @pytest.mark.parametrize(("batch", "depth", "max_disp", "height", "width", "size"),

@@ -3,7 +3,9 @@
 The library is built with the system C compiler (``$CC``, else ``cc`` or ``gcc``) for this CPU
 (``-march=native``) and cached under ``$EVIDENTIAL_FUSION_CACHE`` (default
 ``~/.cache/evidential_fusion``)/``native``, keyed by the source, the flags, the compiler and the CPU,
-so a changed kernel or another machine gets its own build. The first build takes about a second and
+so a changed kernel or another machine gets its own build. Each build records its sha256 beside it
+(``kernels-KEY.so.sha256``); a cached library that does not match its record is rebuilt, not loaded.
+The first build takes about a second and
 prints nothing, so a command's own output (one line for a bad input) stays as it is; a build that cannot
 run (no compiler, a read-only cache) prints one line and leaves the PyTorch kernels in use.
 ``EVIDENTIAL_FUSION_NATIVE=0`` turns the native kernels off.
@@ -68,9 +70,61 @@ def _note(message: str) -> None:
     print(f"evidential_fusion: {message}", file=sys.stderr, flush=True)
 
 
+def checksum_path(library_path: Path) -> Path:
+    """The file beside a built library that records its sha256 (``kernels-KEY.so.sha256``)."""
+    return library_path.with_name(f"{library_path.name}.sha256")
+
+
+def _sha256(path: str | os.PathLike) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def is_intact(library_path: Path) -> bool:
+    """Whether the cached library exists and matches the checksum recorded when it was built (a file
+    cut short or changed since, or one without a record, is not loaded: a truncated library crashes
+    the process with SIGBUS when the loader maps it).
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     library = Path(folder, "kernels-0.so")
+        ...     _ = library.write_bytes(b"a library")
+        ...     before = is_intact(library)
+        ...     _record(library, _sha256(library))
+        ...     after = is_intact(library)
+        ...     _ = library.write_bytes(b"a libr")
+        ...     cut = is_intact(library)
+        >>> before, after, cut
+        (False, True, False)
+    """
+    try:
+        recorded = checksum_path(library_path).read_text().split()
+        return bool(recorded) and recorded[0] == _sha256(library_path)
+    except OSError:
+        return False
+
+
+def _record(library_path: Path, digest: str) -> None:
+    """Write the checksum record of ``library_path`` atomically (temporary file, then rename)."""
+    record = checksum_path(library_path)
+    descriptor, temporary = tempfile.mkstemp(prefix=f".{record.name}.", suffix=".tmp", dir=record.parent)
+    try:
+        with os.fdopen(descriptor, "w") as stream:
+            stream.write(f"{digest}  {library_path.name}\n")
+        os.replace(temporary, record)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+
+
 def _compile(compiler: str, target: Path) -> None:
-    """Build into a temporary file beside ``target`` and rename it into place (atomic; concurrent
-    processes that build at once each rename a complete library)."""
+    """Build into a temporary file beside ``target``, rename it into place (atomic; concurrent
+    processes that build at once each rename a complete library), then record its checksum (a
+    process that looks in between finds no matching record and builds again, never loads a part)."""
     target.parent.mkdir(parents=True, exist_ok=True)
     descriptor, temporary = tempfile.mkstemp(prefix=".kernels-", suffix=".so", dir=target.parent)
     os.close(descriptor)
@@ -80,7 +134,9 @@ def _compile(compiler: str, target: Path) -> None:
         if result.returncode != 0:
             first = (result.stderr.strip().splitlines() or ["no message"])[0]
             raise RuntimeError(f"{compiler} failed: {first}")
+        digest = _sha256(temporary)
         os.replace(temporary, target)
+        _record(target, digest)
     finally:
         if os.path.exists(temporary):
             os.unlink(temporary)
@@ -98,7 +154,7 @@ def library() -> ctypes.CDLL | None:
         return None
     try:
         path = _library_path(compiler)
-        if not path.exists():
+        if not is_intact(path):  # missing, cut short, changed, or built before checksums were recorded
             _compile(compiler, path)
         return _declare(ctypes.CDLL(str(path)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
