@@ -10,6 +10,7 @@ import os
 import pickle
 import re
 import tempfile
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,13 +30,62 @@ _GLOBAL_NEEDED = re.compile(r"GLOBAL (\S+) (?:was not an allowed global|whose mo
 _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
 
 
+#: The temporary files of an atomic write: ``.NAME.`` + tempfile's 8 random characters + ``.tmp``.
+_TEMPORARY_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp$")
+#: A temporary file untouched this long (seconds) is a killed write's, not a live writer's.
+STALE_TEMPORARY_AGE_S = 600.0
+
+
+def temporary_name_pattern() -> re.Pattern[str]:
+    """The pattern of the hidden temporary files that atomic writes create beside their targets.
+
+    Example:
+        >>> bool(temporary_name_pattern().match(".step_00000004.pt.k3j_9x2a.tmp"))
+        True
+        >>> bool(temporary_name_pattern().match(".log.jsonl.tmp")), bool(temporary_name_pattern().match("a.tmp"))
+        (False, False)
+    """
+    return _TEMPORARY_NAME
+
+
+def remove_stale_temporaries(folder: str | os.PathLike, max_age_s: float = STALE_TEMPORARY_AGE_S) -> list[Path]:
+    """Delete the temporary files that killed atomic writes left in ``folder`` (the names of
+    :func:`temporary_name_pattern`, plain files, unmodified for ``max_age_s``, so a concurrent
+    writer's file stays); returns them. Nothing else is touched, and a file that cannot be removed
+    is left as it is.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     _ = Path(folder, ".model.pt.abcd1234.tmp").write_bytes(b"partial")
+        ...     [p.name for p in remove_stale_temporaries(folder, max_age_s=0)]
+        ['.model.pt.abcd1234.tmp']
+    """
+    removed = []
+    now = time.time()
+    try:
+        candidates = [entry for entry in os.scandir(folder) if _TEMPORARY_NAME.match(entry.name)]
+    except OSError:
+        return removed
+    for entry in candidates:
+        try:
+            if entry.is_file(follow_symlinks=False) and now - entry.stat(follow_symlinks=False).st_mtime >= max_age_s:
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
 def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     """``torch.save`` to a temporary file beside ``path``, fsync, then rename over ``path``.
 
-    A crash leaves either the old file or the new one, never a partial file.
+    A crash leaves either the old file or the new one, never a partial file; the temporary files of
+    writes killed earlier in that folder are removed first (:func:`remove_stale_temporaries`).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path.parent)
     handle, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.chmod(tmp_name, 0o666 & ~_current_umask())  # mkstemp's 0600 → the usual permissions

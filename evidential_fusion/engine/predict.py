@@ -51,6 +51,7 @@ from torch import Tensor, nn
 
 from evidential_fusion.calibration import FUSED as FUSED_OUTPUT
 from evidential_fusion.calibration import interval_maps
+from evidential_fusion.checkpoint import remove_stale_temporaries
 from evidential_fusion.compose import check_finite
 from evidential_fusion.data.errors import DataFormatError
 from evidential_fusion.data.image_io import image_header, read_rgb
@@ -354,6 +355,7 @@ def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
         raise PredictionInputError(problems)
     for parent in dict.fromkeys(p.parent for p in targets):
         parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(parent)  # what writes killed earlier left there
     staged: list[tuple[str, Path]] = []
     mode = 0o666 & ~_current_umask()  # what open() would give; mkstemp alone makes files private (0600)
     try:

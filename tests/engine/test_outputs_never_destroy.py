@@ -90,7 +90,7 @@ def test_train_into_a_used_run_folder_is_refused_unless_resume_or_overwrite(tiny
 
 def test_overwrite_and_resume_together_are_refused(tiny, capsys):
     assert run([*TRAIN, "--max-steps", "1", "--overwrite", "--resume", "latest"]) == 2
-    one_error(capsys, "--overwrite")
+    one_error(capsys, "give one of them")
 
 
 def test_the_printed_last_checkpoint_exists_and_pruning_keeps_the_newest(tiny, capsys):
