@@ -12,7 +12,7 @@ STAMP  := $(VENV)/.installed
 TIMM_VENV  ?= .venv-timm
 TIMM_STAMP := $(TIMM_VENV)/.installed
 
-.PHONY: demo test test-main test-timm weights default-model psm-model lint format bench clean
+.PHONY: demo test test-fast test-main test-timm weights default-model psm-model lint format bench clean
 
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
@@ -29,7 +29,12 @@ test: test-main test-timm
 
 test-main: $(STAMP) weights
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest
+	$(PY) -m pytest --durations=25
+
+# For development: lint and the tests not marked slow (see README, "Tests"); `make test` runs them all.
+test-fast: $(STAMP) weights
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -m "not slow"
 
 # The pinned, checksum-verified downloads: PSMNet's public weights and the photographs of the
 # photo-based training scenes (evidential_fusion/data/photos.py); each is fetched once into ~/.cache.

@@ -249,3 +249,35 @@ def test_the_readme_elfnet_example_runs_as_written_and_marks_its_download():
     exec(compile(code, "README ELFNet example", "exec"), names)
     assert names["out"].disparity.shape == (1, 96, 128)
     assert torch.equal(names["official_outputs"](names["out"])["disp_pred"], names["out"].branches["sttr"].nig.delta)
+
+
+def _make_recipe(target: str) -> list[str]:
+    """The command lines of a Makefile target."""
+    lines = (REPO / "Makefile").read_text(encoding="utf-8").splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"{target}:"))
+    recipe = []
+    for line in lines[start + 1:]:
+        if not line.startswith("\t"):
+            break
+        recipe.append(line.strip())
+    return recipe
+
+
+def test_make_test_runs_everything_with_durations_and_test_fast_leaves_out_the_slow_marker():
+    assert "$(PY) -m pytest --durations=25" in _make_recipe("test-main")  # all tests, no -m filter
+    assert not any("-m " in line and "slow" in line for line in _make_recipe("test-main"))
+    fast = _make_recipe("test-fast")
+    assert "$(VENV)/bin/ruff check ." in fast and '$(PY) -m pytest -m "not slow"' in fast
+
+
+def test_the_slow_marker_is_registered_and_deselects_the_slow_tests():
+    """Collected (not run) with ``-m "not slow"`` under ``--strict-markers``: the torchrun run is left out, the
+    quick tests of its file stay."""
+    done = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "--collect-only",  # -q: addopts
+                           "--strict-markers", "-m", "not slow", "tests/engine/test_distributed.py"],
+                          cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    collected = [line for line in done.stdout.splitlines() if "::" in line]
+    assert "tests/engine/test_distributed.py::test_detect_launch_reads_torchrun_environment" in collected
+    assert not any("test_torchrun_two_gloo" in line for line in collected), collected
+    assert "(1 deselected)" in done.stdout

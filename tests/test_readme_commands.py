@@ -81,6 +81,7 @@ def test_every_readme_command_is_run_here_or_says_why_not():
     assert set(REDUCED) | set(NOT_RUN) <= set(commands), "commands listed here that the README no longer has"
 
 
+@pytest.mark.slow  # 7 s: pip's dry run of the CPU install
 def test_the_cpu_install_resolves_no_cuda_wheels(tmp_path):
     # pip's own resolution of the README's recipe (a dry run: nothing is installed)
     report = tmp_path / "report.json"
@@ -133,6 +134,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 RUN_ORDER = sorted(REDUCED, key=lambda c: ORDER.index(c) if c in ORDER else -1)
 
 
+@pytest.mark.slow  # 16 CLI subprocesses, each loading a model
 @pytest.mark.parametrize("command", RUN_ORDER)
 def test_readme_command_runs_at_a_reduced_size(command, workspace):
     # the resume goes one step further than the run before it

@@ -206,6 +206,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     shutil.rmtree(folder, ignore_errors=True)
 
 
+@pytest.mark.slow  # 21 s: every README bad input through the tool (with its fixture)
 def test_each_bad_input_is_answered_in_one_line_and_the_readme_table_is_true(workspace, capsys, monkeypatch):
     answers = {case.tried: run_case(case, workspace, capsys, monkeypatch) for case in CASES}
     assert readme_table() == render_table(answers), "README's bad-inputs table is stale: python " \

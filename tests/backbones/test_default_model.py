@@ -59,6 +59,7 @@ def test_default_model_is_small_and_records_how_it_was_made():
     assert metadata["train_arguments"] == train_default.train_arguments("RUN")
 
 
+@pytest.mark.slow  # 14 s: the demo's run of the default model (shared fixture)
 def test_demo_numbers_are_the_ones_the_readme_shows(demo_run):
     claimed = readme_demo_table()
     computed = {demo_run.result.labels[name]: name for name in demo_run.result.summary}
@@ -74,6 +75,7 @@ def test_demo_numbers_are_the_ones_the_readme_shows(demo_run):
             assert abs(value * column.factor - shown) <= tolerance, (label, column.header, value * column.factor)
 
 
+@pytest.mark.slow  # the demo's run (shared fixture)
 def test_fused_uncertainty_tracks_the_error_better_than_a_random_ranking(demo_run):
     fused = pooled(demo_run, "fused")
     for kind in ("aleatoric", "epistemic"):
@@ -81,6 +83,7 @@ def test_fused_uncertainty_tracks_the_error_better_than_a_random_ranking(demo_ru
         assert fused[f"{kind}/aurg"] > 0  # AUSE below that of a random ranking
 
 
+@pytest.mark.slow  # 27 s: the default model's recipe rerun
 def test_recipe_reproduces_the_logged_loss_curve(tmp_path):
     """The first steps of the recipe, rerun with the logged run's thread count: bit-identical on the
     machine that trained it; elsewhere float32 kernels differ slightly and batch-1 training amplifies
@@ -108,6 +111,7 @@ def test_readme_table_is_delimited_once():
     assert re.search(r"\| fused \(ELFNet\)", text)
 
 
+@pytest.mark.slow  # 12 s: the example in a subprocess
 def test_the_example_assembles_elfnet_by_hand_and_gets_the_demo_numbers():
     import subprocess
     import sys
@@ -120,6 +124,7 @@ def test_the_example_assembles_elfnet_by_hand_and_gets_the_demo_numbers():
         assert abs(rows[name] - table[label]["EPE (px)"]) <= TOLERANCE["EPE (px)"], name
 
 
+@pytest.mark.slow  # the demo's run (shared fixture)
 def test_demo_applies_the_shipped_calibration_and_its_intervals_hold_on_motorcycle(demo_run):
     assert demo_run.output.calibration is not None
     fused = pooled(demo_run, "fused")

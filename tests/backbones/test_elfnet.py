@@ -43,6 +43,7 @@ def _targets(fixture: dict) -> dict:
     return {"disp": inputs["disp"], "occ_mask": inputs["occ_mask"], "occ_mask_right": inputs["occ_mask_right"]}
 
 
+@pytest.mark.slow  # 7 s each: official parity of the full ELFNet
 @pytest.mark.parametrize("case", ["A", "B"])
 def test_official_outputs_with_and_without_ground_truth(elfnet, case):
     fixture = load_fixture(case)
@@ -56,6 +57,7 @@ def test_official_outputs_with_and_without_ground_truth(elfnet, case):
     assert not any(k in without_gt for k in GT_KEYS)
 
 
+@pytest.mark.slow  # 14 s: the full ELFNet on a batch and on each sample
 def test_each_sample_of_a_batch_gets_its_batch_of_one_result(elfnet):
     fixture = load_fixture("A")
     left, right = fixture["inputs"]["left"], fixture["inputs"]["right"]
@@ -100,6 +102,7 @@ def test_wrong_and_unsafe_checkpoints_are_refused(elfnet, tmp_path):
         load_official_checkpoint(elfnet, path)
 
 
+@pytest.mark.slow  # 6 s: the full ELFNet on each bad input
 def test_bad_inputs_get_clear_errors(elfnet):
     good = torch.zeros(1, 3, 128, 160)
     with pytest.raises(StereoInputError, match="differ in shape"):

@@ -106,6 +106,7 @@ def _train(folder, recipe: PSMRecipe, max_steps=None):
     return train(folder, recipe, max_steps=max_steps, log=lambda _: None, psmnet_weights=True, config=TINY)
 
 
+@pytest.mark.slow  # 8 s: three training runs
 def test_training_resumes_exactly_and_a_short_run_caches_only_the_scenes_it_draws(tmp_path):
     whole = _train(tmp_path / "whole", RECIPE)
     _train(tmp_path / "cut", RECIPE, max_steps=2)
@@ -164,6 +165,7 @@ def test_the_recorded_run_is_the_whole_recipe():
     assert json.dumps(dataclasses.asdict(PSMRecipe())) in card
 
 
+@pytest.mark.slow  # 70 s: six recipe steps of ELFNet-PSM
 def test_the_recipe_reproduces_the_recorded_curve(tmp_path):
     """The first steps of the recipe from the same seed (only the scenes they draw are rendered and run
     through PSMNet): equal to float32 rounding (kernels differ slightly across CPUs); another seed or

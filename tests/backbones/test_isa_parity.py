@@ -15,6 +15,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 PARITY_TESTS = (
     "tests/backbones/test_elfnet.py::test_official_outputs_with_and_without_ground_truth",
@@ -22,6 +24,7 @@ PARITY_TESTS = (
 )
 
 
+@pytest.mark.slow  # 43 s: the parity tests rerun in a second process
 def test_official_parity_holds_on_avx2_kernels():
     capped = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"} if platform.machine() in (
         "x86_64", "AMD64") else {}

@@ -90,6 +90,7 @@ def test_official_parity_with_and_without_ground_truth(sttr, case):
     assert not torch.equal(with_gt["disp_pred_low_res"], without_gt["disp_pred_low_res"])
 
 
+@pytest.mark.slow  # 7 s: STTR on a batch and on each sample
 def test_each_sample_of_a_batch_gets_its_batch_of_one_result(sttr):
     """Case A next to a different crop (rows 205:333, cols 103:359 of the scene, from case B's inputs)."""
     fixture_a = load_fixture("A")

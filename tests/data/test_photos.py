@@ -94,6 +94,7 @@ def test_a_missing_source_names_the_fetch_command(tmp_path):
         fetch_source(source, tmp_path, download=False)
 
 
+@pytest.mark.slow  # 7 s: the fetch command in a subprocess
 def test_the_command_answers_a_missing_cache_in_one_line(tmp_path):
     env = {"EVIDENTIAL_FUSION_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
     result = subprocess.run([sys.executable, "-m", "evidential_fusion.data.fetch_photos", "--check"], env=env,

@@ -74,6 +74,7 @@ def _single_process(output_dir: Path, batch_size: int, grad_accum_steps: int):
     return model.state_dict(), read_jsonl(output_dir / "log.jsonl")
 
 
+@pytest.mark.slow  # 13 s: torchrun, two processes
 def test_torchrun_two_gloo_processes_match_one_process_with_the_same_global_batch(tmp_path):
     _torchrun(tmp_path / "ddp", nproc=2, batch_size=2)
     checkpoints = list_checkpoints(tmp_path / "ddp")
