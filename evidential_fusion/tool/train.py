@@ -23,10 +23,11 @@ from .models import ToolProfile
 #: The recipe's values that the command line may override, with their help texts.
 _CONFIG_HELP = {
     "epochs": "passes over the dataset",
-    "max_steps": "stop after this many optimiser steps in all (the epochs may end the run first)",
+    "max_steps": "stop after this many optimiser steps in all; the epochs may end the run first",
     "batch_size": "samples per optimiser step and process (before --grad-accum-steps)",
     "grad_accum_steps": "micro-batches accumulated into one optimiser step",
-    "checkpoint_every": "write a checkpoint every N steps (one is always written at the end)",
+    "checkpoint_every": "write a checkpoint every N steps; one is always written at the end",
+
     "log_every": "write a log.jsonl record every N steps",
 }
 _CONFIG_OPTIONS = tuple(_CONFIG_HELP)
