@@ -74,7 +74,14 @@ def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, An
                      metadata: Mapping[str, Any] | None = None, dtype: torch.dtype = torch.float16) -> Path:
     """Write a model file from its parts (atomically): the zoo ``name`` (or ``package.module:function``)
     and keyword ``config`` that rebuild the model, its ``state`` dict (floating weights in ``dtype``) and
-    JSON ``metadata``."""
+    JSON ``metadata``. An existing file at ``path`` is replaced only when it is a model file.
+
+    Raises:
+        CheckpointError: ``path`` is a folder, or a file that is not a model file (nothing written).
+    """
+    problem = _replacement_problem(Path(path))
+    if problem is not None:
+        raise CheckpointError(problem)
     stored = {key: value.detach().to("cpu", dtype) if _castable(key, value) else value.detach().cpu()
               for key, value in state.items()}
     payload = {"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": name,
@@ -116,10 +123,16 @@ def model_file_destination_problem(path: str | os.PathLike) -> str | None:
         (True, True, "cannot write a model file to 'left.png'")
     """
     path = Path(path)
-    where = f"cannot write a model file to {str(path)!r}"
     if path.suffix != MODEL_FILE_SUFFIX:
-        return f"{where}: a model file's name ends in {MODEL_FILE_SUFFIX}; choose a name like {path.stem or 'model'}" \
-               f"{MODEL_FILE_SUFFIX}"
+        return f"cannot write a model file to {str(path)!r}: a model file's name ends in {MODEL_FILE_SUFFIX}; " \
+               f"choose a name like {path.stem or 'model'}{MODEL_FILE_SUFFIX}"
+    return _replacement_problem(path)
+
+
+def _replacement_problem(path: Path) -> str | None:
+    """Why the file at ``path`` may not be replaced by a model file (a folder, or an existing file
+    that is not a model file), or ``None``."""
+    where = f"cannot write a model file to {str(path)!r}"
     if path.is_dir():
         return f"{where}: a folder of that name exists; choose another name"
     if not path.exists():

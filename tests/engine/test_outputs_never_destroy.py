@@ -221,3 +221,17 @@ def test_the_tool_loads_a_backbones_checkpoint_or_refuses_it(tiny, capsys):
     assert run([*TRAIN, "--max-steps", "1"]) == 0  # a training checkpoint of the backbone as a one-branch model
     assert run(["predict", "L", "R", "-o", "out2", "--model", TINY, "--checkpoint",
                 "run/checkpoints/step_00000001.pt"]) == 0
+
+
+def test_a_model_file_never_replaces_a_file_that_is_not_one(tmp_path):
+    """The library's writer refuses too, so every command that writes model files (elfnet calibrate
+    included) keeps an image or a training checkpoint it was pointed at."""
+    from evidential_fusion.model_file import write_model_file
+
+    picture = tmp_path / "left.png"
+    picture.write_bytes(b"\x89PNG an image")
+    with pytest.raises(CheckpointError, match="is not a model file"):
+        write_model_file(picture, TINY, {}, Tiny().state_dict())
+    assert picture.read_bytes() == b"\x89PNG an image" and [p.name for p in tmp_path.iterdir()] == ["left.png"]
+    model = write_model_file(tmp_path / "m.pt", TINY, {}, Tiny().state_dict())
+    assert write_model_file(model, TINY, {}, Tiny().state_dict()) == model  # a model file is replaced
