@@ -27,7 +27,6 @@ _CONFIG_HELP = {
     "batch_size": "samples per optimiser step and process (before --grad-accum-steps)",
     "grad_accum_steps": "micro-batches accumulated into one optimiser step",
     "checkpoint_every": "write a checkpoint every N steps; one is always written at the end",
-
     "log_every": "write a log.jsonl record every N steps",
 }
 _CONFIG_OPTIONS = tuple(_CONFIG_HELP)
