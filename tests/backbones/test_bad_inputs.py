@@ -72,6 +72,12 @@ def make_workspace(root: Path) -> Path:
     torch.save({"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": "subprocess:run",
                 "config": {"args": ["touch", "PWNED"]}, "state_dict": {}, "metadata": {}}, root / "hostile.pt")
     (root / "a_file").write_text("not a folder")
+    for side, image in (("L", left), ("R", right)):  # a folder pair
+        (root / "pairs" / side).mkdir(parents=True)
+        _write(root / "pairs" / side / "left.png", image)
+    _write(root / "left_disp.png", right)  # a right image named as left.png's disparity output
+    (root / "used_run").mkdir()
+    (root / "used_run" / "log.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
     (root / "picture.png").mkdir()
     (root / "taken" / "left_disp.png").mkdir(parents=True)
     for name, truth in (("no_truth", None), ("nan_truth", np.full((125, 185), np.nan, np.float32))):
@@ -116,10 +122,17 @@ CASES = (
          2, "branch 'sttr' produced non-finite values", creates="out_nan"),
     Case("an output name taken by a folder", "predict left.png right.png -o taken", 2,
          "a folder of that name exists", creates="taken/left_disp.pfm"),
+    Case("an output folder that is an input folder", "predict pairs/L pairs/R -o pairs/L", 2,
+         "is the input folder", creates="pairs/L/left_disp.png"),
+    Case("an output that would replace an input image", "predict left.png left_disp.png -o .", 2,
+         "would replace the input image", creates="left_disp.pfm"),
     Case("a grey left image and a colour right one", "predict grey.png right.png -o out_grey", 2,
          "is greyscale but", creates="out_grey"),
     Case("a checkpoint of random bytes", "predict left.png right.png -o out_noise --checkpoint noise.pt", 2,
          "corrupt, truncated or not a PyTorch checkpoint", creates="out_noise"),
+    Case("a backbone with a checkpoint of random bytes",
+         "predict left.png right.png -o out_pcw --model pcwnet --checkpoint noise.pt", 2,
+         "corrupt, truncated or not a PyTorch checkpoint", creates="out_pcw"),
     Case("a checkpoint that needs code to unpickle",
          "predict left.png right.png -o out_code --checkpoint needs_code.pt", 2, "which would run code",
          creates="out_code"),
@@ -137,6 +150,16 @@ CASES = (
     Case("a demo picture whose name is a folder", "demo -o picture.png", 2, "a folder of that name exists"),
     Case("a training folder that is a file", "train --dataset synthetic --output-dir a_file", 2,
          "is not a folder"),
+    Case("a training folder that holds a run", "train --dataset synthetic --output-dir used_run", 2,
+         "--overwrite"),
+    Case("zero calibration scenes", "calibrate --output c.pt --num-scenes 0", 2, "must be a whole number >= 1",
+         creates="c.pt"),
+    Case("zero calibration threads", "calibrate --output c.pt --threads 0", 2, "must be a whole number >= 1",
+         creates="c.pt"),
+    Case("zero pixels per calibration image", "calibrate --output c.pt --pixels-per-image 0", 2,
+         "must be a whole number >= 1", creates="c.pt"),
+    Case("a calibrated model file written over an image", "calibrate --output left.png --num-scenes 1 --size 128x160",
+         2, "is not a model file"),
     Case("a MiddEval3 tree without ground truth", "evaluate --dataset middlebury --root no_truth -o out_mb", 2,
          "expected disp0GT.pfm"),
     Case("ground truth that is all NaN", "evaluate --dataset middlebury --root nan_truth -o out_nan_gt --no-plots",
