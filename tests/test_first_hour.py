@@ -190,8 +190,8 @@ def test_train_says_what_it_does_why_it_stopped_early_and_where_it_resumed(tiny_
         "evidential-fusion train: model first_hour_pkg:build; data: synthetic (2 scenes of 32x48, disparities "
         "1-64 px, seed 0); device: cpu; log and checkpoints in run")
     errors = captured.err.splitlines()
-    assert errors[0] == "training 2 steps (1 epochs of 2 steps, 1 samples per step, 2 samples) on cpu", errors
-    assert errors[-1] == ("stopped at step 2, not max_steps 5: the run's 1 epoch(s) of 2 steps ended first; for 5 "
+    assert errors[0] == "training 2 steps (1 epoch of 2 steps, 1 samples per step, 2 samples) on cpu", errors
+    assert errors[-1] == ("stopped at step 2, not max_steps 5: the run's 1 epoch of 2 steps ended first; for 5 "
                           "steps set epochs to 3 (--epochs 3) or give more samples"), errors
     assert tool([*common[:-1], "2", "--resume", "latest"]) == 0
     errors = capsys.readouterr().err.splitlines()

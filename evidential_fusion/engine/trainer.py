@@ -419,7 +419,7 @@ class Trainer:
     def _opening_line(self, resume: str | Path | None, resume_path: Path | None) -> str:
         """What the run is about to do, said before its first step: the steps, the data and the device,
         and whether (from which checkpoint and step) it resumes."""
-        plan = (f"{self.total_steps} steps ({self.config.epochs} epochs of {self.steps_per_epoch} steps, "
+        plan = (f"{self.total_steps} steps ({_count(self.config.epochs, 'epoch')} of {self.steps_per_epoch} steps, "
                 f"{self.plan.global_batch_size} samples per step, {len(self.dataset)} samples) on {self.device}")
         if resume_path is not None:
             return f"resuming from {resume_path} at step {self.progress.step} (epoch {self.progress.epoch}) of {plan}"
@@ -433,9 +433,9 @@ class Trainer:
         if wanted is None or self.progress.step >= wanted:
             return None
         epochs = math.ceil(wanted / self.steps_per_epoch)
-        return (f"stopped at step {self.progress.step}, not max_steps {wanted}: the run's {self.config.epochs} "
-                f"epoch(s) of {self.steps_per_epoch} steps ended first; for {wanted} steps set epochs to {epochs} "
-                f"(--epochs {epochs}) or give more samples")
+        return (f"stopped at step {self.progress.step}, not max_steps {wanted}: the run's "
+                f"{_count(self.config.epochs, 'epoch')} of {self.steps_per_epoch} steps ended first; for {wanted} "
+                f"steps set epochs to {epochs} (--epochs {epochs}) or give more samples")
 
     def _epoch_loader(self):
         return epoch_loader(
@@ -539,6 +539,11 @@ class Trainer:
         """Leave the process group if this trainer joined it."""
         if self._owns_context:
             dist_utils.teardown_distributed(self.context)
+
+
+def _count(number: int, noun: str) -> str:
+    """``3 epochs``, ``1 epoch``."""
+    return f"{number} {noun}{'' if number == 1 else 's'}"
 
 
 def use_deterministic_kernels() -> None:

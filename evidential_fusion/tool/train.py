@@ -157,7 +157,8 @@ def _plan_line(args: argparse.Namespace, profile: ToolProfile) -> str:
     elif args.root:
         data += f" from {args.root}"
     start = f" from {args.checkpoint}" if args.checkpoint and args.model else ""
-    return (f"{profile.prog} train: model {model}{start}; data: {data}; device: {args.device}; log and checkpoints "
+    device = "auto (CUDA when available)" if args.device == "auto" else args.device
+    return (f"{profile.prog} train: model {model}{start}; data: {data}; device: {device}; log and checkpoints "
             f"in {args.output_dir}" + ("; resuming: " + args.resume if args.resume else ""))
 
 

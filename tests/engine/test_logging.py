@@ -68,7 +68,7 @@ def test_training_writes_the_log_and_the_bar_follows_the_flag(tmp_path, capsys):
     assert [r["step"] for r in records] == [2, 3]  # every 2nd step and the last one
     assert {"loss", "fused", "epe", "volume", "grad_norm", "lr/default", "epoch", "time_s"} <= set(records[0])
     lines = capsys.readouterr().err.splitlines()  # pytest's stderr is not a terminal: plain lines
-    assert lines[0] == "training 3 steps (1 epochs of 4 steps, 1 samples per step, 4 samples) on cpu"  # said first
+    assert lines[0] == "training 3 steps (1 epoch of 4 steps, 1 samples per step, 4 samples) on cpu"  # said first
     assert lines[1].startswith("train: 1/3 steps") and lines[-1].startswith("train: 3/3 steps (100%), loss ")
 
 
