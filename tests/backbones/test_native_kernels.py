@@ -168,6 +168,7 @@ def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) 
     assert [built] == list((tmp_path / "native").glob("kernels-*.so")) and built.stat().st_mtime_ns == stamp
 
 
+@pytest.mark.slow  # about 4 s each: a build and a rebuild, in fresh processes
 @pytest.mark.parametrize("damage", ["truncated", "flipped", "no checksum"])
 def test_a_damaged_cached_library_is_rebuilt_not_loaded(tmp_path, damage) -> None:
     """A cached library that does not match the checksum recorded at its build (cut short, a byte
