@@ -38,7 +38,7 @@ import math
 from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import torch
 from torch import Tensor, nn
@@ -148,6 +148,9 @@ class ELFNetLoss(nn.Module):
         downsample: STTR's sampling stride, used to rebuild the low-resolution grid when neither the
             caller nor the STTR extras give ``sampled_rows``/``sampled_cols``.
     """
+
+    #: The official metric names, logged again under names that say which output they score.
+    log_aliases: ClassVar[dict[str, str]] = {"epe_global": "epe", "epe_local": "epe_pcw", "epe_fused": "epe_combine"}
 
     def __init__(
         self,
