@@ -48,11 +48,12 @@ def temporary_name_pattern() -> re.Pattern[str]:
     return _TEMPORARY_NAME
 
 
-def remove_stale_temporaries(folder: str | os.PathLike, max_age_s: float = STALE_TEMPORARY_AGE_S) -> list[Path]:
+def remove_stale_temporaries(folder: str | os.PathLike, max_age_s: float = STALE_TEMPORARY_AGE_S,
+                             pattern: re.Pattern[str] | None = None) -> list[Path]:
     """Delete the temporary files that killed atomic writes left in ``folder`` (the names of
-    :func:`temporary_name_pattern`, plain files, unmodified for ``max_age_s``, so a concurrent
-    writer's file stays); returns them. Nothing else is touched, and a file that cannot be removed
-    is left as it is.
+    ``pattern``, by default :func:`temporary_name_pattern`; plain files, unmodified for ``max_age_s``,
+    so a concurrent writer's file stays); returns them. Nothing else is touched, and a file that
+    cannot be removed is left as it is.
 
     Example:
         >>> import tempfile
@@ -64,7 +65,7 @@ def remove_stale_temporaries(folder: str | os.PathLike, max_age_s: float = STALE
     removed = []
     now = time.time()
     try:
-        candidates = [entry for entry in os.scandir(folder) if _TEMPORARY_NAME.match(entry.name)]
+        candidates = [entry for entry in os.scandir(folder) if (pattern or _TEMPORARY_NAME).match(entry.name)]
     except OSError:
         return removed
     for entry in candidates:

@@ -219,3 +219,21 @@ def test_fused_readout_propagates_nan_and_steps_aside_for_autograd() -> None:
     (grad,) = torch.autograd.grad(nig.delta.sum(), trained)
     assert grad.abs().sum() > 0
     assert native.disparity_regression(trained.detach().flatten(3).double(), ([0], [0], [0.0])) is None
+
+
+def test_a_build_removes_what_killed_builds_left(tmp_path) -> None:
+    """A killed build leaves a hidden ``.kernels-XXXXXXXX.so`` (and a killed checksum write its
+    ``.tmp``); the next build in that folder removes those that no live build could still be writing."""
+    import os
+    import time
+
+    stale = [tmp_path / ".kernels-k3j_9x2a.so", tmp_path / ".kernels-0.so.sha256.ab12cd34.tmp"]
+    fresh, other = tmp_path / ".kernels-zz99yy88.so", tmp_path / "kernels-0.so"
+    for path in (*stale, fresh, other):
+        path.write_bytes(b"partial")
+    for path in (*stale, other):
+        then = time.time() - 3600
+        os.utime(path, (then, then))
+    with pytest.raises(RuntimeError, match="failed"):
+        build._compile("false", tmp_path / "kernels-1.so")  # a "compiler" that always fails
+    assert not any(path.exists() for path in stale) and fresh.exists() and other.exists()

@@ -17,6 +17,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -24,9 +25,13 @@ import tempfile
 from functools import cache
 from pathlib import Path
 
+from evidential_fusion.checkpoint import remove_stale_temporaries
+
 SOURCE = Path(__file__).with_name("kernels.c")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared")
 DISABLE_VARIABLE = "EVIDENTIAL_FUSION_NATIVE"
+#: A build's temporary library (``.kernels-`` + tempfile's 8 random characters + ``.so``).
+_BUILD_TEMPORARY = re.compile(r"^\.kernels-[a-z0-9_]{8}\.so$")
 
 
 def cache_dir() -> Path:
@@ -126,6 +131,8 @@ def _compile(compiler: str, target: Path) -> None:
     processes that build at once each rename a complete library), then record its checksum (a
     process that looks in between finds no matching record and builds again, never loads a part)."""
     target.parent.mkdir(parents=True, exist_ok=True)
+    for pattern in (_BUILD_TEMPORARY, None):  # what killed builds and checksum writes left
+        remove_stale_temporaries(target.parent, pattern=pattern)
     descriptor, temporary = tempfile.mkstemp(prefix=".kernels-", suffix=".so", dir=target.parent)
     os.close(descriptor)
     try:
