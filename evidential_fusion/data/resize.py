@@ -31,9 +31,21 @@ def rescale_sample(sample: StereoSample, scale: float) -> StereoSample:
     )
 
 
+class CropSizeError(ValueError):
+    """A crop larger than the image it is taken from."""
+
+
 def centre_crop(sample: StereoSample, size: tuple[int, int]) -> StereoSample:
-    """The central ``size`` = (H, W) window (the whole sample where it is smaller)."""
-    height, width = min(size[0], sample.height), min(size[1], sample.width)
+    """The central ``size`` = (H, W) window.
+
+    Raises:
+        CropSizeError: ``size`` is larger than the sample on a side (a crop would silently be the whole
+            side otherwise).
+    """
+    if size[0] > sample.height or size[1] > sample.width:
+        raise CropSizeError(f"crop {size[0]}x{size[1]} (HxW) is larger than the image, {sample.height}x{sample.width}; "
+                            "give a crop no larger than the image (after any scale)")
+    height, width = size
     top, left = (sample.height - height) // 2, (sample.width - width) // 2
     window = (slice(top, top + height), slice(left, left + width))
     fields = ("left", "right", "disparity", "valid", "occlusion", "disparity_right", "valid_right", "occlusion_right")

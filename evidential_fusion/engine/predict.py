@@ -34,6 +34,7 @@ the model's ``min_input_size`` are padded (edge replication, right/bottom) and t
 
 from __future__ import annotations
 
+import errno
 import glob
 import io
 import math
@@ -175,7 +176,7 @@ def match_pairs(left: str | os.PathLike, right: str | os.PathLike) -> tuple[list
         else:
             for side, path in (("left", left_path), ("right", right_path)):
                 if not path.exists():
-                    problems.append(f"{side} image not found: {path}")
+                    problems.append(missing_input_problem(side, path))
             if not problems:
                 pairs = [StereoPairFiles(left_path.stem, left_path, right_path)]
     seen: dict[str, StereoPairFiles] = {}
@@ -185,6 +186,26 @@ def match_pairs(left: str | os.PathLike, right: str | os.PathLike) -> tuple[list
                             f"{pair.name!r}; give the left images distinct names")
         seen.setdefault(pair.name, pair)
     return pairs, problems
+
+
+def missing_input_problem(side: str, path: Path) -> str:
+    """The line for an input image that does not resolve to a file: not found, or a symbolic-link loop.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as root:
+        ...     loop = Path(root, "loop.png")
+        ...     loop.symlink_to(loop.name)
+        ...     "symbolic-link loop" in missing_input_problem("left", loop)
+        True
+    """
+    try:
+        os.stat(path)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            return (f"{side} image {path} is a symbolic-link loop (its links lead back to themselves); "
+                    "point the link at an image file")
+    return f"{side} image not found: {path}"
 
 
 # ----------------------------------------------------------------------------- validation
@@ -341,13 +362,19 @@ def input_overwrite_problems(pairs: Sequence[StereoPairFiles], folders: Sequence
     return problems
 
 
+class OutputWriteError(OSError):
+    """A write of an output file failed (disk full, quota, read-only, no permission): ``filename`` is
+    the destination, ``errno`` and ``strerror`` the system's reason; the temporaries are gone."""
+
+
 def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
     """Write every ``path → content`` all or nothing: each destination is checked first, the folders are
     created, every file goes to a temporary file beside its destination, then all are renamed into place.
 
     Raises:
         PredictionInputError: a destination is a folder or lies under a file; nothing was written.
-        OSError: a write failed; every temporary file is removed and no destination was touched.
+        OutputWriteError: a write failed (an OSError naming the destination); every temporary file is
+            removed and no destination was touched.
     """
     targets = [Path(p) for p in files]
     problems = destination_problems(targets)
@@ -358,6 +385,7 @@ def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
         remove_stale_temporaries(parent)  # what writes killed earlier left there
     staged: list[tuple[str, Path]] = []
     mode = 0o666 & ~_current_umask()  # what open() would give; mkstemp alone makes files private (0600)
+    path = targets[0] if targets else Path()
     try:
         for path, content in zip(targets, files.values()):
             handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -369,9 +397,11 @@ def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
                 os.fsync(stream.fileno())
         for temporary, path in staged:
             os.replace(temporary, path)
-    except BaseException:
+    except BaseException as err:
         for temporary, _ in staged:
             Path(temporary).unlink(missing_ok=True)
+        if isinstance(err, OSError) and not isinstance(err, OutputWriteError) and err.errno is not None:
+            raise OutputWriteError(err.errno, err.strerror, str(path)) from err  # name the file, not its temporary
         raise
     return [path for _, path in staged]
 
@@ -559,6 +589,8 @@ def validate_prediction_inputs(
             output folder).
     """
     problems: list[str] = []
+    if not str(output_dir).strip():  # Path("") is the current folder
+        problems.append("the output folder is empty; name a folder (e.g. -o out)")
     if uncertainty_kind not in UNCERTAINTY_KINDS:
         problems.append(f"uncertainty kind must be one of {', '.join(UNCERTAINTY_KINDS)}, got {uncertainty_kind!r}")
     if max_uncertainty is not None and not max_uncertainty >= 0:
@@ -615,6 +647,42 @@ def small_input_note(model: nn.Module, height: int, width: int) -> str | None:
         return None
     return (f"note: {height}x{width} is smaller than the model's minimum input {min_h}x{min_w}; the images are "
             "padded (edge replication) and the outputs cropped back, so expect unreliable disparities")
+
+
+def smallest_scale(model: nn.Module, height: int, width: int) -> float:
+    """The smallest scale (rounded up to 3 significant digits) at which a (height, width) image keeps the
+    model's ``min_input_size``, or its own size on a side where it is smaller (1 then: padding does).
+
+    Example:
+        >>> model = nn.Identity()
+        >>> model.min_input_size = (16, 16)
+        >>> smallest_scale(model, 24, 32)
+        0.667
+    """
+    min_h, min_w = getattr(model, "min_input_size", (1, 1))
+    needed = max(min(min_h, height) / height, min(min_w, width) / width)
+    digits = 2 - math.floor(math.log10(needed))
+    rounded = math.ceil(needed * 10**digits - 1e-9) / 10**digits
+    return min(1.0, rounded)
+
+
+def scale_problems(model: nn.Module, sizes: Mapping[str, tuple[int, int]], scale: float,
+                   option: str = "--scale") -> list[str]:
+    """One line when ``scale`` shrinks a pair below the model's ``min_input_size`` (a pair smaller than
+    that at its own size is padded instead), naming the smallest scale that works for every pair."""
+    if scale >= 1 or not sizes:
+        return []
+    min_h, min_w = getattr(model, "min_input_size", (1, 1))
+    shrunk = {name: scaled_size(*size, scale) for name, size in sizes.items()}
+    below = [name for name, (h, w) in shrunk.items()
+             if h < min(min_h, sizes[name][0]) or w < min(min_w, sizes[name][1])]
+    if not below:
+        return []
+    name = below[0]
+    needed = max(smallest_scale(model, *size) for size in sizes.values())
+    (height, width), (run_h, run_w) = sizes[name], shrunk[name]
+    return [f"{option} {scale:g} makes pair {name!r} ({height}x{width}) {run_h}x{run_w}, smaller than the model's "
+            f"minimum input {min_h}x{min_w}; use {option} {needed:g} or more"]
 
 
 def _note_small_inputs(model: nn.Module, sizes: Mapping[str, tuple[int, int]], scale: float, log: Log | None) -> None:
@@ -696,6 +764,9 @@ def predict_files(
     model = model.to(torch_device).eval()
     report = PredictionReport(output_dir=out, device=str(torch_device))
     batches = plan_batches(pairs, sizes, batch_size)
+    too_small = scale_problems(model, sizes, scale)
+    if too_small:
+        raise PredictionInputError(too_small)
     if memory_check:
         largest = max(batches, key=lambda b: len(b) * sizes[b[0].name][0] * sizes[b[0].name][1])
         height, width = scaled_size(*sizes[largest[0].name], scale)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
 from collections.abc import Sequence
@@ -12,9 +13,10 @@ from ..checkpoint import CheckpointError
 from ..compose import BranchOutputError, NonFiniteOutputError
 from ..data.errors import DataFormatError
 from ..data.optional import MissingOptionalDependencyError
+from ..data.resize import CropSizeError
 from ..engine.evaluate import NoGroundTruthError
 from ..engine.memory import MemoryBudgetError
-from ..engine.predict import PredictionInputError
+from ..engine.predict import OutputWriteError, PredictionInputError
 from ..registry import BackboneRegistryError
 from ..validation import StereoInputError
 from . import calibrate, demo, evaluate, models_command, predict, train
@@ -41,7 +43,7 @@ COMMANDS: dict[str, Command] = {
 }
 USER_ERRORS = (UsageError, CheckpointError, FileNotFoundError, DataFormatError, MissingOptionalDependencyError,
                NotADirectoryError, PermissionError, MemoryBudgetError, NonFiniteOutputError, NoGroundTruthError,
-               StereoInputError, BackboneRegistryError, BranchOutputError)
+               StereoInputError, BackboneRegistryError, BranchOutputError, CropSizeError)
 
 
 #: The tool's own profile (``evidential-fusion``).
@@ -82,12 +84,78 @@ def main(argv: Sequence[str] | None = None, profile: ToolProfile = DEFAULT_PROFI
         return _reader_gone()
     except PredictionInputError as err:
         _report(profile.prog, args.command, err.problems)
-    except USER_ERRORS as err:
-        _report(profile.prog, args.command, [str(err)])
+    except Exception as err:  # a user error or a failed write is one line; anything else is re-raised
+        failure = write_failure(err, _output_of(args))
+        if failure is not None:
+            _report(profile.prog, args.command, [write_failure_line(failure, _output_of(args))])
+        elif isinstance(err, USER_ERRORS):
+            _report(profile.prog, args.command, [str(err)])
+        else:
+            raise
     except KeyboardInterrupt:
         print(f"{profile.prog} {args.command}: interrupted{_interrupted_detail(args)}", file=sys.stderr)
         return 130
     return 2
+
+
+#: Why a write fails for want of room or of permission, as the one line says it.
+WRITE_FAILURES = {
+    errno.ENOSPC: "the disk is full",
+    errno.EDQUOT: "the disk quota is full",
+    errno.EROFS: "the file system is read-only, so not writable",
+    errno.EACCES: "the location is not writable (permission denied)",
+}
+
+
+def _output_of(args: argparse.Namespace) -> Path | None:
+    """What the command writes: ``--output`` or ``--output-dir`` (None for a command that writes nothing)."""
+    value = getattr(args, "output", None) or getattr(args, "output_dir", None)
+    return None if value is None else Path(value)
+
+
+def _under(path: str | os.PathLike, root: Path) -> bool:
+    """Whether ``path`` is ``root`` or lies under it (both taken as absolute)."""
+    path, root = Path(path).absolute(), root.absolute()
+    return path == root or root in path.parents
+
+
+def write_failure(error: BaseException, output: Path | None) -> OSError | None:
+    """The OSError of a failed write among ``error`` and the errors it was raised from or during
+    (torch's writer wraps it in a RuntimeError), else None. A full disk, a full quota or a read-only file
+    system is always a write; a denied permission only on an output (a denied input read is not).
+
+    Example:
+        >>> import errno
+        >>> write_failure(RuntimeError("writer failed"), None) is None
+        True
+        >>> full = OSError(errno.ENOSPC, "No space left on device")
+        >>> try:
+        ...     raise RuntimeError("writer failed") from full
+        ... except RuntimeError as wrapped:
+        ...     write_failure(wrapped, None) is full
+        True
+    """
+    seen: set[int] = set()
+    current: BaseException | None = error
+    while current is not None and id(current) not in seen:
+        seen.add(id(current))
+        if isinstance(current, OSError) and current.errno in WRITE_FAILURES:
+            on_output = isinstance(current, OutputWriteError) or (
+                output is not None and current.filename is not None and _under(current.filename, output))
+            if current.errno != errno.EACCES or on_output:
+                return current
+        current = current.__cause__ or current.__context__
+    return None
+
+
+def write_failure_line(failure: OSError, output: Path | None) -> str:
+    """The one line for a failed write: which path, why, and that what was there is kept."""
+    path = Path(failure.filename) if failure.filename is not None else output
+    if path is not None and path.name.startswith(".") and path.suffix == ".tmp":
+        path = path.parent  # a hidden temporary of an atomic write: name its folder
+    where = f"cannot write {path}" if path is not None else "a write failed"
+    return (f"{where}: {WRITE_FAILURES[failure.errno]} ({failure.strerror or failure}); free some space or choose "
+            "another output; files written before are complete and nothing was half-written")
 
 
 def _reader_gone() -> int:

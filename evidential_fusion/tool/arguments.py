@@ -72,6 +72,18 @@ non_negative_int = _number(int, 0, True)
 positive_float = _number(float, 0, False)
 
 
+def non_empty_path(text: str) -> str:
+    """An argparse type: a path that is not empty (``-o ''`` would otherwise mean the current folder).
+
+    Example:
+        >>> non_empty_path("out")
+        'out'
+    """
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must name a path, got an empty one")
+    return text
+
+
 def callable_spec(text: str) -> str:
     """An argparse type: ``package.module:function`` (checked for its form only, nothing imported)."""
     from ..zoo import is_callable_spec

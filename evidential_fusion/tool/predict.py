@@ -7,7 +7,7 @@ from typing import Any
 
 from ..engine.predict import UNCERTAINTY_KINDS, imagenet_preprocess, predict_files
 from . import models
-from .arguments import add_model_options, positive_float, positive_int
+from .arguments import add_model_options, non_empty_path, positive_float, positive_int
 from .models import ToolProfile
 
 MODEL_HELP = "the model: a zoo name (NAME or NAME.TAG, see list_models), a model file, or package.module:function"
@@ -18,7 +18,8 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
     predict = commands.add_parser("predict", help="disparity and uncertainty maps of stereo pairs")
     predict.add_argument("left", help="left image, folder of left images, or quoted glob pattern")
     predict.add_argument("right", help="right image, folder or pattern (folders pair files by name)")
-    predict.add_argument("-o", "--output", required=True, help="output folder (created if missing)")
+    predict.add_argument("-o", "--output", required=True, type=non_empty_path,
+                         help="output folder (created if missing)")
     predict.add_argument("--batch-size", type=positive_int, default=1, help="pairs of one size per forward pass")
     predict.add_argument("--scale", type=positive_float, default=1.0,
                          help="run the model on each pair resized by this factor (outputs at the input size)")
@@ -29,7 +30,7 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
     predict.add_argument("--interval", type=float, default=None, metavar="LEVEL",  # checked with the inputs
                          help="also write the bounds of the central predictive interval of this probability "
                          "(e.g. 0.9), calibrated when the model carries a calibration")
-    predict.add_argument("--max-disparity-color", type=float, default=None, metavar="PX",
+    predict.add_argument("--max-disparity-color", type=positive_float, default=None, metavar="PX",
                          help="top of the disparity colour scale (default: each map's maximum)")
     add_model_options(predict, MODEL_HELP)
 
