@@ -149,18 +149,47 @@ def model_of_training_state(state: Mapping[str, Tensor], path: str | os.PathLike
                           "configuration; export it with its configuration (pretrained.export_model) instead")
 
 
-def load_any(path: str | os.PathLike) -> EvidentialFusion:
+def load_any(path: str | os.PathLike, into: EvidentialFusion | None = None) -> EvidentialFusion:
     """ELFNet from any file the commands accept, read once: a model file of this project, an ``elfnet
-    train`` checkpoint, or an official ELFNet ``.tar``/``.pth`` (eval mode)."""
+    train`` checkpoint, or an official ELFNet ``.tar``/``.pth`` or plain ``{"state_dict": ...}`` (eval
+    mode). ``into``: the model a plain state dict is loaded into (the configuration the user named;
+    default: the official one); model files and training checkpoints carry their own configuration."""
     from evidential_fusion.engine.state import STATE_FORMAT, check_training_state
-
-    from .checkpoint import load_official_checkpoint
 
     payload = load_safely(path)
     if isinstance(payload, dict) and payload.get("format") in (LEGACY_FORMAT, MODEL_FILE_FORMAT):
         return _model_from_payload(_checked_model_payload(payload, path), path)[0]
     if isinstance(payload, dict) and payload.get("format") == STATE_FORMAT:
         return model_of_training_state(check_training_state(payload, path)["model"], path)
-    model = build_elfnet()
-    load_official_checkpoint(model, payload, name=path)
+    model = build_elfnet() if into is None else into
+    _load_plain_state(model, payload, path)
     return model.eval()
+
+
+def _load_plain_state(model: EvidentialFusion, payload: Any, path: str | os.PathLike) -> None:
+    """An official-layout or plain state dict into ``model``; when it does not fit but fits the other
+    known configuration, the one line says which ``--model`` loads it."""
+    from evidential_fusion.checkpoint import extract_state_dict
+
+    from .checkpoint import load_official_checkpoint, official_state_to_model
+
+    try:
+        load_official_checkpoint(model, payload, name=path)
+    except CheckpointError as err:
+        fitting = _configuration_fitting(official_state_to_model(extract_state_dict(payload), model))
+        if fitting is None:
+            raise
+        raise CheckpointError(f"checkpoint {str(path)!r} holds the weights of {fitting}, not of the configuration "
+                              f"named: load it with --model {fitting} --checkpoint {path} (create_model({fitting!r}, "
+                              f"checkpoint_path=...)); {err}") from None
+
+
+def _configuration_fitting(state: Mapping[str, Tensor]) -> str | None:
+    """The zoo name (``elfnet`` or ``elfnet_lite``) whose configuration ``state``'s keys and shapes fit."""
+    from .lite import LITE_CONFIG
+
+    for name, config in (("elfnet", {"pcwnet": {}, "sttr": {}}), ("elfnet_lite", LITE_CONFIG)):
+        report = compare_keys(state, build_from_config(config).state_dict())
+        if report.ok:
+            return name
+    return None

@@ -51,9 +51,11 @@ def build_elfnet_psm_model(psmnet: Mapping[str, Any] | None = None,
 
 
 def load_elfnet_file(model: EvidentialFusion, path: str) -> EvidentialFusion:
-    """Any file the ``elfnet`` commands take (an official ``.tar``/``.pth``, a model file, an ``elfnet
-    train`` checkpoint), loaded into ``model`` (whose configuration it must fit)."""
-    loaded = load_any(path)
+    """Any file the ``elfnet`` commands take (an official ``.tar``/``.pth`` or plain state dict, a model
+    file, an ``elfnet train`` checkpoint), loaded into ``model`` (whose configuration it must fit)."""
+    loaded = load_any(path, into=model)
+    if loaded is model:  # a plain state dict, loaded in place into the configuration named
+        return model
     model.calibration = loaded.calibration  # None, or the file's post-hoc calibration
     model.load_state_dict(loaded.state_dict())
     return model
