@@ -12,7 +12,8 @@ import torch
 from scipy import stats
 from torch.distributions import Distribution, Independent, constraints
 
-from evidential_fusion import NIG, NIGValidationError, StudentT, StudentTPredictive, nig_nll
+import evidential_fusion
+from evidential_fusion import NIG, NIGValidationError, StudentTPredictive, nig_nll
 from evidential_fusion.nig import nig_validation
 
 
@@ -188,7 +189,8 @@ def test_immutable_dataclass_semantics():
 def test_predictive_is_a_torch_student_t_with_cdf_and_icdf():
     nig = _nig(5)
     pred = nig.predictive()
-    assert StudentT is StudentTPredictive and isinstance(pred, torch.distributions.StudentT)
+    assert isinstance(pred, StudentTPredictive) and isinstance(pred, torch.distributions.StudentT)
+    assert not hasattr(evidential_fusion, "StudentT")  # no export that shadows torch's StudentT(df, loc, scale)
     torch.testing.assert_close(pred.dof, 2 * nig.alpha)
     assert pred.df is pred.dof
     x = pred.loc + pred.scale * torch.linspace(-4, 4, 5, dtype=torch.float64)
