@@ -23,14 +23,36 @@ def _decode(path: Path, flags: int) -> np.ndarray:
     return image
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """Read a colour or grey image as uint8 RGB.
+#: OpenCV's decode at 1/2, 1/4, 1/8 of each side (8-bit colour; JPEG never holds the full size).
+REDUCED_COLOR_FLAGS = {2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def reduction_for(full_size: tuple[int, int], wanted: tuple[int, int]) -> int:
+    """The largest reduced decode (1, 2, 4 or 8) whose image, each side divided and rounded down, is
+    still at least ``wanted`` (H, W), so that resizing it to ``wanted`` only ever shrinks.
+
+    Example:
+        >>> reduction_for((20000, 20000), (1300, 1300)), reduction_for((24, 32), (24, 32))
+        (8, 1)
+    """
+    for factor in sorted(REDUCED_COLOR_FLAGS, reverse=True):
+        if full_size[0] // factor >= wanted[0] and full_size[1] // factor >= wanted[1]:
+            return factor
+    return 1
+
+
+def read_rgb(path: str | Path, reduce: int = 1) -> np.ndarray:
+    """Read a colour or grey image as uint8 RGB, at its full size or reduced by ``reduce`` (2, 4, 8).
 
     Returns:
-        (H, W, 3) uint8. Grey files are repeated over the three channels, an alpha channel is dropped
-        and 16-bit files are scaled to 8 bits (value // 257).
+        (H, W, 3) uint8 (each side divided by ``reduce``). Grey files are repeated over the three
+        channels, an alpha channel is dropped and 16-bit files are scaled to 8 bits (value // 257).
     """
     path = Path(path)
+    if reduce != 1:
+        if reduce not in REDUCED_COLOR_FLAGS:
+            raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce}")
+        return cv2.cvtColor(_decode(path, REDUCED_COLOR_FLAGS[reduce]), cv2.COLOR_BGR2RGB)
     image = _decode(path, cv2.IMREAD_UNCHANGED)
     if image.dtype == np.uint16:
         image = (image // 257).astype(np.uint8)

@@ -55,7 +55,7 @@ from evidential_fusion.calibration import interval_maps
 from evidential_fusion.checkpoint import remove_stale_temporaries
 from evidential_fusion.compose import check_finite
 from evidential_fusion.data.errors import DataFormatError
-from evidential_fusion.data.image_io import image_header, read_rgb
+from evidential_fusion.data.image_io import image_header, read_rgb, reduction_for
 from evidential_fusion.data.kitti_png import KITTI_DISPARITY_SCALE, encode_kitti_disparity
 from evidential_fusion.data.normalize import normalize_images
 from evidential_fusion.data.pfm import encode_pfm
@@ -513,7 +513,7 @@ class ModelMaps:
 @torch.inference_mode()
 def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: torch.device,
               preprocess: ImagePreprocess = imagenet_preprocess, scale: float = 1.0,
-              interval: float | None = None) -> ModelMaps:
+              interval: float | None = None, output_size: tuple[int, int] | None = None) -> ModelMaps:
     """Fused δ, aleatoric and epistemic maps of a batch of pairs (and the bounds of a central interval).
 
     Args:
@@ -524,6 +524,8 @@ def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: tor
             disparity divided by ``scale`` and the variances by ``scale²``.
         interval: also the central predictive interval of this probability (e.g. 0.9) of the fused
             output, recalibrated when the model carries a calibration.
+        output_size: the (H, W) the maps come back at (default: the images'), for images read already
+            resized; the disparity is multiplied by the width ratio and the variances by its square.
     Returns:
         :class:`ModelMaps`: float32 (B, H, W) NumPy arrays and the model time in seconds.
 
@@ -548,12 +550,27 @@ def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: tor
     if interval is not None:
         fields += list(interval_maps(output, FUSED_OUTPUT, interval))
     maps = [value[:, : run_size[0], : run_size[1]].detach().cpu().numpy().astype(np.float32) for value in fields]
-    if run_size != (height, width):
-        factor = width / run_size[1]
+    target = output_size or (height, width)
+    if run_size != target:
+        factor = target[1] / run_size[1]
         factors = (factor, factor**2, factor**2, factor, factor)
-        maps = [_resize_maps(m, (height, width), f) for m, f in zip(maps, factors)]
+        maps = [_resize_maps(m, target, f) for m, f in zip(maps, factors)]
     bounds = (maps[3], maps[4]) if interval is not None else None
     return ModelMaps(maps[0], maps[1], maps[2], bounds, elapsed)
+
+
+def read_resized(paths: Sequence[Path], full_size: tuple[int, int], run_size: tuple[int, int]) -> np.ndarray:
+    """(B, h, w, 3) uint8 RGB of ``paths`` at the model's ``run_size``, each decoded reduced where that
+    still leaves at least ``run_size`` (:func:`~evidential_fusion.data.image_io.reduction_for`) and
+    resized on its own, so no batch of full-size images is ever held."""
+    factor = reduction_for(full_size, run_size)
+    images = []
+    for path in paths:
+        image = read_rgb(path, factor)
+        if image.shape[:2] != run_size:
+            image = cv2.resize(image, (run_size[1], run_size[0]), interpolation=cv2.INTER_AREA)
+        images.append(image)
+    return np.stack(images)
 
 
 def plan_batches(pairs: Sequence[StereoPairFiles], sizes: Mapping[str, tuple[int, int]],
@@ -770,9 +787,10 @@ def predict_files(
     if memory_check:
         largest = max(batches, key=lambda b: len(b) * sizes[b[0].name][0] * sizes[b[0].name][1])
         height, width = scaled_size(*sizes[largest[0].name], scale)
+        file_bytes = max(path.stat().st_size for pair in pairs for path in (pair.left, pair.right))
         check_inference_memory(model, height, width, batch=len(largest), device=torch_device,
                                what=f"pair {largest[0].name!r}" + (f" at scale {scale:g}" if scale != 1 else ""),
-                               current_scale=scale)
+                               current_scale=scale, input_size=sizes[largest[0].name], file_bytes=file_bytes)
     undecodable = _undecodable(pairs)  # headers can be intact where the pixel data is truncated
     if undecodable:
         raise PredictionInputError(undecodable)
@@ -780,9 +798,11 @@ def predict_files(
     bar = ProgressDisplay(len(pairs), desc="predict", unit="pair", keys=(), enabled=progress, plain_lines=False)
     done = 0
     for batch in batches:
-        lefts = np.stack([read_rgb(p.left) for p in batch])
-        rights = np.stack([read_rgb(p.right) for p in batch])
-        maps = run_model(model, lefts, rights, torch_device, preprocess, scale, interval)
+        full_size = sizes[batch[0].name]
+        run_size = scaled_size(*full_size, scale)
+        lefts = read_resized([p.left for p in batch], full_size, run_size)
+        rights = read_resized([p.right for p in batch], full_size, run_size)
+        maps = run_model(model, lefts, rights, torch_device, preprocess, interval=interval, output_size=full_size)
         disparity, aleatoric, epistemic, seconds = maps.disparity, maps.aleatoric, maps.epistemic, maps.seconds
         for index, pair in enumerate(batch):
             keep = confidence_mask(aleatoric[index], epistemic[index], max_uncertainty, uncertainty_kind)
