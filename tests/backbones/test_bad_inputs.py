@@ -79,6 +79,7 @@ def make_workspace(root: Path) -> Path:
     (root / "used_run").mkdir()
     (root / "used_run" / "log.jsonl").write_text('{"step": 1, "loss": 1.0}\n')
     (root / "picture.png").mkdir()
+    os.symlink("loop.png", root / "loop.png")  # a link that leads back to itself
     (root / "taken" / "left_disp.png").mkdir(parents=True)
     for name, truth in (("no_truth", None), ("nan_truth", np.full((125, 185), np.nan, np.float32))):
         scene = root / name / "trainingQ" / "Scene"
@@ -126,6 +127,14 @@ CASES = (
          "is the input folder", creates="pairs/L/left_disp.png"),
     Case("an output that would replace an input image", "predict left.png left_disp.png -o .", 2,
          "would replace the input image", creates="left_disp.pfm"),
+    Case("a symbolic-link loop as the left image", "predict loop.png right.png -o out_loop", 2,
+         "is a symbolic-link loop", creates="out_loop"),
+    Case("an empty output folder", "predict left.png right.png --output=", 2, "must name a path"),
+    Case("a disparity colour scale of 0", "predict left.png right.png -o out_color --max-disparity-color 0", 2,
+         "must be > 0", creates="out_color"),
+    Case("a scale that shrinks the pair below the model's minimum",
+         "predict left.png right.png -o out_tiny --scale 1e-9", 2, "smaller than the model's minimum input",
+         creates="out_tiny"),
     Case("a grey left image and a colour right one", "predict grey.png right.png -o out_grey", 2,
          "is greyscale but", creates="out_grey"),
     Case("a checkpoint of random bytes", "predict left.png right.png -o out_noise --checkpoint noise.pt", 2,
@@ -164,6 +173,8 @@ CASES = (
          "expected disp0GT.pfm"),
     Case("ground truth that is all NaN", "evaluate --dataset middlebury --root nan_truth -o out_nan_gt --no-plots",
          2, "has a valid ground-truth pixel", creates="out_nan_gt/metrics.json"),
+    Case("a crop larger than the image", "evaluate --crop 1000x1000 -o out_big_crop --no-plots", 2,
+         "is larger than the image", creates="out_big_crop"),
     Case("a 20×20 crop (below STTR's 121×121)", "evaluate --crop 20x20 -o out_crop --no-plots", 0,
          "padded (edge replication) and the outputs cropped back"),
     Case("a 1-pixel-wide pair", "predict thin_left.png thin_right.png -o out_thin", 0,
