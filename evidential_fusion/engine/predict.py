@@ -666,40 +666,41 @@ def small_input_note(model: nn.Module, height: int, width: int) -> str | None:
             "padded (edge replication) and the outputs cropped back, so expect unreliable disparities")
 
 
-def smallest_scale(model: nn.Module, height: int, width: int) -> float:
-    """The smallest scale (rounded up to 3 significant digits) at which a (height, width) image keeps the
-    model's ``min_input_size``, or its own size on a side where it is smaller (1 then: padding does).
+#: The least side a ``scale`` may bring a pair to (a smaller image keeps its own side): below it a run
+#: says nothing (``--scale 1e-9`` ran at 1x1). Between it and a model's ``min_input_size`` the pair is
+#: padded and noted, as an image that small on disk is.
+MIN_SCALED_SIDE = 16
+
+
+def smallest_scale(height: int, width: int) -> float:
+    """The smallest scale (rounded up to 3 significant digits) that keeps each side of a (height, width)
+    image at :data:`MIN_SCALED_SIDE` pixels or more (at its own size where it is smaller: 1 then).
 
     Example:
-        >>> model = nn.Identity()
-        >>> model.min_input_size = (16, 16)
-        >>> smallest_scale(model, 24, 32)
-        0.667
+        >>> smallest_scale(24, 32), smallest_scale(20000, 20000), smallest_scale(10, 400)
+        (0.667, 0.0008, 1.0)
     """
-    min_h, min_w = getattr(model, "min_input_size", (1, 1))
-    needed = max(min(min_h, height) / height, min(min_w, width) / width)
+    needed = max(min(MIN_SCALED_SIDE, height) / height, min(MIN_SCALED_SIDE, width) / width)
     digits = 2 - math.floor(math.log10(needed))
     rounded = math.ceil(needed * 10**digits - 1e-9) / 10**digits
     return min(1.0, rounded)
 
 
-def scale_problems(model: nn.Module, sizes: Mapping[str, tuple[int, int]], scale: float,
-                   option: str = "--scale") -> list[str]:
-    """One line when ``scale`` shrinks a pair below the model's ``min_input_size`` (a pair smaller than
-    that at its own size is padded instead), naming the smallest scale that works for every pair."""
+def scale_problems(sizes: Mapping[str, tuple[int, int]], scale: float, option: str = "--scale") -> list[str]:
+    """One line when ``scale`` shrinks a pair below :data:`MIN_SCALED_SIDE` pixels on a side, naming the
+    smallest scale that works for every pair (none when the scale shrinks nothing that far)."""
     if scale >= 1 or not sizes:
         return []
-    min_h, min_w = getattr(model, "min_input_size", (1, 1))
     shrunk = {name: scaled_size(*size, scale) for name, size in sizes.items()}
     below = [name for name, (h, w) in shrunk.items()
-             if h < min(min_h, sizes[name][0]) or w < min(min_w, sizes[name][1])]
+             if h < min(MIN_SCALED_SIDE, sizes[name][0]) or w < min(MIN_SCALED_SIDE, sizes[name][1])]
     if not below:
         return []
     name = below[0]
-    needed = max(smallest_scale(model, *size) for size in sizes.values())
+    needed = max(smallest_scale(*size) for size in sizes.values())
     (height, width), (run_h, run_w) = sizes[name], shrunk[name]
-    return [f"{option} {scale:g} makes pair {name!r} ({height}x{width}) {run_h}x{run_w}, smaller than the model's "
-            f"minimum input {min_h}x{min_w}; use {option} {needed:g} or more"]
+    return [f"{option} {scale:g} makes pair {name!r} ({height}x{width}) {run_h}x{run_w}, smaller than the "
+            f"{MIN_SCALED_SIDE} pixels a side that a scaled run keeps; use {option} {needed:g} or more"]
 
 
 def _note_small_inputs(model: nn.Module, sizes: Mapping[str, tuple[int, int]], scale: float, log: Log | None) -> None:
@@ -781,7 +782,7 @@ def predict_files(
     model = model.to(torch_device).eval()
     report = PredictionReport(output_dir=out, device=str(torch_device))
     batches = plan_batches(pairs, sizes, batch_size)
-    too_small = scale_problems(model, sizes, scale)
+    too_small = scale_problems(sizes, scale)
     if too_small:
         raise PredictionInputError(too_small)
     if memory_check:

@@ -20,7 +20,7 @@ from evidential_fusion.tool import main as tool
 from evidential_fusion.zoo import register_model, unregister_model
 
 TINY = "issue28_cli_tiny"
-SIXTEEN = "issue28_cli_min16"  # a backbone whose smallest input is 16x16
+SIXTEEN = "issue28_cli_min20"  # a backbone whose smallest input is 20x20 (above the 16-pixel floor)
 FUSION = "issue28_cli_fusion"
 
 
@@ -36,7 +36,7 @@ class Tiny(nn.Module):
 
 
 class Sixteen(Tiny):
-    min_input_size = (16, 16)
+    min_input_size = (20, 20)
 
 
 @pytest.fixture
@@ -104,13 +104,14 @@ def test_a_disparity_colour_scale_of_zero_or_less_is_refused(tiny, capsys, value
     assert not (tiny / "out").exists()
 
 
-def test_a_scale_below_the_models_minimum_size_is_refused_with_the_smallest_that_works(tiny, capsys):
+def test_a_scale_that_leaves_less_than_16_pixels_a_side_is_refused_with_the_smallest_that_works(tiny, capsys):
     before = files(tiny)
     assert run(["predict", "L/a.png", "R/a.png", "-o", "out", "--model", SIXTEEN, "--scale", "1e-9"]) == 2
-    line = one_error(capsys, "--scale", "16x16")
+    line = one_error(capsys, "--scale", "1x1", "16 pixels")
     assert files(tiny) == before
     smallest = line.split("--scale ")[-1].split()[0].rstrip(";,")
     assert run(["predict", "L/a.png", "R/a.png", "-o", "out", "--model", SIXTEEN, "--scale", smallest]) == 0
+    assert "padded" in capsys.readouterr().out  # 16x21: below the model's 20x20, so padded, not refused
 
 
 def test_a_crop_larger_than_the_image_is_refused_naming_its_size(tiny, capsys):
