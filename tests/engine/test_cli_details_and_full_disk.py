@@ -167,3 +167,12 @@ def test_calibrate_and_demo_on_a_full_disk_say_so_in_one_line(tiny, capsys, monk
     assert run(["demo", "--model", FUSION, "--scale", "0.1", "--device", "cpu", "-o", "d.png"]) == 2
     one_error(capsys, "d.png", "disk is full")
     assert not (tiny / "d.png").exists() and not list(tiny.glob(".d.png.*"))
+
+
+def test_evaluate_on_a_full_disk_says_so_in_one_line(tiny, capsys, monkeypatch):
+    monkeypatch.setattr(os, "fsync", _disk_full)
+    assert run(["evaluate", "--dataset", "synthetic", "--num-samples", "1", "--synthetic-size", "24x32",
+                "--model", FUSION, "--device", "cpu", "-o", "eval", "--no-plots"]) == 2
+    one_error(capsys, "eval", "disk is full")
+    written = list((tiny / "eval").rglob("*")) if (tiny / "eval").exists() else []
+    assert written == []  # no output and no temporary
