@@ -119,6 +119,19 @@ def _under(path: str | os.PathLike, root: Path) -> bool:
     return path == root or root in path.parents
 
 
+def _on_output(filename: str | os.PathLike | None, output: Path | None) -> bool:
+    """Whether a failed call on ``filename`` was a write of the command's ``output``: a path under it, the
+    hidden temporary beside it of an atomic write (``.NAME.XXXXXXXX.tmp``), or no path at all (a write to
+    an open file: inputs are opened by name, so a denied read names its file)."""
+    if output is None:
+        return False
+    if filename is None:
+        return True
+    path = Path(filename)
+    temporary = path.parent.absolute() == output.parent.absolute() and path.name.startswith(f".{output.name}.")
+    return temporary or _under(path, output)
+
+
 def write_failure(error: BaseException, output: Path | None) -> OSError | None:
     """The OSError of a failed write among ``error`` and the errors it was raised from or during
     (torch's writer wraps it in a RuntimeError), else None. A full disk, a full quota or a read-only file
@@ -140,8 +153,7 @@ def write_failure(error: BaseException, output: Path | None) -> OSError | None:
     while current is not None and id(current) not in seen:
         seen.add(id(current))
         if isinstance(current, OSError) and current.errno in WRITE_FAILURES:
-            on_output = isinstance(current, OutputWriteError) or (
-                output is not None and current.filename is not None and _under(current.filename, output))
+            on_output = isinstance(current, OutputWriteError) or _on_output(current.filename, output)
             if current.errno != errno.EACCES or on_output:
                 return current
         current = current.__cause__ or current.__context__

@@ -176,3 +176,27 @@ def test_evaluate_on_a_full_disk_says_so_in_one_line(tiny, capsys, monkeypatch):
     one_error(capsys, "eval", "disk is full")
     written = list((tiny / "eval").rglob("*")) if (tiny / "eval").exists() else []
     assert written == []  # no output and no temporary
+
+
+def test_a_denied_write_of_a_temporary_is_called_not_writable(tiny, capsys, monkeypatch):
+    import tempfile
+
+    def denied(*args, **kwargs):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(tiny / ".c.pt.abcdefgh.tmp"))
+
+    with monkeypatch.context() as patch:
+        patch.setattr(tempfile, "mkstemp", denied)  # the temporary beside calibrate's output
+        assert run(["calibrate", "--model", FUSION, "--num-scenes", "1", "--size", "24x32", "--disparity", "1", "4",
+                    "--pixels-per-image", "50", "-o", "c.pt"]) == 2
+    one_error(capsys, "cannot write", "not writable")
+
+
+def test_a_denied_read_is_not_called_a_denied_write(tiny, capsys):
+    os.chmod(tiny / "L" / "a.png", 0)
+    try:
+        if os.access(tiny / "L" / "a.png", os.R_OK):
+            pytest.skip("running as a user who reads any file")
+        assert run([*PREDICT, "-o", "out"]) == 2
+        assert "not writable" not in capsys.readouterr().err
+    finally:
+        os.chmod(tiny / "L" / "a.png", 0o644)
