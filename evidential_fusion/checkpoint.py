@@ -9,8 +9,11 @@ from __future__ import annotations
 import os
 import pickle
 import re
+import struct
 import tempfile
 import time
+import warnings
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +31,11 @@ class CheckpointError(RuntimeError):
 #: module it blocks outright (``os``, ``subprocess``, ...; "... GLOBAL posix.system whose module posix is blocked").
 _GLOBAL_NEEDED = re.compile(r"GLOBAL (\S+) (?:was not an allowed global|whose module \S+ is blocked)")
 _ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*m")
+#: What torch, zipfile and pickle raise on a corrupt, truncated or foreign file (measured by fuzzing:
+#: legacy archives give struct.error, KeyError, AssertionError and TypeError, zip ones RuntimeError).
+_CORRUPT_FILE_ERRORS = (RuntimeError, EOFError, OSError, zipfile.BadZipFile, struct.error, KeyError, ValueError,
+                        TypeError, AttributeError, IndexError, OverflowError, AssertionError, NotImplementedError,
+                        RecursionError)
 
 
 #: The temporary files of an atomic write: ``.NAME.`` + tempfile's 8 random characters + ``.tmp``.
@@ -108,12 +116,26 @@ def _current_umask() -> int:
 
 
 def load_safely(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> Any:
-    """``torch.load`` with ``weights_only=True`` and errors that name the file and the fix."""
+    """``torch.load`` with ``weights_only=True`` and errors that name the file and the fix: any file
+    that is not a readable PyTorch checkpoint gives one :class:`CheckpointError`.
+
+    Example:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     _ = Path(folder, "bad.pt").write_bytes(b"\\x80\\x02garbage")
+        ...     try:
+        ...         load_safely(Path(folder, "bad.pt"))
+        ...     except CheckpointError as err:
+        ...         print(str(err).split(":")[0].startswith("cannot read checkpoint"))
+        True
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist or is not a file")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # a corrupt header reads as an odd pickle protocol: said below instead
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         needed = _GLOBAL_NEEDED.search(str(err))
         if needed:
@@ -123,16 +145,44 @@ def load_safely(path: str | os.PathLike, map_location: str | torch.device = "cpu
                 "loads only plain tensors and containers. Re-save its tensors with the trusted code that wrote it, "
                 "e.g. torch.save({'state_dict': model.state_dict()}, path)"
             ) from None
-        raise CheckpointError(
-            f"cannot read checkpoint {str(path)!r}: it is corrupt, truncated or not a PyTorch checkpoint "
-            "(re-download or re-save it)"
-        ) from None
-    except (RuntimeError, EOFError, OSError, ValueError, AttributeError, IndexError) as err:
-        detail = " ".join(_ANSI_ESCAPE.sub("", str(err)).split())[:160]
-        raise CheckpointError(
-            f"cannot read checkpoint {str(path)!r}: it is corrupt, truncated or not a PyTorch checkpoint "
-            f"(re-download or re-save it); {type(err).__name__}: {detail}"
-        ) from None
+        raise _corrupt(path, err) from None
+    except _CORRUPT_FILE_ERRORS as err:
+        raise _corrupt(path, err) from None
+
+
+def _corrupt(path: Path, err: BaseException) -> CheckpointError:
+    """The one-line error for a file torch cannot read, with what torch said (shortened; left out when
+    it is torch's advice about ``weights_only``, which must stay on)."""
+    detail = " ".join(_ANSI_ESCAPE.sub("", str(err)).split())[:160]
+    said = "" if isinstance(err, pickle.UnpicklingError) or "weights_only" in detail else \
+        f"; {type(err).__name__}: {detail}"
+    return CheckpointError(f"cannot read checkpoint {str(path)!r}: it is corrupt, truncated or not a PyTorch "
+                           f"checkpoint (re-download or re-save it){said}")
+
+
+def check_state_dict(state: Any, what: str = "checkpoint") -> dict[str, Tensor]:
+    """``state`` as a dict if it is a state dict (string keys, tensor values), else one
+    :class:`CheckpointError` naming ``what`` and the first entry that is not.
+
+    Example:
+        >>> sorted(check_state_dict({"w": torch.zeros(1)}))
+        ['w']
+        >>> check_state_dict({"w": [0.0]}, "model file 'm.pt'")
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.checkpoint.CheckpointError: model file 'm.pt' is corrupt ... is a list, ...
+    """
+    if not isinstance(state, Mapping):
+        raise CheckpointError(f"{what} is corrupt or not of this format: its state dict is a {type(state).__name__}, "
+                              "not a dict of tensors")
+    for key, value in state.items():
+        if not isinstance(key, str):
+            raise CheckpointError(f"{what} is corrupt or not of this format: its state dict has the key {key!r}, "
+                                  "not a name")
+        if not isinstance(value, Tensor):
+            raise CheckpointError(f"{what} is corrupt or not of this format: its state dict's entry {key!r} is a "
+                                  f"{type(value).__name__}, not a tensor")
+    return dict(state)
 
 
 def extract_state_dict(payload: Any, keys: tuple[str, ...] = ("state_dict", "model", "model_state_dict")) -> dict:
@@ -140,9 +190,9 @@ def extract_state_dict(payload: Any, keys: tuple[str, ...] = ("state_dict", "mod
     if isinstance(payload, Mapping):
         for key in keys:
             if key in payload and isinstance(payload[key], Mapping):
-                return dict(payload[key])
+                return check_state_dict(payload[key], "the checkpoint")
         if payload and all(isinstance(v, Tensor) for v in payload.values()):
-            return dict(payload)
+            return check_state_dict(payload, "the checkpoint")
         raise CheckpointError(
             f"no state dict found: expected tensors or an entry named one of {list(keys)}, "
             f"found entries {sorted(map(str, payload))[:10]}"
@@ -198,10 +248,31 @@ def compare_keys(state: Mapping[str, Tensor], expected: Mapping[str, Tensor]) ->
     return report
 
 
+def _dtype_kind(tensor: Tensor) -> str:
+    """A tensor's kind of number: a weight loads from one of the same kind only (precision may differ)."""
+    if tensor.is_complex():
+        return "complex"
+    if tensor.is_floating_point():
+        return "floating"
+    return "boolean" if tensor.dtype == torch.bool else "integer"
+
+
 def load_matching_state_dict(model: nn.Module, state: Mapping[str, Tensor], what: str = "checkpoint") -> KeyReport:
     """Load ``state`` into ``model`` strictly, raising one :class:`CheckpointError` listing every problem."""
-    report = compare_keys(state, model.state_dict())
+    state = check_state_dict(state, what)
+    expected = model.state_dict()
+    report = compare_keys(state, expected)
     if not report.ok:
         raise CheckpointError(f"{what} does not fit {type(model).__name__}: {report.describe()}")
-    model.load_state_dict(state, strict=True)
+    other_kinds = [f"{key} ({state[key].dtype} for {value.dtype})" for key, value in expected.items()
+                   if _dtype_kind(state[key]) != _dtype_kind(value)]
+    if other_kinds:
+        raise CheckpointError(f"{what} does not fit {type(model).__name__}: {len(other_kinds)} tensors of another "
+                              f"kind, e.g. {', '.join(other_kinds[:3])}; the file is corrupt or not of this model")
+    try:
+        model.load_state_dict(state, strict=True)
+    except (RuntimeError, TypeError, ValueError) as err:  # e.g. a complex tensor for a real weight
+        detail = " ".join(str(err).split())[:200]
+        raise CheckpointError(f"{what} does not fit {type(model).__name__}: its tensors cannot be copied into the "
+                              f"model's ({detail})") from None
     return report

@@ -42,7 +42,14 @@ import torch
 from torch import Tensor, nn
 
 from .calibration import CALIBRATION_PREFIX, calibration_from_state_dict
-from .checkpoint import CheckpointError, extract_state_dict, load_matching_state_dict, load_safely, save_atomic
+from .checkpoint import (
+    CheckpointError,
+    check_state_dict,
+    extract_state_dict,
+    load_matching_state_dict,
+    load_safely,
+    save_atomic,
+)
 
 MODEL_FILE_FORMAT = "evidential_fusion.model"
 MODEL_FILE_VERSION = 1
@@ -92,20 +99,40 @@ def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, An
 
 def is_model_file_payload(payload: Any) -> bool:
     """Whether a loaded payload is a model file of this format (any version)."""
-    return isinstance(payload, Mapping) and payload.get("format") == MODEL_FILE_FORMAT
+    return isinstance(payload, Mapping) and _equals(payload.get("format"), MODEL_FILE_FORMAT)
+
+
+def _equals(value: Any, expected: str | int) -> bool:
+    """``value == expected`` for a value of the same type only (a tensor or list read from a corrupt
+    file compares as not equal instead of raising)."""
+    return type(value) is type(expected) and value == expected
 
 
 def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
     """The payload, checked (format, version, entries), or :class:`CheckpointError` naming the problem."""
     if not is_model_file_payload(payload):
         raise CheckpointError(f"{str(path)!r} is not a model file ({MODEL_FILE_FORMAT})")
-    if payload.get("version") != MODEL_FILE_VERSION:
-        raise CheckpointError(f"{str(path)!r} is model-file version {payload.get('version')!r}; this version of "
-                              f"evidential-fusion reads version {MODEL_FILE_VERSION}")
+    if not _equals(payload.get("version"), MODEL_FILE_VERSION):
+        raise CheckpointError(f"{str(path)!r} is model-file version {_shown(payload.get('version'))}; this version "
+                              f"of evidential-fusion reads version {MODEL_FILE_VERSION}")
     for key, kind in (("model", str), ("config", dict), ("state_dict", dict)):
         if not isinstance(payload.get(key), kind):
-            raise CheckpointError(f"model file {str(path)!r} has no valid {key!r} entry; the file is incomplete")
+            raise CheckpointError(f"model file {str(path)!r} has no valid {key!r} entry; the file is incomplete "
+                                  "or not of this format")
+    if not all(isinstance(key, str) for key in payload["config"]):
+        raise CheckpointError(f"model file {str(path)!r} has a 'config' whose keys are not all names; the file is "
+                              "corrupt or not of this format")
+    if not isinstance(payload.get("metadata", {}), Mapping):
+        raise CheckpointError(f"model file {str(path)!r} has a 'metadata' entry that is not a dict; the file is "
+                              "corrupt or not of this format")
+    check_state_dict(payload["state_dict"], f"model file {str(path)!r}")
     return dict(payload)
+
+
+def _shown(value: Any) -> str:
+    """A value read from a file, shortened for a one-line message."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 40 else text[:39] + "…"
 
 
 def model_file_destination_problem(path: str | os.PathLike) -> str | None:
@@ -160,7 +187,12 @@ def float_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
 
 def _load_into(model: nn.Module, state: Mapping[str, Tensor], what: str) -> None:
     """Strict load, with the post-hoc calibration the state carries attached to the model first."""
-    calibration = calibration_from_state_dict(state)
+    state = check_state_dict(state, what)
+    try:
+        calibration = calibration_from_state_dict(state)
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError, AttributeError) as err:
+        raise CheckpointError(f"{what}: its calibration tensors are corrupt or not of this format "
+                              f"({' '.join(str(err).split())[:160]})") from None
     if calibration is not None:
         model.calibration = calibration
     load_matching_state_dict(model, float_state(state), what=what)

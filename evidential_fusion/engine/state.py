@@ -32,11 +32,19 @@ from torch import nn
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import LRScheduler
 
-from evidential_fusion.checkpoint import CheckpointError, load_matching_state_dict, load_safely, save_atomic
+from evidential_fusion.checkpoint import (
+    CheckpointError,
+    check_state_dict,
+    load_matching_state_dict,
+    load_safely,
+    save_atomic,
+)
 
 STATE_FORMAT = "evidential_fusion.training_state"
 STATE_VERSION = 1
 _REQUIRED = ("model", "optimizer", "scheduler", "progress", "rng")
+#: What an optimiser's or scheduler's ``load_state_dict`` raises on a state of another shape or type.
+_STATE_ERRORS = (ValueError, KeyError, RuntimeError, TypeError, AttributeError, IndexError, OverflowError)
 
 
 @dataclass
@@ -78,7 +86,23 @@ def capture_rng_state(device: torch.device | None = None) -> dict[str, Any]:
 
 
 def restore_rng_state(state: dict[str, Any], device: torch.device | None = None) -> None:
-    """Inverse of :func:`capture_rng_state`."""
+    """Inverse of :func:`capture_rng_state`.
+
+    Raises:
+        CheckpointError: ``state`` holds values the RNGs refuse (a corrupt checkpoint's); the global
+            RNGs are then left as they were.
+    """
+    saved = capture_rng_state(device)
+    try:
+        _set_rng_state(state, device)
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError, AttributeError, OverflowError) as err:
+        _set_rng_state(saved, device)
+        raise CheckpointError(f"the RNG states of the checkpoint are corrupt: {type(err).__name__}: "
+                              f"{' '.join(str(err).split())[:160]}") from None
+
+
+def _set_rng_state(state: dict[str, Any], device: torch.device | None) -> None:
+    """Set the global Python, NumPy and PyTorch RNGs from a :func:`capture_rng_state` dict."""
     python = state["python"]
     random.setstate((python["version"], tuple(int(v) for v in python["internal"].tolist()), python["gauss_next"]))
     numpy = state["numpy"]
@@ -130,21 +154,72 @@ def load_training_state(path: str | os.PathLike, map_location: str | torch.devic
 def check_training_state(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
     """``payload`` (a loaded checkpoint of ``path``) if it is a complete training state of this engine;
     otherwise :class:`CheckpointError` as in :func:`load_training_state`."""
-    if not isinstance(payload, dict) or payload.get("format") != STATE_FORMAT:
+    if not isinstance(payload, dict) or not _equals(payload.get("format"), STATE_FORMAT):
         found = sorted(map(str, payload))[:8] if isinstance(payload, dict) else type(payload).__name__
         raise CheckpointError(
             f"{str(path)!r} is not a training checkpoint of evidential_fusion.engine (found {found}); "
             "to start from model weights only, load them into the model before training instead of resuming"
         )
-    if payload.get("version") != STATE_VERSION:
+    if not _equals(payload.get("version"), STATE_VERSION):
+        shown = " ".join(repr(payload.get("version")).split())[:40]
         raise CheckpointError(
-            f"{str(path)!r} is training-state version {payload.get('version')!r}; this engine reads version "
-            f"{STATE_VERSION}"
+            f"{str(path)!r} is training-state version {shown}; this engine reads version {STATE_VERSION}"
         )
     missing = [key for key in _REQUIRED if key not in payload]
     if missing:
         raise CheckpointError(f"training checkpoint {str(path)!r} lacks {missing}; the file is incomplete")
+    problem = _structure_problem(payload)
+    if problem is not None:
+        raise CheckpointError(f"training checkpoint {str(path)!r} is corrupt or not of this format: {problem}")
+    check_state_dict(payload["model"], f"training checkpoint {str(path)!r}")
     return payload
+
+
+def _equals(value: Any, expected: str | int) -> bool:
+    """``value == expected`` for a value of the same type only (no tensor comparison from a bad file)."""
+    return type(value) is type(expected) and value == expected
+
+
+def _structure_problem(payload: dict[str, Any]) -> str | None:
+    """What in a training state's entries has the wrong type (see the module docstring), or ``None``."""
+    progress = payload["progress"]
+    if not isinstance(progress, dict) or not all(
+            type(progress.get(key)) is int and progress[key] >= 0 for key in ("step", "epoch", "step_in_epoch")):
+        return "its progress is not {'step', 'epoch', 'step_in_epoch'} of whole numbers"
+    optimizer = payload["optimizer"]
+    if not (isinstance(optimizer, dict) and isinstance(optimizer.get("state"), dict)
+            and isinstance(optimizer.get("param_groups"), list)
+            and all(isinstance(group, dict) for group in optimizer["param_groups"])):
+        return "its optimizer entry is not an optimiser's state dict"
+    if not isinstance(payload["scheduler"], dict):
+        return "its scheduler entry is not a scheduler's state dict"
+    rng = payload["rng"]
+    if not isinstance(rng, list) or not rng or not all(_rng_state_ok(state) for state in rng):
+        return "its rng entry is not a list of RNG states (Python, NumPy, PyTorch)"
+    if not isinstance(payload.get("config", {}), dict):
+        return "its config entry is not a dict"
+    return None
+
+
+def _rng_state_ok(state: Any) -> bool:
+    """Whether ``state`` has the entries and types :func:`capture_rng_state` writes."""
+    if not isinstance(state, dict):
+        return False
+    python, numpy, generator = state.get("python"), state.get("numpy"), state.get("torch")
+    cuda = state.get("cuda")
+    return (isinstance(python, dict) and type(python.get("version")) is int
+            and _integer_tensor(python.get("internal"), 625)
+            and (python.get("gauss_next") is None or type(python.get("gauss_next")) is float)
+            and isinstance(numpy, dict) and isinstance(numpy.get("kind"), str)
+            and _integer_tensor(numpy.get("key"), 624) and type(numpy.get("pos")) is int
+            and type(numpy.get("has_gauss")) is int and type(numpy.get("cached_gaussian")) is float
+            and isinstance(generator, torch.Tensor) and generator.dtype == torch.uint8 and generator.dim() == 1
+            and (cuda is None or (isinstance(cuda, torch.Tensor) and cuda.dtype == torch.uint8)))
+
+
+def _integer_tensor(value: Any, length: int) -> bool:
+    """A 1-D int64 tensor of ``length`` entries."""
+    return isinstance(value, torch.Tensor) and value.dtype == torch.int64 and tuple(value.shape) == (length,)
 
 
 def apply_training_state(
@@ -155,7 +230,7 @@ def apply_training_state(
     Raises :class:`CheckpointError` naming what does not fit (model keys/shapes, optimiser groups).
     """
     load_matching_state_dict(model, payload["model"], what=f"training checkpoint {path!r}")
-    saved_groups = [g.get("name") for g in payload["optimizer"].get("param_groups", [])]
+    saved_groups = [g.get("name") for g in payload["optimizer"]["param_groups"]]
     current_groups = [g.get("name") for g in optimizer.param_groups]
     if saved_groups != current_groups:
         raise CheckpointError(
@@ -165,7 +240,9 @@ def apply_training_state(
     try:
         optimizer.load_state_dict(payload["optimizer"])
         scheduler.load_state_dict(payload["scheduler"])
-    except (ValueError, KeyError, RuntimeError) as err:
-        raise CheckpointError(f"training checkpoint {path!r} does not fit this optimiser/scheduler: {err}") from err
+    except _STATE_ERRORS as err:
+        detail = " ".join(str(err).split())[:160]
+        raise CheckpointError(f"training checkpoint {path!r} does not fit this optimiser/scheduler, or its state "
+                              f"is corrupt: {type(err).__name__}: {detail}") from None
     progress = payload["progress"]
     return Progress(int(progress["step"]), int(progress["epoch"]), int(progress["step_in_epoch"]))

@@ -314,7 +314,10 @@ class Trainer:
         self._warn_config_changes(payload.get("config", {}), path)
         rng_states = payload["rng"]
         if len(rng_states) == self.context.world_size:
-            restore_rng_state(rng_states[self.context.rank], self.device)
+            try:
+                restore_rng_state(rng_states[self.context.rank], self.device)
+            except CheckpointError as err:
+                raise CheckpointError(f"training checkpoint {str(path)!r}: {err}") from None
         else:
             warnings.warn(
                 f"checkpoint {str(path)!r} was written by {len(rng_states)} process(es), this run has "
@@ -359,7 +362,7 @@ class Trainer:
 
     def _warn_config_changes(self, saved: Mapping[str, Any], path: str | Path) -> None:
         current = self.config.to_dict()
-        changed = [key for key in _TRAJECTORY_KEYS if key in saved and saved[key] != current[key]]
+        changed = [key for key in _TRAJECTORY_KEYS if key in saved and not _same_value(saved[key], current[key])]
         if changed:
             warnings.warn(
                 f"resuming from {str(path)!r} with other {changed} than it was trained with: the continuation "
@@ -539,6 +542,15 @@ class Trainer:
         """Leave the process group if this trainer joined it."""
         if self._owns_context:
             dist_utils.teardown_distributed(self.context)
+
+
+def _same_value(saved: Any, current: Any) -> bool:
+    """``saved == current`` for a value read from a checkpoint (one of another type, e.g. a tensor in a
+    corrupt file, compares as changed instead of raising)."""
+    try:
+        return bool(saved == current)
+    except (RuntimeError, TypeError, ValueError):
+        return False
 
 
 def _count(number: int, noun: str) -> str:
