@@ -25,6 +25,7 @@ from evidential_fusion.calibration import OutputCalibration
 from evidential_fusion.checkpoint import (
     CheckpointError,
     KeyReport,
+    check_state_dict,
     extract_state_dict,
     load_matching_state_dict,
     load_safely,
@@ -133,18 +134,44 @@ def load_head_calibration(path: str | os.PathLike = BUNDLED_HEAD_PATH) -> tuple[
     It calibrates ``EvidentialFusion({"psmnet": branch})``; in a larger fusion keep only the branch's
     map: ``calibration.subset(["psmnet"])``.
     """
-    payload = load_safely(path, map_location="cpu")
-    if not isinstance(payload, Mapping) or payload.get("format") != HEAD_FORMAT:
-        raise CheckpointError(f"{str(path)!r} is not a PSMNet evidence-head file (format {HEAD_FORMAT!r})")
+    payload = _head_payload(path)
     if "calibration" not in payload:
         return None, {}
-    return OutputCalibration.from_state_dict(payload["calibration"]), json.loads(payload.get("calibration_json", "{}"))
+    what = f"evidence head {str(path)!r}"
+    state = check_state_dict(payload["calibration"], what)
+    try:
+        calibration = OutputCalibration.from_state_dict(state)
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError, AttributeError) as err:
+        raise CheckpointError(f"{what}: its calibration is corrupt or not of this format "
+                              f"({' '.join(str(err).split())[:160]})") from None
+    return calibration, _json_entry(payload, "calibration_json", what)
 
 
 def load_evidence_head(head: torch.nn.Module, path: str | os.PathLike = BUNDLED_HEAD_PATH) -> dict:
     """Load a file written by :func:`save_evidence_head` into ``head`` (strictly); return its recipe."""
+    payload = _head_payload(path)
+    what = f"evidence head {str(path)!r}"
+    load_matching_state_dict(head, payload.get("state_dict"), what=what)
+    return _json_entry(payload, "recipe_json", what)
+
+
+def _head_payload(path: str | os.PathLike) -> Mapping:
+    """The loaded content of an evidence-head file, or :class:`CheckpointError` when it is not one."""
     payload = load_safely(path, map_location="cpu")
-    if not isinstance(payload, Mapping) or payload.get("format") != HEAD_FORMAT:
+    if not isinstance(payload, Mapping) or not isinstance(payload.get("format"), str) \
+            or payload["format"] != HEAD_FORMAT:
         raise CheckpointError(f"{str(path)!r} is not a PSMNet evidence-head file (format {HEAD_FORMAT!r})")
-    load_matching_state_dict(head, payload["state_dict"], what=f"evidence head {str(path)!r}")
-    return json.loads(payload.get("recipe_json", "{}"))
+    return payload
+
+
+def _json_entry(payload: Mapping, key: str, what: str) -> dict:
+    """The JSON object stored as text under ``key`` (``{}`` when absent), or one :class:`CheckpointError`."""
+    text = payload.get(key, "{}")
+    try:
+        value = json.loads(text) if isinstance(text, str) else None
+    except ValueError:
+        value = None
+    if not isinstance(value, dict):
+        raise CheckpointError(f"{what}: its {key!r} entry is not a JSON object; the file is corrupt or not of "
+                              "this format")
+    return value

@@ -134,8 +134,13 @@ def templates(tmp_path_factory) -> dict[str, Any]:
     optimizer.step()
     state = build_training_state(model, optimizer, build_scheduler(optimizer, TrainConfig()), Progress(1, 0, 1),
                                  [capture_rng_state()], TrainConfig().to_dict())
+    from backbones.psmnet.checkpoint import save_evidence_head
+    from backbones.psmnet.evidence_head import EvidenceVolumeHead
+
+    save_evidence_head(EvidenceVolumeHead(in_channels=4), folder / "head.pt", recipe={"epochs": 1})
     yield {"model_file": load_safely(folder / "model.pt"), "training_state": state,
-           "state_dict": {"state_dict": model.state_dict()}}  # each also written in the legacy format
+           "state_dict": {"state_dict": model.state_dict()},
+           "evidence_head": load_safely(folder / "head.pt")}  # each also written in the legacy format
     unregister_model(ZOO_NAME)
 
 
@@ -159,6 +164,8 @@ def loaders(templates) -> dict[str, Callable[[Path], Any]]:
             return trainer.load_checkpoint(path)
 
     from backbones.elfnet.pretrained import read_model_file
+    from backbones.psmnet.checkpoint import load_evidence_head, load_head_calibration
+    from backbones.psmnet.evidence_head import EvidenceVolumeHead
 
     return {
         "load_safely": load_safely,
@@ -170,6 +177,8 @@ def loaders(templates) -> dict[str, Callable[[Path], Any]]:
         "load_training_state": load_training_state,
         "Trainer.load_checkpoint": resume,
         "elfnet read_model_file": read_model_file,
+        "psmnet load_evidence_head": lambda path: load_evidence_head(EvidenceVolumeHead(in_channels=4), path),
+        "psmnet load_head_calibration": load_head_calibration,
     }
 
 
@@ -282,11 +291,12 @@ def cases(templates, marker) -> list[tuple[str, bytes]]:
     return [*_byte_cases(templates, rng), *_structure_cases(templates, rng), *_hostile_cases(marker)]
 
 
+@pytest.mark.slow  # 322 files through 11 loaders: 5-7 s here (2 loaded cores), its fixtures 2 s more
 def test_garbage_files_give_the_project_error_and_run_no_code(cases, loaders, marker, payload_calls, tmp_path):
     outcome = Outcome()
     for name, data in cases:
         outcome.check(name, data, loaders, tmp_path)
-    assert outcome.cases >= 250
+    assert outcome.cases >= 300
     assert not outcome.escapes, outcome.report()
     assert payload_calls == [], "a payload ran"
     assert not marker.exists(), "a payload ran"
