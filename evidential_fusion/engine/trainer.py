@@ -14,6 +14,10 @@
   summed; under DDP the gradients are averaged over processes as well, synchronised on the last
   micro-batch only), then gradient clipping and AdamW. A step whose gradient norm is not finite is
   skipped (no update, a warning, ``skipped: 1`` in the log).
+* Divergence stops the run with :class:`TrainingDivergedError` (the step, the learning rates, the last
+  finite checkpoint): weights that are not finite after an update, a model output that is not finite
+  after one, or :data:`DIVERGENCE_PATIENCE` skipped steps in a row. A checkpoint is written only with
+  finite weights, is "finite" once the next step's loss is finite, and pruning keeps the newest finite one.
 * The LR schedule is stepped at the end of each epoch (or after each step, ``scheduler_interval``).
 * Checkpoints (every ``checkpoint_every`` steps and at the end) hold the whole state of
   :mod:`.state`; ``fit(resume=path)`` continues bit-exactly where that checkpoint was written — given
@@ -42,6 +46,7 @@ from torch import Tensor, nn
 from torch.utils.data import Dataset
 
 from evidential_fusion.checkpoint import CheckpointError
+from evidential_fusion.compose import NonFiniteOutputError
 
 from . import distributed as dist_utils
 from .config import TrainConfig
@@ -70,7 +75,30 @@ _GLOBAL_RNG_STREAM = 3
 _TRAJECTORY_KEYS = ("batch_size", "grad_accum_steps", "seed", "shuffle", "lr", "weight_decay", "betas", "eps",
                     "param_groups", "clip_grad_norm", "lr_milestones", "lr_gamma", "scheduler_interval", "bf16")
 
+#: Skipped steps (non-finite gradients) in a row that make a run diverged, not a few bad batches.
+DIVERGENCE_PATIENCE = 3
+
 ModelInputs = Callable[[Mapping[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
+
+
+class TrainingDivergedError(RuntimeError):
+    """Training diverged: ``step`` (where it began), the ``learning_rates`` in use ({group: lr}) and
+    the last finite ``checkpoint`` (``None`` when none was written) are attributes and in the message.
+
+    Example:
+        >>> err = TrainingDivergedError(7, "the loss was not finite", {"default": 1e9}, None)
+        >>> str(err)[:74]
+        'training diverged at step 7: the loss was not finite; learning rate 1e+09'
+    """
+
+    def __init__(self, step: int, reason: str, learning_rates: Mapping[str, float], checkpoint: Path | None) -> None:
+        self.step, self.reason = step, reason
+        self.learning_rates, self.checkpoint = dict(learning_rates), checkpoint
+        rates = ", ".join(f"{rate:g} (group {name!r})" for name, rate in self.learning_rates.items())
+        kept = (f"last finite checkpoint: {checkpoint} (start from its weights: resuming it would restore its "
+                "learning rate)") if checkpoint is not None else "no finite checkpoint was written: start afresh"
+        super().__init__(f"training diverged at step {step}: {reason}; learning rate {rates}: lower the learning "
+                         f"rate (lr, e.g. 10x smaller) and train again; {kept}")
 Objective = Callable[[Any, Mapping[str, Any]], "Tensor | Mapping[str, Any]"]
 
 
@@ -264,6 +292,10 @@ class Trainer:
         self.progress = Progress()
         self.history: list[dict[str, Any]] = []
         self.last_checkpoint: Path | None = None
+        self._finite_checkpoint: Path | None = None  # newest checkpoint whose next step's loss was finite
+        self._unverified_checkpoint: Path | None = None  # written, its next step not yet taken
+        self._skipped_in_a_row = 0
+        self._updates = 0  # optimiser updates made by this trainer (before one, nothing can diverge)
         seed_global_rngs(derive_seed(self.config.seed, self.context.rank, _GLOBAL_RNG_STREAM))
 
     # ------------------------------------------------------------------ sizes
@@ -294,11 +326,13 @@ class Trainer:
             if self.output_dir is None:
                 raise ValueError("save_checkpoint needs a path when TrainConfig.output_dir is None")
             path = checkpoint_path(self.output_dir, self.progress.step)
+        if not self._weights_finite():  # never a poisoned checkpoint (the loop stops before; a caller may not)
+            raise self._diverged(self.progress.step, "the weights are not finite, so no checkpoint was written")
         payload = build_training_state(
             self.model, self.optimizer, self.scheduler, self.progress, rng_states, self.config.to_dict()
         )
         written = save_training_state(payload, path)
-        self.last_checkpoint = written
+        self.last_checkpoint = self._unverified_checkpoint = written
         self._prune_checkpoints()
         return written
 
@@ -349,15 +383,16 @@ class Trainer:
         return "no earlier intact checkpoint exists: delete the broken one to start afresh"
 
     def _prune_checkpoints(self) -> None:
-        """Keep the newest ``keep_checkpoints``: the one just written always, then the latest others
-        below this run's step (a higher step is another run's, so it goes first)."""
+        """Keep the newest ``keep_checkpoints``: the one just written and the newest finite one always,
+        then the latest others below this run's step (a higher step is another run's, so it goes first)."""
         keep = self.config.keep_checkpoints
         if keep is None or self.output_dir is None:
             return
         step = self.progress.step
-        others = [path for path in list_checkpoints(self.output_dir) if path != self.last_checkpoint]
+        kept = {path for path in (self.last_checkpoint, self._finite_checkpoint) if path is not None}
+        others = [path for path in list_checkpoints(self.output_dir) if path not in kept]
         others.sort(key=lambda path: (_step_of(path) <= step, _step_of(path)))
-        for old in others[:max(0, len(others) - (keep - 1))]:
+        for old in others[:max(0, len(others) - max(0, keep - len(kept)))]:
             old.unlink(missing_ok=True)
 
     def _warn_config_changes(self, saved: Mapping[str, Any], path: str | Path) -> None:
@@ -383,6 +418,7 @@ class Trainer:
                     raise
                 raise CheckpointError(f"{err}; {self._previous_checkpoint_hint(resume_path)}") from None
             self.last_checkpoint = resume_path  # what the run stands on until it writes one
+            self._unverified_checkpoint = resume_path
         self._say(self._opening_line(resume, resume_path))
         jsonl, board, bar = self._open_logs()
         record: dict[str, Any] = {}
@@ -400,8 +436,11 @@ class Trainer:
                         if board is not None:
                             board.write(record["step"], record)
                     bar.update(self.progress.step, record)
-                    if self._checkpoint_due():
-                        self.save_checkpoint()
+                    last = self.progress.step == self.total_steps
+                    if self._checkpoint_due() and (not self._skipped_in_a_row or last):
+                        self.save_checkpoint()  # a skipped step's weights gave a non-finite loss: not kept
+            if not self._skipped_in_a_row:
+                self._verify_checkpoint()  # the run ended on a finite step: its last checkpoint stands
         finally:
             bar.close()
             if jsonl is not None:
@@ -490,7 +529,7 @@ class Trainer:
             with sync_context:
                 with self._autocast():
                     args, kwargs = self.model_inputs(batch)
-                    loss, metrics = split_objective_output(self.objective(self.network(*args, **kwargs), batch))
+                    loss, metrics = split_objective_output(self.objective(self._forward(args, kwargs), batch))
                 (loss.float() / accum).backward()
             for name, value in {"loss": loss.detach(), **metrics}.items():
                 value = value.detach().to(self.device, torch.float64)
@@ -500,11 +539,13 @@ class Trainer:
         finite = bool(torch.isfinite(grad_norm))
         if finite:
             self.optimizer.step()
+            self._after_update(learning_rates)
         else:
             warnings.warn(
                 f"step {self.progress.step + 1}: gradient norm is {float(grad_norm)}; the update is skipped",
                 stacklevel=2,
             )
+            self._after_skip(learning_rates)
         self.optimizer.zero_grad(set_to_none=True)
         epoch = self.progress.epoch
         self._advance()
@@ -525,6 +566,54 @@ class Trainer:
         record["time_s"] = elapsed
         record["samples_per_s"] = self.plan.global_batch_size / elapsed if elapsed > 0 else math.inf
         return record
+
+    def _forward(self, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+        """The network's output; one that is not finite after an update is divergence."""
+        try:
+            return self.network(*args, **kwargs)
+        except NonFiniteOutputError as err:
+            if self._updates == 0:
+                raise  # the starting weights or the data, not the training
+            raise self._diverged(self.progress.step + 1, f"the model's output ({err.source}) was not finite after "
+                                 f"{_count(self._updates, 'update')}") from None
+
+    def _after_update(self, learning_rates: Mapping[str, float]) -> None:
+        """An update was made: the last checkpoint (whose weights gave this step's finite loss) is a
+        finite one; divergence if the weights are no longer finite."""
+        self._updates += 1
+        self._skipped_in_a_row = 0
+        self._verify_checkpoint()
+        if not self._weights_finite():
+            raise self._diverged(self.progress.step + 1, "the weights became NaN or infinite in its update",
+                                 learning_rates)
+
+    def _after_skip(self, learning_rates: Mapping[str, float]) -> None:
+        """A step was skipped: divergence after :data:`DIVERGENCE_PATIENCE` in a row."""
+        self._skipped_in_a_row += 1
+        if self._skipped_in_a_row >= DIVERGENCE_PATIENCE and self._updates:
+            first = self.progress.step + 2 - self._skipped_in_a_row
+            raise self._diverged(first, f"the loss or its gradient was NaN or infinite on {self._skipped_in_a_row} "
+                                 f"steps in a row (steps {first}-{self.progress.step + 1})", learning_rates)
+
+    def _verify_checkpoint(self) -> None:
+        """The checkpoint written last gave a finite step: it becomes the finite one pruning keeps."""
+        if self._unverified_checkpoint is not None:
+            self._finite_checkpoint, self._unverified_checkpoint = self._unverified_checkpoint, None
+            if self.context.is_main:
+                self._prune_checkpoints()
+
+    def _weights_finite(self) -> bool:
+        """Whether every floating parameter and buffer is finite (one pass, one synchronisation)."""
+        tensors = [t.detach() for t in (*self.model.parameters(), *self.model.buffers()) if t.is_floating_point()]
+        return not tensors or bool(torch.isfinite(torch.nn.utils.get_total_norm(tensors, float("inf"))))
+
+    def _diverged(self, step: int, reason: str, learning_rates: Mapping[str, float] | None = None
+                  ) -> TrainingDivergedError:
+        """The error of a run that diverged at ``step``, naming the newest finite checkpoint that exists."""
+        rates = group_learning_rates(self.optimizer) if learning_rates is None else learning_rates
+        finite = self._finite_checkpoint if self._finite_checkpoint is not None and \
+            self._finite_checkpoint.is_file() else None
+        return TrainingDivergedError(step, reason, rates, finite)
 
     def _advance(self) -> None:
         """Count the step, roll the epoch over and step the LR schedule as configured."""

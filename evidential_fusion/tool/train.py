@@ -14,7 +14,7 @@ from torch import nn
 
 from ..compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing
 from ..engine.predict import check_output_dir, resolve_device
-from ..engine.trainer import remove_run
+from ..engine.trainer import TrainingDivergedError, remove_run
 from . import models
 from .arguments import UsageError, add_dataset_options, add_model_options, non_negative_int, positive_int
 from .datasets import dataset_name, training_dataset
@@ -111,6 +111,14 @@ def _check_destination(args: argparse.Namespace) -> None:
                          "folder")
 
 
+def _diverged_hint(args: argparse.Namespace, err: TrainingDivergedError) -> str:
+    """How to train again from the command line: a lower lr in a recipe file, the finite weights."""
+    model = args.model or "NAME"
+    start = f" --model {model} --checkpoint {err.checkpoint}" if err.checkpoint is not None else ""
+    return (f"; e.g. copy the recipe to a .json file with a smaller \"lr\", then train --recipe FILE "
+            f"--output-dir NEW_FOLDER{start}")
+
+
 def _last_checkpoint_note(checkpoint: Path | None) -> str:
     """``last checkpoint: PATH`` when one exists, else what was written."""
     if checkpoint is None or not Path(checkpoint).is_file():
@@ -138,7 +146,10 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
         removed = remove_run(args.output_dir)
         if removed:
             print(f"--overwrite: removed {', '.join(removed)} of the earlier run in {args.output_dir}")
-    result = train(model, objective, dataset, config, resume=args.resume, transform=transform)
+    try:
+        result = train(model, objective, dataset, config, resume=args.resume, transform=transform)
+    except TrainingDivergedError as err:
+        raise UsageError(f"{err}{_diverged_hint(args, err)}") from None
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"trained to step {result.step} (epoch {result.epoch}); {_last_checkpoint_note(result.checkpoint)}; "
               f"log: {Path(args.output_dir) / 'log.jsonl'}")
