@@ -87,7 +87,7 @@ class TrainingDivergedError(RuntimeError):
 
     Example:
         >>> err = TrainingDivergedError(7, "the loss was not finite", {"default": 1e9}, None)
-        >>> str(err)[:74]
+        >>> str(err)[:73]
         'training diverged at step 7: the loss was not finite; learning rate 1e+09'
     """
 
