@@ -1,8 +1,8 @@
 """The MoNIG ⊕ operator: evidence-weighted fusion of several NIG predictions.
 
 MoNIG, the mixture of Normal-Inverse-Gamma distributions, is Ma et al., "Trustworthy Multimodal
-Regression with Mixture of Normal-inverse Gamma Distributions" (NeurIPS 2021); ELFNet (Lou et al.,
-ICCV 2023, eq. 9) uses it to fuse its stereo branches.
+Regression with Mixture of Normal-inverse Gamma Distributions" (NeurIPS 2021); the evidential stereo
+fusion of Lou et al. (ICCV 2023, eq. 9) uses it to fuse its branches.
 
 For two sources, NIG(δ1,γ1,α1,β1) ⊕ NIG(δ2,γ2,α2,β2) = NIG(δ,γ,α,β) with
 

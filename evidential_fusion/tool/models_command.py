@@ -16,7 +16,7 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
     """The ``models`` sub-command and its options."""
     command = commands.add_parser("models", help="list the models of the zoo and their weight sets")
     command.add_argument("pattern", nargs="?", default="*",
-                         help="shell-style filter on the names, e.g. 'elfnet*' (default: *, all)")
+                         help="shell-style filter on the names, e.g. 'my_net*' (default: *, all)")
     command.add_argument("--json", action="store_true", help="one JSON object per weight set instead of a table")
 
 
