@@ -130,7 +130,7 @@ def test_elfnet_commands_load_model_files_and_lite_training_checkpoints(tmp_path
     from backbones.elfnet.cli import PROFILE
     from evidential_fusion.engine.config import TrainConfig
     from evidential_fusion.engine.optim import build_optimizer, build_scheduler
-    from evidential_fusion.engine.state import Progress, build_training_state, save_training_state
+    from evidential_fusion.engine.state import Progress, build_training_state, capture_rng_state, save_training_state
     from evidential_fusion.tool import UsageError
     from evidential_fusion.tool import load_model as load_model_for_tool
 
@@ -142,7 +142,8 @@ def test_elfnet_commands_load_model_files_and_lite_training_checkpoints(tmp_path
 
     config = TrainConfig()
     optimizer = build_optimizer(model, config)
-    payload = build_training_state(model, optimizer, build_scheduler(optimizer, config), Progress(), [{}])
+    scheduler = build_scheduler(optimizer, config)
+    payload = build_training_state(model, optimizer, scheduler, Progress(), [capture_rng_state()])
     training = save_training_state(payload, tmp_path / "step.pt")
     from_training = load_model_for_tool(PROFILE, None, str(training), log=None)
     for key, value in model.state_dict().items():
