@@ -191,12 +191,25 @@ def test_a_denied_write_of_a_temporary_is_called_not_writable(tiny, capsys, monk
     one_error(capsys, "cannot write", "not writable")
 
 
-def test_a_denied_read_is_not_called_a_denied_write(tiny, capsys):
-    os.chmod(tiny / "L" / "a.png", 0)
-    try:
-        if os.access(tiny / "L" / "a.png", os.R_OK):
-            pytest.skip("running as a user who reads any file")
-        assert run([*PREDICT, "-o", "out"]) == 2
-        assert "not writable" not in capsys.readouterr().err
-    finally:
-        os.chmod(tiny / "L" / "a.png", 0o644)
+def test_a_denied_read_is_not_called_a_denied_write(tiny, capsys, monkeypatch):
+    # an input the process may not read (simulated: the suite may run as root, who reads any file)
+    import builtins
+    import io
+
+    import numpy as np
+
+    denied = os.path.abspath(tiny / "L" / "a.png")
+
+    def refusing(original):
+        def call(file, *args, **kwargs):
+            if isinstance(file, (str, os.PathLike)) and os.path.abspath(os.fspath(file)) == denied:
+                raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), denied)
+            return original(file, *args, **kwargs)
+        return call
+
+    for owner, name in ((np, "fromfile"), (builtins, "open"), (io, "open")):
+        monkeypatch.setattr(owner, name, refusing(getattr(owner, name)))
+    assert run([*PREDICT, "-o", "out"]) == 2
+    error = capsys.readouterr().err
+    assert "not writable" not in error and len(error.strip().splitlines()) == 1
+    assert "a.png" in error and "permission" in error.lower()
