@@ -160,3 +160,24 @@ def ddp_config(output_dir, batch_size: int, grad_accum_steps: int = 1, max_steps
     return TrainConfig(epochs=2, max_steps=max_steps, batch_size=batch_size, grad_accum_steps=grad_accum_steps,
                        lr=1e-3, lr_milestones=(1,), seed=3, output_dir=str(output_dir), progress=False, device="cpu",
                        dist_timeout_s=60.0)
+
+
+class PairHead(nn.Module):
+    """A 1x1 evidential head on the stacked pair: the smallest branch the tool can run (wiring, not accuracy)."""
+
+    def __init__(self, width: int = 4) -> None:
+        super().__init__()
+        self.head = NIGHead(6, hidden_channels=width, num_layers=0)
+
+    def forward(self, left: Tensor, right: Tensor, **unused) -> BranchOutput:
+        return BranchOutput(self.head(torch.cat([left, right], 1)))
+
+
+def run_tool(argv: list[str]) -> int:
+    """``evidential-fusion ARGV`` in this process; its exit status (argparse's errors exit through SystemExit)."""
+    from evidential_fusion.tool import main as tool
+
+    try:
+        return tool(argv)
+    except SystemExit as stop:
+        return int(stop.code or 0)

@@ -11,12 +11,11 @@ import os
 import numpy as np
 import pytest
 import torch
-from torch import nn
+from engine_toys import PairHead, run_tool
 
-from evidential_fusion import BranchOutput, EvidentialFusion, NIGHead
+from evidential_fusion import EvidentialFusion
 from evidential_fusion.data.image_io import write_rgb
 from evidential_fusion.registry import list_backbones, register_backbone, unregister_backbone
-from evidential_fusion.tool import main as tool
 from evidential_fusion.zoo import register_model, unregister_model
 
 TINY = "issue28_cli_tiny"
@@ -24,28 +23,19 @@ SIXTEEN = "issue28_cli_min20"  # a backbone whose smallest input is 20x20 (above
 FUSION = "issue28_cli_fusion"
 
 
-class Tiny(nn.Module):
-    """A 1x1 evidential head on the stacked pair (for wiring, not accuracy)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.head = NIGHead(6, hidden_channels=4, num_layers=0)
-
-    def forward(self, left, right, **unused):
-        return BranchOutput(self.head(torch.cat([left, right], 1)))
 
 
-class Sixteen(Tiny):
+class Sixteen(PairHead):
     min_input_size = (20, 20)
 
 
 @pytest.fixture
 def tiny(tmp_path, monkeypatch):
     """The tiny backbones registered, a pair L/a.png, R/a.png (24x32) in a fresh working folder."""
-    for name, builder in ((TINY, Tiny), (SIXTEEN, Sixteen)):
+    for name, builder in ((TINY, PairHead), (SIXTEEN, Sixteen)):
         if name not in list_backbones():
             register_backbone(name, builder)
-    register_model(FUSION, lambda: EvidentialFusion({"a": Tiny(), "b": Tiny()}), force=True)
+    register_model(FUSION, lambda: EvidentialFusion({"a": PairHead(), "b": PairHead()}), force=True)
     monkeypatch.chdir(tmp_path)
     rng = np.random.default_rng(0)
     for side in ("L", "R"):
@@ -57,12 +47,6 @@ def tiny(tmp_path, monkeypatch):
     unregister_model(FUSION)
 
 
-def run(argv: list[str]) -> int:
-    """``evidential-fusion ARGV``; its exit status (argparse's errors exit through SystemExit)."""
-    try:
-        return tool(argv)
-    except SystemExit as stop:
-        return int(stop.code or 0)
 
 
 def one_error(capsys, *fragments: str) -> str:
@@ -85,37 +69,37 @@ PREDICT = ["predict", "L/a.png", "R/a.png", "--model", TINY, "--device", "cpu"]
 def test_a_symbolic_link_loop_is_called_one(tiny, capsys):
     os.symlink("loop.png", tiny / "loop.png")
     before = files(tiny)
-    assert run(["predict", "loop.png", "R/a.png", "-o", "out", "--model", TINY]) == 2
+    assert run_tool(["predict", "loop.png", "R/a.png", "-o", "out", "--model", TINY]) == 2
     one_error(capsys, "loop.png", "symbolic-link loop")
     assert files(tiny) == before
 
 
 def test_an_empty_output_path_is_refused(tiny, capsys):
     before = files(tiny)
-    assert run([*PREDICT, "-o", ""]) == 2
+    assert run_tool([*PREDICT, "-o", ""]) == 2
     one_error(capsys, "--output", "empty")
     assert files(tiny) == before
 
 
 @pytest.mark.parametrize("value", ["0", "-3"])
 def test_a_disparity_colour_scale_of_zero_or_less_is_refused(tiny, capsys, value):
-    assert run([*PREDICT, "-o", "out", "--max-disparity-color", value]) == 2
+    assert run_tool([*PREDICT, "-o", "out", "--max-disparity-color", value]) == 2
     one_error(capsys, "--max-disparity-color", "> 0")
     assert not (tiny / "out").exists()
 
 
 def test_a_scale_that_leaves_less_than_16_pixels_a_side_is_refused_with_the_smallest_that_works(tiny, capsys):
     before = files(tiny)
-    assert run(["predict", "L/a.png", "R/a.png", "-o", "out", "--model", SIXTEEN, "--scale", "1e-9"]) == 2
+    assert run_tool(["predict", "L/a.png", "R/a.png", "-o", "out", "--model", SIXTEEN, "--scale", "1e-9"]) == 2
     line = one_error(capsys, "--scale", "1x1", "16 pixels")
     assert files(tiny) == before
     smallest = line.split("--scale ")[-1].split()[0].rstrip(";,")
-    assert run(["predict", "L/a.png", "R/a.png", "-o", "out", "--model", SIXTEEN, "--scale", smallest]) == 0
+    assert run_tool(["predict", "L/a.png", "R/a.png", "-o", "out", "--model", SIXTEEN, "--scale", smallest]) == 0
     assert "padded" in capsys.readouterr().out  # 16x21: below the model's 20x20, so padded, not refused
 
 
 def test_a_crop_larger_than_the_image_is_refused_naming_its_size(tiny, capsys):
-    assert run(["evaluate", "--dataset", "synthetic", "--num-samples", "1", "--synthetic-size", "24x32",
+    assert run_tool(["evaluate", "--dataset", "synthetic", "--num-samples", "1", "--synthetic-size", "24x32",
                 "--crop", "48x32", "--model", FUSION, "--device", "cpu", "-o", "eval", "--no-plots"]) == 2
     one_error(capsys, "crop 48x32", "24x32")
     assert not (tiny / "eval").exists() or files(tiny / "eval") == []
@@ -129,7 +113,7 @@ def _disk_full(*args, **kwargs):
 @pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES])
 def test_predict_on_a_full_or_read_only_disk_says_so_in_one_line_and_keeps_what_was_there(
         tiny, capsys, monkeypatch, code):
-    assert run([*PREDICT, "-o", "out"]) == 0
+    assert run_tool([*PREDICT, "-o", "out"]) == 0
     before = {name: (tiny / "out" / name).read_bytes() for name in files(tiny / "out")}
     capsys.readouterr()
 
@@ -137,7 +121,7 @@ def test_predict_on_a_full_or_read_only_disk_says_so_in_one_line_and_keeps_what_
         raise OSError(code, os.strerror(code))
 
     monkeypatch.setattr(os, "fsync", fail)
-    assert run([*PREDICT, "-o", "out"]) == 2
+    assert run_tool([*PREDICT, "-o", "out"]) == 2
     one_error(capsys, "out", "full" if code in (errno.ENOSPC, errno.EDQUOT) else "not writable")
     assert {name: (tiny / "out" / name).read_bytes() for name in files(tiny / "out")} == before  # no temporary
 
@@ -150,28 +134,29 @@ def test_train_on_a_full_disk_says_so_in_one_line(tiny, capsys, monkeypatch):
             raise RuntimeError("[enforce fail at inline_container.cc] PytorchStreamWriter failed writing") from err
 
     monkeypatch.setattr(torch, "save", chained)
-    assert run(["train", "--model", TINY, "--dataset", "synthetic", "--num-samples", "2", "--synthetic-size", "24x32",
-                "--output-dir", "run", "--checkpoint-every", "1", "--max-steps", "1", "--device", "cpu"]) == 2
+    assert run_tool(["train", "--model", TINY, "--dataset", "synthetic", "--num-samples", "2",
+                     "--synthetic-size", "24x32", "--output-dir", "run", "--checkpoint-every", "1", "--max-steps", "1",
+                     "--device", "cpu"]) == 2
     one_error(capsys, "run", "disk is full")
     assert not [p for p in (tiny / "run").rglob("*.tmp")]
 
 
 def test_calibrate_and_demo_on_a_full_disk_say_so_in_one_line(tiny, capsys, monkeypatch):
     monkeypatch.setattr(os, "fsync", _disk_full)
-    assert run(["calibrate", "--model", FUSION, "--num-scenes", "1", "--size", "24x32", "--disparity", "1", "4",
+    assert run_tool(["calibrate", "--model", FUSION, "--num-scenes", "1", "--size", "24x32", "--disparity", "1", "4",
                 "--pixels-per-image", "50", "-o", "c.pt"]) == 2
     one_error(capsys, "c.pt", "disk is full")
     assert not (tiny / "c.pt").exists() and not list(tiny.glob(".c.pt.*"))
     pytest.importorskip("skimage")
     monkeypatch.setattr(os, "fsync", _disk_full)
-    assert run(["demo", "--model", FUSION, "--scale", "0.1", "--device", "cpu", "-o", "d.png"]) == 2
+    assert run_tool(["demo", "--model", FUSION, "--scale", "0.1", "--device", "cpu", "-o", "d.png"]) == 2
     one_error(capsys, "d.png", "disk is full")
     assert not (tiny / "d.png").exists() and not list(tiny.glob(".d.png.*"))
 
 
 def test_evaluate_on_a_full_disk_says_so_in_one_line(tiny, capsys, monkeypatch):
     monkeypatch.setattr(os, "fsync", _disk_full)
-    assert run(["evaluate", "--dataset", "synthetic", "--num-samples", "1", "--synthetic-size", "24x32",
+    assert run_tool(["evaluate", "--dataset", "synthetic", "--num-samples", "1", "--synthetic-size", "24x32",
                 "--model", FUSION, "--device", "cpu", "-o", "eval", "--no-plots"]) == 2
     one_error(capsys, "eval", "disk is full")
     written = list((tiny / "eval").rglob("*")) if (tiny / "eval").exists() else []
@@ -186,8 +171,8 @@ def test_a_denied_write_of_a_temporary_is_called_not_writable(tiny, capsys, monk
 
     with monkeypatch.context() as patch:
         patch.setattr(tempfile, "mkstemp", denied)  # the temporary beside calibrate's output
-        assert run(["calibrate", "--model", FUSION, "--num-scenes", "1", "--size", "24x32", "--disparity", "1", "4",
-                    "--pixels-per-image", "50", "-o", "c.pt"]) == 2
+        assert run_tool(["calibrate", "--model", FUSION, "--num-scenes", "1", "--size", "24x32", "--disparity", "1",
+                         "4", "--pixels-per-image", "50", "-o", "c.pt"]) == 2
     one_error(capsys, "cannot write", "not writable")
 
 
@@ -209,7 +194,7 @@ def test_a_denied_read_is_not_called_a_denied_write(tiny, capsys, monkeypatch):
 
     for owner, name in ((np, "fromfile"), (builtins, "open"), (io, "open")):
         monkeypatch.setattr(owner, name, refusing(getattr(owner, name)))
-    assert run([*PREDICT, "-o", "out"]) == 2
+    assert run_tool([*PREDICT, "-o", "out"]) == 2
     error = capsys.readouterr().err
     assert "not writable" not in error and len(error.strip().splitlines()) == 1
     assert "a.png" in error and "permission" in error.lower()

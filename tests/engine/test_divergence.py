@@ -12,9 +12,9 @@ import warnings
 
 import pytest
 import torch
-from torch import nn
+from engine_toys import PairHead
 
-from evidential_fusion import BranchOutput, EvidentialLoss, NIGHead
+from evidential_fusion import BranchOutput, EvidentialLoss
 from evidential_fusion.checkpoint import load_safely
 from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset
 from evidential_fusion.engine import TrainConfig, Trainer, list_checkpoints
@@ -26,15 +26,6 @@ from evidential_fusion.tool import main as tool
 TINY = "divergence_tiny"
 
 
-class Tiny(nn.Module):
-    """A 1x1 evidential head on the stacked pair (for wiring, not accuracy)."""
-
-    def __init__(self, width: int = 4) -> None:
-        super().__init__()
-        self.head = NIGHead(6, hidden_channels=width, num_layers=0)
-
-    def forward(self, left, right, **unused):
-        return BranchOutput(self.head(torch.cat([left, right], 1)))
 
 
 def objective(output: BranchOutput, batch) -> torch.Tensor:
@@ -55,7 +46,7 @@ def fit(tmp_path, lr: float, poison_at: int | None = None) -> tuple[Trainer, pyt
     """Train the tiny model with ``lr`` (a checkpoint every step, one kept) until it diverges;
     ``poison_at``: the update of that step turns a weight infinite (an overflow)."""
     torch.manual_seed(0)
-    trainer = Trainer(Tiny(), objective, dataset(), TrainConfig(
+    trainer = Trainer(PairHead(), objective, dataset(), TrainConfig(
         epochs=10, max_steps=12, batch_size=1, lr=lr, progress=False, device="cpu", output_dir=str(tmp_path / "run"),
         checkpoint_every=1, keep_checkpoints=1))
     if poison_at is not None:
@@ -83,7 +74,7 @@ def test_a_huge_learning_rate_stops_naming_the_step_the_rate_and_the_last_finite
 
 def test_the_last_finite_checkpoint_gives_a_finite_loss_again(tmp_path):
     _, caught = fit(tmp_path, lr=1e9)
-    model = Tiny()
+    model = PairHead()
     model.load_state_dict(load_safely(caught.value.checkpoint)["model"])
     batch = collate_samples([dataset()[0]])
     loss = objective(model(batch["left"], batch["right"]), batch)
@@ -106,7 +97,7 @@ def test_weights_that_overflow_later_name_the_checkpoint_before(tmp_path):
 @pytest.fixture
 def tiny(tmp_path, monkeypatch):
     if TINY not in list_backbones():
-        register_backbone(TINY, Tiny)
+        register_backbone(TINY, PairHead)
     monkeypatch.chdir(tmp_path)
     yield tmp_path
     unregister_backbone(TINY)

@@ -10,48 +10,33 @@ import json
 import numpy as np
 import pytest
 import torch
+from engine_toys import PairHead, run_tool
 from torch import nn
 
-from evidential_fusion import BranchOutput, EvidentialFusion, NIGHead
+from evidential_fusion import EvidentialFusion
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.data.image_io import write_rgb
 from evidential_fusion.registry import list_backbones, register_backbone, unregister_backbone
-from evidential_fusion.tool import main as tool
 from evidential_fusion.zoo import create_model, register_model, unregister_model
 
 TINY = "issue28_tiny"
 FUSION = "issue28_fusion"  # a zoo model (calibrate writes a model file, which needs a zoo name)
 
 
-class Tiny(nn.Module):
-    """A 1x1 evidential head on the stacked pair (for wiring, not accuracy)."""
-
-    def __init__(self, width: int = 4) -> None:
-        super().__init__()
-        self.head = NIGHead(6, hidden_channels=width, num_layers=0)
-
-    def forward(self, left, right, **unused):
-        return BranchOutput(self.head(torch.cat([left, right], 1)))
 
 
 @pytest.fixture
 def tiny(tmp_path, monkeypatch):
     """The tiny backbone registered, the working folder a fresh temporary one."""
     if TINY not in list_backbones():
-        register_backbone(TINY, Tiny)
-    register_model(FUSION, lambda: EvidentialFusion({"a": Tiny(), "b": Tiny()}), force=True)
+        register_backbone(TINY, PairHead)
+    register_model(FUSION, lambda: EvidentialFusion({"a": PairHead(), "b": PairHead()}), force=True)
     monkeypatch.chdir(tmp_path)
     yield tmp_path
     unregister_backbone(TINY)
     unregister_model(FUSION)
 
 
-def run(argv: list[str]) -> int:
-    """``evidential-fusion ARGV``; its exit status (argparse's errors exit through SystemExit)."""
-    try:
-        return tool(argv)
-    except SystemExit as stop:
-        return int(stop.code or 0)
 
 
 def one_error(capsys, fragment: str) -> str:
@@ -77,30 +62,30 @@ def _steps(folder) -> list[int]:
 
 
 def test_train_into_a_used_run_folder_is_refused_unless_resume_or_overwrite(tiny, capsys):
-    assert run([*TRAIN, "--max-steps", "3"]) == 0
+    assert run_tool([*TRAIN, "--max-steps", "3"]) == 0
     before = sorted(p.name for p in (tiny / "run" / "checkpoints").iterdir())
     capsys.readouterr()
-    assert run([*TRAIN, "--max-steps", "1"]) == 2
+    assert run_tool([*TRAIN, "--max-steps", "1"]) == 2
     one_error(capsys, "--overwrite")
     assert _steps(tiny) == [1, 2, 3] and sorted(p.name for p in (tiny / "run" / "checkpoints").iterdir()) == before
-    assert run([*TRAIN, "--max-steps", "1", "--overwrite"]) == 0
+    assert run_tool([*TRAIN, "--max-steps", "1", "--overwrite"]) == 0
     assert _steps(tiny) == [1]
     assert [p.name for p in (tiny / "run" / "checkpoints").iterdir()] == ["step_00000001.pt"]
 
 
 def test_overwrite_and_resume_together_are_refused(tiny, capsys):
-    assert run([*TRAIN, "--max-steps", "1", "--overwrite", "--resume", "latest"]) == 2
+    assert run_tool([*TRAIN, "--max-steps", "1", "--overwrite", "--resume", "latest"]) == 2
     one_error(capsys, "give one of them")
 
 
 def test_the_printed_last_checkpoint_exists_and_pruning_keeps_the_newest(tiny, capsys):
     (tiny / "recipe.json").write_text(json.dumps({"keep_checkpoints": 1, "checkpoint_every": 2}))
-    assert run([*TRAIN, "--max-steps", "3", "--recipe", "recipe.json"]) == 0
+    assert run_tool([*TRAIN, "--max-steps", "3", "--recipe", "recipe.json"]) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     printed = line.split("last checkpoint: ")[1].split(";")[0]
     assert (tiny / printed).is_file() if not printed.startswith("/") else torch.load(printed, weights_only=True)
     assert [p.name for p in (tiny / "run" / "checkpoints").iterdir()] == ["step_00000003.pt"]
-    assert run([*TRAIN, "--max-steps", "3", "--resume", "latest"]) == 0  # nothing left to do
+    assert run_tool([*TRAIN, "--max-steps", "3", "--resume", "latest"]) == 0  # nothing left to do
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert "None" not in line and "step_00000003.pt" in line
 
@@ -124,7 +109,7 @@ def test_pruning_never_deletes_the_newest_checkpoint_of_the_run(tmp_path):
 def test_predict_refuses_an_input_folder_as_output(tiny, capsys, output):
     write_pair(tiny)
     before = {p: p.read_bytes() for p in (tiny / "L").iterdir()}
-    assert run(["predict", "L", "R", "-o", output, "--model", TINY, "--device", "cpu"]) == 2
+    assert run_tool(["predict", "L", "R", "-o", output, "--model", TINY, "--device", "cpu"]) == 2
     one_error(capsys, "input")
     assert {p: p.read_bytes() for p in (tiny / "L").iterdir()} == before
 
@@ -135,14 +120,14 @@ def test_predict_refuses_an_output_that_would_replace_an_input_file(tiny, capsys
     (tiny / "view").symlink_to(tiny)
     before = (tiny / "a_disp.png").read_bytes()
     for output in (".", "view"):  # the folder itself, and through a link to it
-        assert run(["predict", "L/a.png", "a_disp.png", "-o", output, "--model", TINY, "--device", "cpu"]) == 2
+        assert run_tool(["predict", "L/a.png", "a_disp.png", "-o", output, "--model", TINY, "--device", "cpu"]) == 2
         one_error(capsys, "would replace the input image a_disp.png")
     assert (tiny / "a_disp.png").read_bytes() == before and not (tiny / "a_disp.pfm").exists()
 
 
 def test_predict_beside_its_input_files_still_runs(tiny, capsys):
     write_pair(tiny)
-    assert run(["predict", "L/a.png", "R/a.png", "-o", "L/out", "--model", TINY, "--device", "cpu"]) == 0
+    assert run_tool(["predict", "L/a.png", "R/a.png", "-o", "L/out", "--model", TINY, "--device", "cpu"]) == 0
     assert (tiny / "L" / "out" / "a_disp.pfm").is_file()
 
 
@@ -155,7 +140,7 @@ CALIBRATE = ["calibrate", "--model", FUSION, "--num-scenes", "1", "--size", "24x
 def test_calibrate_writes_only_a_model_file_name(tiny, capsys, name):
     (tiny / "left.png").write_bytes(b"\x89PNG not really")
     before = (tiny / "left.png").read_bytes()
-    assert run([*CALIBRATE, "-o", name]) == 2
+    assert run_tool([*CALIBRATE, "-o", name]) == 2
     one_error(capsys, ".pt")
     assert (tiny / "left.png").read_bytes() == before and not (tiny / "model").exists()
     assert not (tiny / "notes.txt").exists()
@@ -165,18 +150,18 @@ def test_calibrate_writes_only_a_model_file_name(tiny, capsys, name):
 def test_calibrate_refuses_to_replace_a_file_that_is_not_a_model_file(tiny, capsys, content):
     target = tiny / "weights.pt"
     if content == "state_dict":
-        torch.save({"state_dict": Tiny().state_dict()}, target)
+        torch.save({"state_dict": PairHead().state_dict()}, target)
     else:
         target.write_bytes(content)
     before = target.read_bytes()
-    assert run([*CALIBRATE, "-o", "weights.pt"]) == 2
+    assert run_tool([*CALIBRATE, "-o", "weights.pt"]) == 2
     one_error(capsys, "not a model file")
     assert target.read_bytes() == before
 
 
 def test_calibrate_replaces_a_model_file(tiny, capsys):
-    assert run([*CALIBRATE, "-o", "calibrated.pt"]) == 0
-    assert run([*CALIBRATE, "-o", "calibrated.pt", "--seed", "5"]) == 0
+    assert run_tool([*CALIBRATE, "-o", "calibrated.pt"]) == 0
+    assert run_tool([*CALIBRATE, "-o", "calibrated.pt", "--seed", "5"]) == 0
     from evidential_fusion.model_file import load_model_file
 
     assert json.dumps(load_model_file(tiny / "calibrated.pt")[1]["calibration"]["data"]["seed"]) == "5"
@@ -186,16 +171,16 @@ def test_calibrate_replaces_a_model_file(tiny, capsys):
 @pytest.mark.parametrize("option", ["--num-scenes", "--threads", "--pixels-per-image"])
 @pytest.mark.parametrize("value", ["0", "-1"])
 def test_calibrate_refuses_non_positive_counts_at_parsing(tiny, capsys, option, value):
-    assert run(["calibrate", "--model", TINY, "-o", "c.pt", option, value]) == 2
+    assert run_tool(["calibrate", "--model", TINY, "-o", "c.pt", option, value]) == 2
     one_error(capsys, option)
     assert not (tiny / "c.pt").exists()
 
 
 # ----------------------------------------------------------------------------- defect 6: --checkpoint
 def test_a_backbones_checkpoint_is_loaded(tmp_path):
-    register_backbone(TINY, Tiny)
+    register_backbone(TINY, PairHead)
     try:
-        source = Tiny()
+        source = PairHead()
         torch.save({"state_dict": source.state_dict()}, tmp_path / "w.pt")
         model = create_model(TINY, checkpoint_path=str(tmp_path / "w.pt"))
         for key, value in source.state_dict().items():
@@ -212,14 +197,14 @@ def test_a_backbones_checkpoint_is_loaded(tmp_path):
 def test_the_tool_loads_a_backbones_checkpoint_or_refuses_it(tiny, capsys):
     write_pair(tiny)
     torch.save({"state_dict": nn.Conv2d(6, 4, 1).state_dict()}, "random.pt")
-    assert run(["predict", "L", "R", "-o", "out", "--model", TINY, "--checkpoint", "random.pt"]) == 2
+    assert run_tool(["predict", "L", "R", "-o", "out", "--model", TINY, "--checkpoint", "random.pt"]) == 2
     one_error(capsys, "does not fit")
     assert not (tiny / "out").exists()
-    source = Tiny()
+    source = PairHead()
     torch.save({"state_dict": source.state_dict()}, "fits.pt")
-    assert run(["predict", "L", "R", "-o", "out", "--model", TINY, "--checkpoint", "fits.pt"]) == 0
-    assert run([*TRAIN, "--max-steps", "1"]) == 0  # a training checkpoint of the backbone as a one-branch model
-    assert run(["predict", "L", "R", "-o", "out2", "--model", TINY, "--checkpoint",
+    assert run_tool(["predict", "L", "R", "-o", "out", "--model", TINY, "--checkpoint", "fits.pt"]) == 0
+    assert run_tool([*TRAIN, "--max-steps", "1"]) == 0  # a training checkpoint of the backbone as a one-branch model
+    assert run_tool(["predict", "L", "R", "-o", "out2", "--model", TINY, "--checkpoint",
                 "run/checkpoints/step_00000001.pt"]) == 0
 
 
@@ -231,7 +216,7 @@ def test_a_model_file_never_replaces_a_file_that_is_not_one(tmp_path):
     picture = tmp_path / "left.png"
     picture.write_bytes(b"\x89PNG an image")
     with pytest.raises(CheckpointError, match="is not a model file"):
-        write_model_file(picture, TINY, {}, Tiny().state_dict())
+        write_model_file(picture, TINY, {}, PairHead().state_dict())
     assert picture.read_bytes() == b"\x89PNG an image" and [p.name for p in tmp_path.iterdir()] == ["left.png"]
-    model = write_model_file(tmp_path / "m.pt", TINY, {}, Tiny().state_dict())
-    assert write_model_file(model, TINY, {}, Tiny().state_dict()) == model  # a model file is replaced
+    model = write_model_file(tmp_path / "m.pt", TINY, {}, PairHead().state_dict())
+    assert write_model_file(model, TINY, {}, PairHead().state_dict()) == model  # a model file is replaced
