@@ -64,7 +64,7 @@ def test_psmnet_calibrate_command_keeps_the_head_and_writes_the_chosen_family(tm
     output = tmp_path / "head.pt"
     assert calibrate.main(["--output", str(output), "--num-scenes", "1", "--size", "64x128", "--disparity", "1", "16",
                            "--pixels-per-image", "300", "--seed", "77", "--threads", str(torch.get_num_threads())]) == 0
-    before, after = (torch.load(path, map_location="cpu", weights_only=False) for path in (BUNDLED_HEAD_PATH, output))
+    before, after = (torch.load(path, map_location="cpu", weights_only=True) for path in (BUNDLED_HEAD_PATH, output))
     assert set(before) == set(after)
     for key, value in before.items():
         if key in ("calibration", "calibration_json"):

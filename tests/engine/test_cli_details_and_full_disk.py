@@ -147,7 +147,7 @@ def test_calibrate_and_demo_on_a_full_disk_say_so_in_one_line(tiny, capsys, monk
                 "--pixels-per-image", "50", "-o", "c.pt"]) == 2
     one_error(capsys, "c.pt", "disk is full")
     assert not (tiny / "c.pt").exists() and not list(tiny.glob(".c.pt.*"))
-    pytest.importorskip("skimage")
+    import skimage  # noqa: F401  (the demo reads the bundled pair; the test extra installs scikit-image)
     monkeypatch.setattr(os, "fsync", _disk_full)
     assert run_tool(["demo", "--model", FUSION, "--scale", "0.1", "--device", "cpu", "-o", "d.png"]) == 2
     one_error(capsys, "d.png", "disk is full")
