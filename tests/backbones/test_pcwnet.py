@@ -248,7 +248,10 @@ def test_gradient_checkpointing_changes_nothing_and_is_off_in_eval(monkeypatch):
     assert len(calls) == 5  # left and right features, 3-D aggregation, stage heads, refinement
     torch.testing.assert_close(losses[0], losses[1], rtol=1e-6, atol=0)
     for (name, a), b in zip(plain.named_parameters(), checkpointed.parameters()):
-        torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6, msg=name)
+        # float32 sums in another order (oneDNN's blocking can follow buffer alignment) move a gradient by
+        # a few ulps of its largest entry: the absolute tolerance scales with it
+        scale = max(1.0, float(a.grad.abs().max()))
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6 * scale, msg=name)
     plain_buffers, checkpointed_buffers = _batchnorm_buffers(plain), _batchnorm_buffers(checkpointed)
     for name, value in plain_buffers.items():
         torch.testing.assert_close(checkpointed_buffers[name], value, rtol=0, atol=0, msg=name)
