@@ -13,6 +13,10 @@ functions of the scene here, so per scene the stage renders it, runs the whole m
 at ``pixels_per_scene`` random pixels with ground truth, what PSMNet's head regression needs (its
 volumes, δ and matching weights: :mod:`backbones.psmnet.pixel_regression`), the attention branch's δ
 there and its final tokens; each step is then only the heads on one scene.
+
+The photo recipe runs it on fresh scenes of its training photographs at the demo's size: on the first
+stage's own training scenes the attention branch is far better than on new ones, and heads fitted
+there learn to trust it too much.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from torch import Tensor
 from backbones.psmnet.model import pad_top_right
 from backbones.psmnet.train_head import CachedScene, cache_scene, scene_nig
 from evidential_fusion.compose import EvidentialFusion
-from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
+from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.losses import EvidentialLoss
 from evidential_fusion.nig import NIG
 
@@ -47,6 +51,9 @@ class FusionStageRecipe:
     tau: float = 0.5
     fused_weight: float = 2.0
     attention_heads: bool = True
+    #: Start the attention branch's heads from their last layer's fresh initialisation: after the first
+    #: stage their softplus logits can sit so far below zero (γ, β at the floor) that no gradient is left.
+    reset_attention_heads: bool = False
     seed: int = 0
 
 
@@ -63,14 +70,15 @@ class FusionScene:
 
 
 @torch.no_grad()
-def cache_fusion_scenes(model: EvidentialFusion, config: SyntheticSceneConfig, scene_seed: int,
+def cache_fusion_scenes(model: EvidentialFusion, scene: Callable[[int, Callable | None], StereoSample],
                         recipe: FusionStageRecipe, augmentation: Callable | None,
                         log: Callable[[str], None] = print) -> list[FusionScene]:
-    """Render the stage's scenes and run both (frozen) branches once on each."""
+    """Render the stage's scenes (``scene(index, augmentation)`` for index < ``recipe.scenes``, e.g. a
+    recipe's :meth:`~backbones.elfnet.train_psm.PSMRecipe.scene`) and run both (frozen) branches once on each."""
     generator = torch.Generator().manual_seed(recipe.seed)
     scenes, started = [], time.time()
     for index in range(recipe.scenes):
-        view = synthetic_item(config, scene_seed, index, augmentation).to_tensors()
+        view = scene(index, augmentation).to_tensors()
         left, right = view["left"][None], view["right"][None]
         local = cache_scene(model.branch(LOCAL), left, right, view["disp"], view["valid"], recipe.pixels_per_scene,
                             generator)
@@ -110,6 +118,10 @@ def train_fusion_stage(model: EvidentialFusion, scenes: list[FusionScene], recip
                        log: Callable[[str], None] = print) -> list[dict[str, float]]:
     """Train ``model``'s PSMNet evidence head in place on ``scenes``; returns one record per epoch."""
     torch.manual_seed(recipe.seed)
+    if recipe.reset_attention_heads:
+        attention = model.branch(GLOBAL)
+        for head in (attention.uncertainty_head_1, attention.uncertainty_head_2, attention.uncertainty_head_3):
+            head[-1].reset_parameters()
     loss_fn = EvidentialLoss(tau=recipe.tau)
     parameters = evidence_parameters(model, recipe)
     optimizer = torch.optim.Adam(parameters, lr=recipe.learning_rate)

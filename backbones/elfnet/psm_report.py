@@ -31,6 +31,9 @@ SELECTION = SyntheticScenes(num_scenes=16, seed=3001, size=(250, 370), disparity
 PHOTO_HELD_OUT = PhotoScenes(num_scenes=16, seed=3002, size=(250, 370), max_disparity=48.0, split="held_out")
 PHOTO_SELECTION = PhotoScenes(num_scenes=16, seed=3001, size=(250, 370), max_disparity=48.0, split="held_out")
 PHOTO_CALIBRATION = PhotoScenes(num_scenes=64, seed=2104, size=(250, 370), max_disparity=48.0, split="train")
+#: The photo recipe's fusion stage: fresh scenes of the training photographs at the demo's size, which the
+#: attention branch never trained on (on its own training scenes it is far better than on new ones).
+PHOTO_FUSION_STAGE = PhotoScenes(num_scenes=48, seed=2205, size=(250, 370), max_disparity=48.0, split="train")
 
 
 @torch.no_grad()

@@ -327,22 +327,40 @@ def train(output_dir: str | os.PathLike, recipe: PSMRecipe = PSMRecipe(), max_st
     return model
 
 
+#: The photo recipe's second stage, chosen on held-out-photo selection scenes (seed 3001): without it the
+#: attention branch's evidence sits at the floor and ⊕ returns PSMNet's disparity.
+PHOTO_STAGE = FusionStageRecipe(scenes=48, pixels_per_scene=8192, epochs=4, tau=0.05, reset_attention_heads=True)
+
+
+def stage_of(recipe: PSMRecipe) -> FusionStageRecipe | None:
+    """The recipe's own second stage (the photo recipe's), or None where it is optional (``--fusion-stage``)."""
+    return PHOTO_STAGE if recipe.scene_kind == "photo" else None
+
+
 def run_fusion_stage(output_dir: str | os.PathLike, model: EvidentialFusion, recipe: PSMRecipe,
                      stage: FusionStageRecipe | None = None, log: Callable[[str], None] = print) -> dict:
-    """The second stage (:mod:`.psm_fusion_stage`) on the trained ``model``, in place: PSMNet's evidence
-    head under the fused objective. Its result is kept in ``output_dir``/fusion_stage.pt (atomic) and
-    reused when present. Returns the stage's record."""
-    stage = FusionStageRecipe() if stage is None else stage
+    """The second stage (:mod:`.psm_fusion_stage`) on the trained ``model``, in place: both branches'
+    evidence heads under the fused objective. Photo recipes train it on fresh scenes of the training
+    photographs (:data:`~.psm_report.PHOTO_FUSION_STAGE`), flat ones on the first training scenes. Its
+    result is kept in ``output_dir``/fusion_stage.pt (atomic) and reused when present. Returns its record."""
+    from .psm_report import PHOTO_FUSION_STAGE
+
+    stage = stage or stage_of(recipe) or FusionStageRecipe()
     path = Path(output_dir) / FUSION_STAGE_FILE
     if path.is_file():
         state = load_safely(path)
         load_evidence_heads(model, state["heads"])
         return state["record"]
     started = time.time()
-    scenes = cache_fusion_scenes(model.eval(), recipe.scene_config(), recipe.scene_seed, stage,
-                                 photometric_augmentation(), log)
+    if recipe.scene_kind == "photo":
+        dataset = dataclasses.replace(PHOTO_FUSION_STAGE, num_scenes=stage.scenes).dataset()
+        scenes = cache_fusion_scenes(model.eval(), lambda index, _: dataset[index], stage, None, log)
+    else:
+        scenes = cache_fusion_scenes(model.eval(), recipe.scene, stage, photometric_augmentation(), log)
     cache_seconds = time.time() - started
     record = fusion_stage_record(stage, train_fusion_stage(model, scenes, stage, log), cache_seconds)
+    if recipe.scene_kind == "photo":
+        record["scenes"] = dataclasses.replace(PHOTO_FUSION_STAGE, num_scenes=stage.scenes).describe()
     save_atomic({"heads": evidence_head_state(model), "record": record}, path)
     return record
 
@@ -392,6 +410,8 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     model = build_elfnet_psm(PSM_CONFIG, psmnet_weights=True, psmnet_head=recipe.head())
     model.load_state_dict(state["model"], strict=False)
     stage = load_safely(run_dir / FUSION_STAGE_FILE) if (run_dir / FUSION_STAGE_FILE).is_file() else None
+    if stage is None and stage_of(recipe) is not None:
+        raise ValueError(f"the run in {run_dir} has not run its fusion stage yet; run the training command again")
     if stage is not None:
         load_evidence_heads(model, stage["heads"])
     metadata: dict[str, Any] = {
@@ -429,6 +449,17 @@ def save_atomic_text(path: Path, text: str) -> None:
 def _window_mean(records: list[dict[str, Any]], end: int, key: str, width: int = 50) -> float:
     window = records[max(0, end - width) : end]
     return sum(r[key] for r in window) / len(window)
+
+
+def _stage_row(record: dict[str, Any]) -> str:
+    stage, scenes = record["recipe"], record.get("scenes")
+    where = (f"{scenes['num_scenes']} fresh photo-based scenes of the training photographs (seed {scenes['seed']}, "
+             f"{scenes['size'][0]}x{scenes['size'][1]})" if scenes else f"the first {stage['scenes']} training scenes")
+    return (f"both branches' evidence heads under L_U(psmnet) + L_U(sttr) + {stage['fused_weight']:g}·L_U(fused), "
+            f"τ = {stage['tau']:g}, every disparity frozen, on {stage['pixels_per_scene']} pixels of each of {where}, "
+            f"{stage['epochs']} epochs" + (", the attention heads' last layers re-initialised first"
+                                          if stage.get("reset_attention_heads") else "")
+            + " (`backbones/elfnet/psm_fusion_stage.py`)")
 
 
 def model_card(metadata: dict[str, Any], records: list[dict[str, Any]]) -> str:
@@ -472,6 +503,7 @@ def model_card(metadata: dict[str, Any], records: list[dict[str, Any]]) -> str:
         ("command", f"`make psm-model` (= `{metadata['command']}`)"),
         ("training time", f"{metadata['training_seconds'] / 60:.0f} min of optimiser steps (plus one PSMNet forward "
                           "per scene, cached once)"),
+        *([("second stage", _stage_row(metadata["fusion_stage"]))] if metadata.get("fusion_stage") else []),
         ("machine", where),
         ("exported at commit", f"`{metadata['commit']}`"),
     ]
@@ -527,8 +559,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, help="stop after this step (the first steps of the same run)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--fusion-stage", action="store_true",
-                        help="then train both evidence heads under the fused objective (psm_fusion_stage; not part "
-                        "of the shipped recipe: it did not lower the fused EPE on held-out synthetic scenes)")
+                        help="then train both evidence heads under the fused objective (psm_fusion_stage). Part of "
+                        "the photo recipe (--scene-kind photo) always; optional for flat scenes, where it did not "
+                        "lower the fused EPE on held-out synthetic scenes")
     parser.add_argument("--export", nargs="?", const="", metavar="DIR",
                         help="after the last step, write the model file, log and card to DIR (default RUN/export)")
     for field in dataclasses.fields(PSMRecipe):
@@ -537,7 +570,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     recipe = PSMRecipe(**{f.name: getattr(args, f.name) for f in dataclasses.fields(PSMRecipe)})
     model = train(args.output_dir, recipe, args.max_steps)
-    if args.fusion_stage and (args.max_steps is None or args.max_steps >= recipe.steps):
+    if (args.fusion_stage or stage_of(recipe)) and (args.max_steps is None or args.max_steps >= recipe.steps):
         run_fusion_stage(args.output_dir, model, recipe)
     if args.export is not None:
         print(f"exported {export_run(args.output_dir, args.export or None)}")

@@ -136,13 +136,14 @@ def test_training_batches_are_a_function_of_the_step_and_stay_aligned():
 
 def test_fusion_stage_trains_only_the_evidence_heads_and_its_pixels_match_the_full_maps(tmp_path):
     from backbones.elfnet.psm_fusion_stage import FusionStageRecipe, cache_fusion_scenes, train_fusion_stage
-    from evidential_fusion.data.synthetic import SyntheticSceneConfig
+    from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
 
     torch.manual_seed(0)
     model = build_elfnet_psm(TINY, psmnet_weights=True).eval()
     config = SyntheticSceneConfig(height=60, width=100, disparity_range=(1.0, 20.0))  # padded to 64x112
     stage = FusionStageRecipe(scenes=2, pixels_per_scene=500, epochs=2)
-    scenes = cache_fusion_scenes(model, config, 0, stage, None, log=lambda _: None)
+    scenes = cache_fusion_scenes(model, lambda index, transform: synthetic_item(config, 0, index, transform), stage,
+                                 None, log=lambda _: None)
     for scene in scenes:  # the heads at the cached tokens give the full-resolution maps' values
         gamma, alpha, beta = model.branch("sttr").evidence_at(scene.tokens, scene.token_rows, scene.token_cols)
         torch.testing.assert_close(torch.stack([gamma, alpha, beta]), torch.stack(scene.attention[1:]))
@@ -153,6 +154,29 @@ def test_fusion_stage_trains_only_the_evidence_heads_and_its_pixels_match_the_fu
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     assert changed and all(k.startswith(heads) for k in changed)
     assert any(k.startswith(heads[0]) for k in changed) and any(k.startswith(heads[1]) for k in changed)
+
+
+def test_the_photo_recipe_runs_its_stage_on_fresh_training_photo_scenes_with_reset_attention_heads(tmp_path):
+    from backbones.elfnet.psm_fusion_stage import FusionStageRecipe
+    from backbones.elfnet.psm_report import PHOTO_FUSION_STAGE
+    from backbones.elfnet.train_psm import FUSION_STAGE_FILE, PHOTO_STAGE, run_fusion_stage, stage_of
+    from evidential_fusion.checkpoint import load_safely
+
+    assert stage_of(PSMRecipe(scene_kind="photo")) is PHOTO_STAGE and stage_of(PSMRecipe()) is None
+    assert PHOTO_FUSION_STAGE.split == "train" and PHOTO_FUSION_STAGE.seed not in (2104, 3001, 3002)
+    torch.manual_seed(0)
+    model = build_elfnet_psm(TINY, psmnet_weights=True).eval()
+    last_layers = [getattr(model.branch("sttr"), f"uncertainty_head_{i}")[-1] for i in (1, 2, 3)]
+    with torch.no_grad():
+        for layer in last_layers:  # a collapsed head: logits far below zero, softplus without gradient
+            layer.bias.fill_(-200.0)
+    stage = FusionStageRecipe(scenes=1, pixels_per_scene=256, epochs=1, reset_attention_heads=True)
+    record = run_fusion_stage(tmp_path, model, PSMRecipe(scene_kind="photo"), stage, log=lambda _: None)
+    assert record["scenes"]["seed"] == PHOTO_FUSION_STAGE.seed and record["scenes"]["split"] == "train"
+    assert all(float(layer.bias.detach().abs().max()) < 10 for layer in last_layers)
+    saved = load_safely(tmp_path / FUSION_STAGE_FILE)
+    assert saved["record"]["recipe"]["reset_attention_heads"] is True
+    assert torch.equal(saved["heads"]["sttr.uncertainty_head_1.6.bias"], last_layers[0].bias.detach())
 
 
 def test_the_recorded_run_is_the_whole_recipe():
