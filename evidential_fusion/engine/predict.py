@@ -16,11 +16,13 @@ Outputs, for a pair named ``NAME`` (the left file's stem), in the output folder:
 ==============================  ====================================================================
 ``NAME_disp.pfm``               fused disparity δ, float32 PFM; filtered pixels are NaN
 ``NAME_disp.png``               the same as a KITTI 16-bit PNG (value = round(256·d), 0 = invalid)
-``NAME_disp_color.png``         colour picture of the disparity (filtered pixels black)
+``NAME_disp_color.png``         colour picture of the disparity, 0 to ``max_disparity`` px (filtered pixels black)
 ``NAME_aleatoric.pfm``/``.npy`` aleatoric uncertainty β/(α−1), px², float32 (H, W), unfiltered
 ``NAME_epistemic.pfm``/``.npy`` epistemic uncertainty β/(γ(α−1)), px², float32 (H, W), unfiltered
-``NAME_aleatoric_color.png``    colour pictures of the two uncertainties
-``NAME_epistemic_color.png``
+``NAME_aleatoric_color.png``    colour pictures of the two uncertainties as standard deviations (px),
+``NAME_epistemic_color.png``    each from 0 to its 99th percentile rounded up (values above clipped)
+``NAME_legend.json``            what every file above holds: quantity, unit, encoding, invalid marker,
+                                and for each colour picture its colour map and range in px
 ==============================  ====================================================================
 
 Confidence filtering (``max_uncertainty``): pixels whose chosen uncertainty (``aleatoric``,
@@ -37,6 +39,7 @@ from __future__ import annotations
 import errno
 import glob
 import io
+import json
 import math
 import os
 import tempfile
@@ -60,7 +63,7 @@ from evidential_fusion.data.kitti_png import KITTI_DISPARITY_SCALE, encode_kitti
 from evidential_fusion.data.normalize import normalize_images
 from evidential_fusion.data.pfm import encode_pfm
 from evidential_fusion.validation import pad_spatial
-from evidential_fusion.viz import colorize_disparity, colorize_uncertainty
+from evidential_fusion.viz import ColourScale, disparity_scale, standard_deviation, uncertainty_scale
 
 from .memory import check_inference_memory
 from .progress import ProgressDisplay
@@ -447,33 +450,108 @@ def output_names(name: str, interval: float | None = None) -> dict[str, str]:
         "epistemic_pfm": f"{name}_epistemic.pfm",
         "epistemic_npy": f"{name}_epistemic.npy",
         "epistemic_color": f"{name}_epistemic_color.png",
+        "legend": f"{name}_legend.json",
     }
 
 
+_PFM = "PFM 'Pf' (one channel), float32 little-endian, (H, W); rows stored bottom first as PFM requires"
+_NPY = "NumPy .npy, float32, (H, W), top row first"
+
+
+def _colour_png(scale: ColourScale, invalid: str | None = None) -> dict[str, object]:
+    """The legend entry of an 8-bit RGB colour picture drawn on ``scale``."""
+    entry: dict[str, object] = {**scale.as_dict(), "encoding": "8-bit RGB PNG; value v has the colour of code "
+                                "round(255 * (v - vmin) / (vmax - vmin)), clipped to 0..255, in the colour map"}
+    if invalid is not None:
+        entry |= {"invalid": invalid, "invalid_rgb": [0, 0, 0]}
+    return entry
+
+
+def prediction_legend(name: str, shape: tuple[int, int], disparity: ColourScale,
+                      uncertainties: Mapping[str, ColourScale], max_uncertainty: float | None = None,
+                      uncertainty_kind: str = "variance", filtered: int = 0,
+                      interval: float | None = None) -> dict[str, object]:
+    """The ``NAME_legend.json`` content of one pair: per output file its quantity, unit, encoding and
+    invalid marker, and the colour scales (``disparity``, and ``uncertainties`` = kind → scale of the
+    standard deviation) that its pictures were drawn on.
+
+    Example:
+        >>> from evidential_fusion.viz import ColourScale
+        >>> std = ColourScale(0.0, 2.0, "inferno", "px", "aleatoric standard deviation")
+        >>> legend = prediction_legend("im0", (2, 3), ColourScale(0.0, 30.0, "magma", "px", "disparity"),
+        ...                            {"aleatoric": std, "epistemic": std})
+        >>> legend["files"]["im0_disp.png"]["scale"], legend["files"]["im0_aleatoric_color.png"]["vmax"]
+        (256.0, 2.0)
+    """
+    names = output_names(name, interval)
+    invalid = "NaN where filtered by the confidence filter or not finite"
+    files: dict[str, dict[str, object]] = {
+        names["disparity_pfm"]: {"quantity": "fused disparity", "unit": "px", "encoding": _PFM, "invalid": invalid},
+        names["disparity_png16"]: {
+            "quantity": "fused disparity", "unit": "px", "scale": KITTI_DISPARITY_SCALE,
+            "encoding": f"16-bit grey PNG (KITTI): value = round({KITTI_DISPARITY_SCALE:g} * d), "
+                        f"d = value / {KITTI_DISPARITY_SCALE:g}; d clipped to 0..{_MAX_KITTI_DISPARITY:.3f} px, a kept "
+                        "d below 1/256 px stored as 1",
+            "invalid": "value 0 (filtered or not finite)"},
+        names["disparity_color"]: _colour_png(disparity, "filtered or not finite") | {"quantity": "fused disparity"},
+    }
+    variances = {"aleatoric": "beta / (alpha - 1)", "epistemic": "beta / (gamma * (alpha - 1))"}
+    for kind, formula in variances.items():
+        quantity = f"{kind} variance {formula} of the fused NIG (not filtered)"
+        files[names[f"{kind}_pfm"]] = {"quantity": quantity, "unit": "px^2", "encoding": _PFM}
+        files[names[f"{kind}_npy"]] = {"quantity": quantity, "unit": "px^2", "encoding": _NPY}
+        entry = _colour_png(uncertainties[kind])
+        entry["quantity"] = f"{kind} standard deviation sqrt({formula}) (not filtered)"
+        files[names[f"{kind}_color"]] = entry
+    if interval is not None:
+        for side in ("low", "high"):
+            quantity = (f"{'lower' if side == 'low' else 'upper'} bound of the central {interval:g} predictive "
+                        "interval of the fused disparity (recalibrated when the model carries a calibration; not "
+                        "filtered)")
+            files[names[f"interval_{side}_pfm"]] = {"quantity": quantity, "unit": "px", "encoding": _PFM}
+            files[names[f"interval_{side}_npy"]] = {"quantity": quantity, "unit": "px", "encoding": _NPY}
+    confidence = None if max_uncertainty is None else {
+        "uncertainty": uncertainty_kind, "max_variance": float(max_uncertainty), "unit": "px^2",
+        "filtered_pixels": int(filtered)}
+    return {"pair": name, "height": int(shape[0]), "width": int(shape[1]),
+            "note": "all maps at the input images' resolution; disparities and bounds in px, variances in px^2",
+            "confidence_filter": confidence, "files": files}
+
+
 def encode_prediction(prediction: PairPrediction, name: str, max_disparity: float | None = None,
-                      interval: float | None = None) -> dict[str, bytes]:
-    """File name → bytes of every output of one pair (see the module docstring)."""
+                      interval: float | None = None, max_uncertainty: float | None = None,
+                      uncertainty_kind: str = "variance") -> dict[str, bytes]:
+    """File name → bytes of every output of one pair (see the module docstring), the legend
+    ``NAME_legend.json`` included (``max_uncertainty``/``uncertainty_kind``: the filter it states)."""
     disparity = prediction.disparity.astype(np.float32)
     keep = prediction.keep & np.isfinite(disparity)
     filtered = np.where(keep, disparity, np.float32(np.nan)).astype(np.float32)
     clipped = np.clip(np.where(keep, disparity, 0.0), 0.0, _MAX_KITTI_DISPARITY)
     names = output_names(name)
+    # the top is each map's largest kept value unless given, exactly (no rounding), as before the legend
+    disparity_colours = disparity_scale(disparity, keep, max_disparity, round_up=False)
     contents = {
         names["disparity_pfm"]: encode_pfm(filtered),
         names["disparity_png16"]: encode_png(encode_kitti_disparity(clipped, keep)),
-        names["disparity_color"]: encode_png(colorize_disparity(disparity, valid=keep, max_disparity=max_disparity)),
+        names["disparity_color"]: encode_png(disparity_colours.colorize(disparity, keep)),
     }
+    scales = {}
     for kind in ("aleatoric", "epistemic"):
         values = getattr(prediction, kind).astype(np.float32)
         contents[names[f"{kind}_pfm"]] = encode_pfm(values)
         contents[names[f"{kind}_npy"]] = encode_npy(values)
-        contents[names[f"{kind}_color"]] = encode_png(colorize_uncertainty(values))
+        std = standard_deviation(values)
+        scales[kind] = uncertainty_scale(std, quantity=f"{kind} standard deviation")
+        contents[names[f"{kind}_color"]] = encode_png(scales[kind].colorize(std))
     if interval is not None and prediction.interval is not None:
         bounds = output_names(name, interval)
         for side, values in zip(("low", "high"), prediction.interval):
             values = values.astype(np.float32)
             contents[bounds[f"interval_{side}_pfm"]] = encode_pfm(values)
             contents[bounds[f"interval_{side}_npy"]] = encode_npy(values)
+    legend = prediction_legend(name, disparity.shape, disparity_colours, scales, max_uncertainty, uncertainty_kind,
+                               int((~keep).sum()), interval if prediction.interval is not None else None)
+    contents[names["legend"]] = (json.dumps(legend, indent=2, allow_nan=False) + "\n").encode()
     return contents
 
 
@@ -809,7 +887,8 @@ def predict_files(
             keep = confidence_mask(aleatoric[index], epistemic[index], max_uncertainty, uncertainty_kind)
             bounds = None if maps.interval is None else (maps.interval[0][index], maps.interval[1][index])
             prediction = PairPrediction(disparity[index], aleatoric[index], epistemic[index], keep, bounds)
-            contents = encode_prediction(prediction, pair.name, max_disparity, interval)
+            contents = encode_prediction(prediction, pair.name, max_disparity, interval, max_uncertainty,
+                                         uncertainty_kind)
             report.files[pair.name] = write_files_atomically({out / n: c for n, c in contents.items()})
             report.model_seconds[pair.name] = seconds / len(batch)
             done += 1

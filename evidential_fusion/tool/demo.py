@@ -62,16 +62,48 @@ def demo_sample(scale: float = DEMO_SCALE, crop: tuple[int, int] | None = None) 
     return sample if crop is None else centre_crop(sample, crop)
 
 
-def demo_picture(sample: StereoSample, output: Any, min_tile_width: int = 360) -> np.ndarray:
-    """Left image, fused disparity, ground truth, error, aleatoric and epistemic maps in one panel
-    (small samples are shown enlarged, so that the titles stay readable)."""
+def demo_heading(model_name: str | None, output_label: str, epe: float | None, height: int, width: int) -> list[str]:
+    """The demo picture's title (model, shown output, its EPE, the pair and size) and its note line.
+
+    Example:
+        >>> demo_heading("elfnet_lite.synthetic", "fused (ELFNet)", 2.3456, 250, 370)[0]
+        'elfnet_lite.synthetic, fused (ELFNet) output: EPE 2.346 px on Middlebury 2014 Motorcycle at 250x370'
+    """
+    score = "" if epe is None or not math.isfinite(epe) else f": EPE {epe:.3f} px"
+    title = f"{model_name or 'model'}, {output_label} output{score} on Middlebury 2014 Motorcycle at {height}x{width}"
+    note = ("EPE over the pixels with ground truth (grey: none). Uncertainties: standard deviations in px "
+            "(square roots of the variances).")
+    return [title, note]
+
+
+def demo_picture(sample: StereoSample, output: Any, min_tile_width: int = 360, *, model_name: str | None = None,
+                 output_label: str = "fused", epe: float | None = None) -> np.ndarray:
+    """Left image, fused disparity, ground truth, error, aleatoric and epistemic maps in one panel,
+    each with its colour bar in px, under a title naming the model, the output and its ``epe`` (small
+    samples are shown enlarged, so that the titles stay readable).
+
+    Returns:
+        uint8 RGB (see :func:`~evidential_fusion.viz.uncertainty_panel`).
+
+    Example:
+        >>> from types import SimpleNamespace
+        >>> from evidential_fusion import NIG
+        >>> image, truth = np.zeros((20, 30, 3), np.uint8), np.full((20, 30), 5.0, np.float32)
+        >>> sample = StereoSample(image, image, truth, truth > 0)
+        >>> ones = torch.ones(1, 20, 30)
+        >>> output = SimpleNamespace(fused=NIG(5 * ones, ones, 2 * ones, ones))
+        >>> demo_picture(sample, output, model_name="toy", epe=0.0).shape[1]  # 3 tiles zoomed to 360 wide
+        1104
+    """
     from ..viz import uncertainty_panel
 
     fused = output.fused.float()
     zoom = max(1, math.ceil(min_tile_width / sample.width))
     left = cv2.resize(sample.left, (sample.width * zoom, sample.height * zoom), interpolation=cv2.INTER_NEAREST)
     return uncertainty_panel(left, fused.delta[0].cpu(), target=sample.disparity, valid=sample.valid,
-                             aleatoric=fused.aleatoric[0].cpu(), epistemic=fused.epistemic[0].cpu(), columns=3)
+                             aleatoric=fused.aleatoric[0].cpu(), epistemic=fused.epistemic[0].cpu(), columns=3,
+                             output_name=output_label,
+                             heading=demo_heading(model_name, output_label, epe, sample.height, sample.width))
 
 
 @dataclass
@@ -141,7 +173,10 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
         print(note)
     demo = evaluate_demo(model, sample, device, sgbm_max_disparity=MAX_DISPARITY * args.scale,
                          predictive_metrics=False)  # compute only what the table shows
-    write_files_atomically({picture_path: encode_png(demo_picture(sample, demo.output))})
+    picture = demo_picture(sample, demo.output, model_name=name or type(model).__name__,
+                           output_label=demo.result.labels["fused"],
+                           epe=demo.result.metric("fused", "epe"))
+    write_files_atomically({picture_path: encode_png(picture)})
     print(demo.result.table(DEMO_COLUMNS))
     print(f"model forward {demo.model_seconds:.1f} s, SGBM {demo.sgbm_seconds:.2f} s on {device}; picture: "
           f"{picture_path}; total {time.perf_counter() - started:.1f} s")

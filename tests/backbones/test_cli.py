@@ -176,6 +176,30 @@ def test_demo_writes_the_picture_and_prints_the_table(tiny, tmp_path, capsys):
     assert cli.main(["demo", "-o", str(tmp_path / "demo.jpg")]) == 2
 
 
+def test_demo_picture_title_names_the_model_the_output_and_its_epe(tiny, tmp_path, capsys, monkeypatch):
+    from evidential_fusion.tool import demo
+
+    def named_model(*args, **kwargs):
+        model = tiny_elfnet(0)
+        model.model_name, model.model_tag = "tiny_elfnet", "seed0"
+        return model
+
+    monkeypatch.setattr(tool_models, "load_model", named_model)
+    headings, heading = [], demo.demo_heading
+
+    def recorded_heading(*args):
+        headings.append(heading(*args))
+        return headings[-1]
+
+    monkeypatch.setattr(demo, "demo_heading", recorded_heading)
+    assert cli.main(["demo", "-o", str(tmp_path / "demo.png"), "--device", "cpu"]) == 0
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| fused (ELFNet)")]
+    epe = row.split("|")[2].strip()  # the table's EPE, as printed
+    title = headings[0][0]
+    assert title.startswith("tiny_elfnet.seed0, fused (ELFNet) output: ") and f"EPE {epe} px" in title
+    assert "250x370" in title and "grey" in headings[0][1] and "standard deviations in px" in headings[0][1]
+
+
 def test_train_runs_the_engine_and_writes_log_and_checkpoint(tiny, tmp_path, capsys):
     out = tmp_path / "run"
     assert cli.main(["train", "--dataset", "synthetic", "--num-samples", "4", "--synthetic-size", "40x80",

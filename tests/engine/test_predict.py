@@ -4,6 +4,7 @@ is written."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -279,3 +280,62 @@ def test_a_truncated_image_with_an_intact_header_stops_the_run_before_any_write(
         predict_files(pixel_model(), tmp_path / "L", tmp_path / "R", tmp_path / "out", device="cpu", log=None)
     assert len(caught.value.problems) == 1 and "b.png" in caught.value.problems[0]
     assert not (tmp_path / "out").exists()  # pair "a" was fine, but nothing is written
+
+
+def test_legend_sidecar_states_every_encoding_and_round_trips_the_scales(tmp_path):
+    import json
+
+    from evidential_fusion.viz import colorize
+
+    left, right = random_image(24, 40, 5), random_image(24, 40, 6)
+    write_rgb(tmp_path / "l.png", left)
+    write_rgb(tmp_path / "r.png", right)
+    _, aleatoric, epistemic = direct_maps(pixel_model(), left, right)
+    threshold = float(np.median(aleatoric + epistemic))
+    out = tmp_path / "out"
+    predict_files(pixel_model(), tmp_path / "l.png", tmp_path / "r.png", out, device="cpu", max_uncertainty=threshold,
+                  interval=0.9, log=None)
+    names = output_names("l", 0.9)
+    legend = json.loads((out / names["legend"]).read_text())
+    assert sorted(legend["files"]) == sorted(n for k, n in names.items() if k != "legend")  # every other file
+    assert (legend["height"], legend["width"]) == (24, 40)
+    pfm, _ = read_pfm(out / names["disparity_pfm"])
+    assert legend["confidence_filter"] == {"uncertainty": "variance", "max_variance": threshold, "unit": "px^2",
+                                           "filtered_pixels": int(np.isnan(pfm).sum())}
+    # the 16-bit PNG: value / scale is the disparity (px), 0 marks the filtered pixels
+    png16 = legend["files"][names["disparity_png16"]]
+    code = cv2.imread(str(out / names["disparity_png16"]), cv2.IMREAD_UNCHANGED)
+    assert png16["unit"] == "px" and code.dtype == np.uint16
+    kept = ~np.isnan(pfm)
+    np.testing.assert_array_equal(code[~kept], 0)
+    assert np.abs(code[kept] / png16["scale"] - pfm[kept]).max() <= 0.5 / 256 + 1e-6
+    # the colour pictures are the stated colour map over the stated range in px
+    disparity = legend["files"][names["disparity_color"]]
+    assert (disparity["unit"], disparity["colormap"], disparity["vmin"]) == ("px", "opencv magma", 0.0)
+    assert disparity["vmax"] == float(pfm[kept].max())  # each map's largest kept disparity (no --max-disparity-color)
+    np.testing.assert_array_equal(read_rgb(out / names["disparity_color"]),
+                                  colorize(pfm, disparity["vmin"], disparity["vmax"], "magma", valid=kept))
+    for kind in ("aleatoric", "epistemic"):
+        entry = legend["files"][names[f"{kind}_color"]]
+        std = np.sqrt(np.load(out / names[f"{kind}_npy"]).astype(np.float64))  # the npy holds the variance, px²
+        assert entry["unit"] == "px" and entry["quantity"].startswith(f"{kind} standard deviation sqrt(")
+        assert legend["files"][names[f"{kind}_npy"]]["unit"] == "px^2"
+        assert entry["vmax"] >= np.percentile(std, 99)
+        assert entry["clipped_above_vmax"] == bool((std > entry["vmax"]).any())
+        np.testing.assert_array_equal(read_rgb(out / names[f"{kind}_color"]),
+                                      colorize(std, entry["vmin"], entry["vmax"], entry["colormap"].split()[-1]))
+    assert legend["files"][names["interval_low_pfm"]]["unit"] == "px"
+
+
+def test_legend_states_a_given_disparity_colour_top(tmp_path):
+    import json
+
+    write_rgb(tmp_path / "l.png", random_image(16, 20, 7))
+    write_rgb(tmp_path / "r.png", random_image(16, 20, 8))
+    predict_files(pixel_model(), tmp_path / "l.png", tmp_path / "r.png", tmp_path / "out", device="cpu",
+                  max_disparity=12.0, log=None)
+    legend = json.loads((tmp_path / "out" / "l_legend.json").read_text())
+    disparity = legend["files"]["l_disp_color.png"]
+    pfm, _ = read_pfm(tmp_path / "out" / "l_disp.pfm")
+    assert disparity["vmax"] == 12.0 and disparity["clipped_above_vmax"] == bool((pfm > 12.0).any())
+    assert legend["confidence_filter"] is None
