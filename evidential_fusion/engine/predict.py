@@ -255,8 +255,11 @@ def check_output_dir(path: str | os.PathLike) -> Path:
     """Check that ``path`` is a writable folder or can be created as one (it is not created here).
 
     Raises:
-        PredictionInputError: ``path`` or one of its parents is a file, or the folder is not writable.
+        PredictionInputError: ``path`` is empty, it or one of its parents is a file, or the folder is not
+            writable.
     """
+    if not str(path).strip():  # Path("") is ".": an empty -o would write into the working folder unasked
+        raise PredictionInputError(["the output folder is empty (''); name one, e.g. -o out"])
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise PredictionInputError([f"output folder {path} exists and is not a folder"])

@@ -154,6 +154,7 @@ CASES = (
     Case("a built-in function as the model", "predict left.png right.png -o out_builtin --model os:system", 2,
          "is a built-in function", creates="out_builtin"),
     Case("a negative sample limit", "evaluate --limit -1 -o out_eval", 2, "must be >= 1"),
+    Case("an empty evaluation folder", "evaluate --output=", 2, "the output folder is empty"),
     Case("a zero scale", "evaluate --scale 0 -o out_eval", 2, "must be > 0"),
     Case("a zero demo scale", "demo --scale 0", 2, "must be > 0"),
     Case("a demo picture whose name is a folder", "demo -o picture.png", 2, "a folder of that name exists"),
