@@ -124,6 +124,16 @@ class PSMRecipe:
         """The exported model file's name."""
         return "elfnet_psm_photo.pt" if self.scene_kind == "photo" else MODEL_FILE_NAME
 
+    def command(self) -> str:
+        """The command that runs this recipe and exports it: its fields that differ from the defaults as flags."""
+        flags = [f"--{field.name.replace('_', '-')} {getattr(self, field.name)}" for field in dataclasses.fields(self)
+                 if getattr(self, field.name) != field.default]
+        return " ".join([COMMAND.removesuffix(" --export"), *flags, "--export"])
+
+    def make_target(self) -> str:
+        """The Makefile target that runs it."""
+        return "make default-model" if self.scene_kind == "photo" else "make psm-model"
+
     def head(self) -> str | None:
         """PSMNet's evidence head as :func:`~.psm.build_elfnet_psm` takes it (None: the shipped one)."""
         return self.psmnet_head or None
@@ -417,7 +427,7 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     metadata: dict[str, Any] = {
         "name": recipe.title(), "file": recipe.model_file_name(), "scene_kind": recipe.scene_kind,
         "trained_on": recipe.describe_scenes(),
-        "command": COMMAND, "recipe": dataclasses.asdict(recipe), "seed": recipe.seed, "steps": recipe.steps,
+        "command": recipe.command(), "make_target": recipe.make_target(), "recipe": dataclasses.asdict(recipe), "seed": recipe.seed, "steps": recipe.steps,
         "training_seconds": round(sum(float(r["time_s"]) for r in records), 1),
         "psmnet_weights": f"PSMNet KITTI 2015 (pretrained_model_KITTI2015.tar, sha256 {WEIGHTS_SHA256}), frozen, "
                           f"with the evidence head {recipe.psmnet_head or SHIPPED_HEAD}",
@@ -429,7 +439,7 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     model, _ = load_model_file(raw_file)  # the float16-rounded weights, as shipped
     log("fitting the post-hoc calibration")
     model.calibration, metadata["calibration"] = fit_on_synthetic_scenes(
-        model, calibration_scenes, command="part of " + COMMAND, log=log)
+        model, calibration_scenes, command="part of " + recipe.command(), log=log)
     log("scoring the held-out scenes")
     metadata["held_out"] = {"scenes": held_out_scenes.describe(), "report": held_out_report(model, held_out_scenes)}
     destination.mkdir(parents=True, exist_ok=True)
@@ -500,7 +510,7 @@ def model_card(metadata: dict[str, Any], records: list[dict[str, Any]]) -> str:
                     "textures include scikit-image's photographs (not Motorcycle)")),
         ("recipe", f"`PSMRecipe` in `backbones/elfnet/train_psm.py`: `{json.dumps(recipe)}`; ELFNet's loss preset "
                    f"`{recipe['loss_preset']}` with PSMNet as the local branch"),
-        ("command", f"`make psm-model` (= `{metadata['command']}`)"),
+        ("command", f"`{metadata.get('make_target', 'make psm-model')}` (= `{metadata['command']}`)"),
         ("training time", f"{metadata['training_seconds'] / 60:.0f} min of optimiser steps (plus one PSMNet forward "
                           "per scene, cached once)"),
         *([("second stage", _stage_row(metadata["fusion_stage"]))] if metadata.get("fusion_stage") else []),
