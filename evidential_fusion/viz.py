@@ -550,7 +550,7 @@ def uncertainty_panel(
             99th percentile, rounded up (``shared_uncertainty_scale``: the larger top for both;
             ``uncertainty_max``: that top for both), and says so on its bar.
         max_error: the error scale's top (px); larger errors are clipped to it, as its bar says.
-        output_name: which output is shown (e.g. "fused (ELFNet)"), in the prediction and error titles.
+        output_name: which output is shown (e.g. "fused (MyFusion)"), in the prediction and error titles.
         heading: the figure's title line (e.g. model and EPE), then note lines, above the tiles.
 
     Returns:

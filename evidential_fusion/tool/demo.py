@@ -66,8 +66,8 @@ def demo_heading(model_name: str | None, output_label: str, epe: float | None, h
     """The demo picture's title (model, shown output, its EPE, the pair and size) and its note line.
 
     Example:
-        >>> demo_heading("elfnet_lite.synthetic", "fused (ELFNet)", 2.3456, 250, 370)[0]
-        'elfnet_lite.synthetic, fused (ELFNet) output: EPE 2.346 px on Middlebury 2014 Motorcycle at 250x370'
+        >>> demo_heading("my_fusion.synthetic", "fused (MyFusion)", 2.3456, 250, 370)[0]
+        'my_fusion.synthetic, fused (MyFusion) output: EPE 2.346 px on Middlebury 2014 Motorcycle at 250x370'
     """
     score = "" if epe is None or not math.isfinite(epe) else f": EPE {epe:.3f} px"
     title = f"{model_name or 'model'}, {output_label} output{score} on Middlebury 2014 Motorcycle at {height}x{width}"
