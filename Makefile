@@ -12,7 +12,7 @@ STAMP  := $(VENV)/.installed
 TIMM_VENV  ?= .venv-timm
 TIMM_STAMP := $(TIMM_VENV)/.installed
 
-.PHONY: demo test test-fast test-main test-timm weights default-model psm-model lint format bench clean
+.PHONY: demo test test-fast test-main test-timm weights default-model lite-model psm-model lint format bench clean
 
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
@@ -42,11 +42,24 @@ weights: $(STAMP)
 	$(PY) -m backbones.psmnet
 	$(PY) -m evidential_fusion.data.fetch_photos
 
-# Retrain the shipped default model from scratch (ELFNet-lite on synthetic scenes, about 90 minutes
-# on 2 CPU cores) and export it to backbones/elfnet/default/. RUN is the run folder (resumable).
+# Retrain the shipped default model from scratch: ELFNet-PSM on photo-based scenes (PSMNet's evidence
+# head on photo scenes, then the attention branch and the fusion stage; about 2 hours on 2 CPU cores).
+# RUN is the run folder (resumable: run again); the model file, its card and log land in $(RUN)/export/
+# (shipped in backbones/elfnet/psm_photo/).
 RUN ?= runs/default
-default-model: weights
-	$(PY) -m backbones.elfnet.train_default --output-dir $(RUN) --export
+PHOTO_HEAD := $(RUN)/evidence_head_kitti2015_photo.pt
+$(PHOTO_HEAD): | weights
+	mkdir -p $(RUN)
+	$(PY) -m backbones.psmnet.train_head --output $@ --scene-kind photo --max-disparity 48
+default-model: weights $(PHOTO_HEAD)
+	$(PY) -m backbones.elfnet.train_psm --output-dir $(RUN)/psm --scene-kind photo --max-disparity 33 \
+		--psmnet-head $(PHOTO_HEAD) --export $(RUN)/export
+
+# Retrain the earlier default, ELFNet-lite on synthetic scenes (about 90 minutes on 2 CPU cores), and
+# export it to backbones/elfnet/default/. LITE_RUN is the run folder (resumable).
+LITE_RUN ?= runs/lite
+lite-model: weights
+	$(PY) -m backbones.elfnet.train_default --output-dir $(LITE_RUN) --export
 
 # Train ELFNet-PSM (backbones/elfnet/psm.py: PSMNet's public weights ⊕ STTR-lite on its features) by
 # its recipe, about 85 minutes on 2 CPU cores; the model file lands in $(PSM_RUN)/export/ (resumable:

@@ -1,11 +1,12 @@
 """ELFNet in a page: two registered branches, one evidential fusion, weights by name, the bundled pair.
 
-    python examples/elfnet.py                          # ELFNet-lite on Middlebury Motorcycle: the table
+    python examples/elfnet.py                          # the default model on Middlebury Motorcycle: the table
     python examples/elfnet.py demo|predict|evaluate|train ...   # the whole tool (the `elfnet` command)
 
-ELFNet is a local cost-volume branch (PCWNet) and a global transformer branch (STTR), each predicting a
-Normal-Inverse-Gamma per pixel, fused by the MoNIG ⊕ operator. Here it is assembled by hand from the two
-registered backbones, in the reduced ELFNet-lite configuration of the shipped default model.
+ELFNet is a local cost-volume branch and a global transformer branch, each predicting a
+Normal-Inverse-Gamma per pixel, fused by the MoNIG ⊕ operator. Here the shipped default, ELFNet-PSM, is
+assembled by hand from the registered backbones: PSMNet's cost volume as the local branch, STTR's
+attention on PSMNet's features as the global one, one feature trunk shared by both.
 """
 
 from __future__ import annotations
@@ -16,17 +17,19 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # also from a checkout that is not installed
 
 
-def assemble_elfnet_lite():
-    """PCWNet ⊕ STTR in ELFNet-lite's configuration, untrained."""
-    import backbones.pcwnet
-    import backbones.sttr  # noqa: F401
-    from backbones.elfnet.lite import LITE_CONFIG
+def assemble_elfnet_psm():
+    """PSMNet ⊕ STTR-lite in the default model's configuration, untrained."""
+    import backbones.psmnet  # noqa: F401  (registers the backbone)
+    from backbones.elfnet.psm import PSM_CONFIG
+    from backbones.psmnet.model import PSMNetFeatures
+    from backbones.sttr.feature_branch import FeatureSTTRBranch
     from evidential_fusion import EvidentialFusion, create_backbone
 
-    return EvidentialFusion({
-        "pcwnet": create_backbone("pcwnet", **LITE_CONFIG["pcwnet"]),  # local: cost volumes, three fused stages
-        "sttr": create_backbone("sttr", **LITE_CONFIG["sttr"]),  # global: attention along epipolar lines
-    })
+    local = create_backbone("psmnet", **PSM_CONFIG["psmnet"])  # local: a cost volume and its evidence head
+    trunk = local.psmnet.feature_extraction  # computed once per pair, read by both branches
+    attention = FeatureSTTRBranch(feature_channels=32, stride=4, pad_multiple=16, features=trunk,
+                                  **PSM_CONFIG["sttr"])  # global: attention along epipolar lines
+    return EvidentialFusion({"psmnet": local, "sttr": attention}, shared={"features": PSMNetFeatures(trunk)})
 
 
 def main() -> int:
@@ -36,13 +39,13 @@ def main() -> int:
     from evidential_fusion.data import load_sample, normalize_images
     from evidential_fusion.data.resize import rescale_sample
 
-    model = assemble_elfnet_lite()
-    trained = create_model("elfnet_lite.synthetic")  # the shipped weights, by name (with their calibration)
+    model = assemble_elfnet_psm()
+    trained = create_model("elfnet_psm.photo")  # the shipped weights, by name (with their calibration)
     model.calibration = trained.calibration
     model.load_state_dict(trained.state_dict())
     model.eval()
 
-    pair = rescale_sample(load_sample("motorcycle"), 0.5)  # 250x370, the scale the default was trained for
+    pair = rescale_sample(load_sample("motorcycle"), 0.5)  # 250x370, the demo's scale
     with torch.inference_mode():
         out = model(normalize_images(pair.left[None]), normalize_images(pair.right[None]))
 
@@ -53,8 +56,6 @@ def main() -> int:
         rows.append((name, float(epe), float(nig.aleatoric[0][valid].mean()), float(nig.epistemic[0][valid].mean())))
     print("\n".join(table(rows)))
     return 0
-
-
 #: The columns of the table: a name and its unit (variances are in px², as the model predicts them).
 COLUMNS = (("EPE", "px"), ("mean aleatoric variance", "px²"), ("mean epistemic variance", "px²"))
 

@@ -12,7 +12,7 @@ The whole user story with PSMNet and its public KITTI 2015 weights:
     python examples/wrap_psmnet.py                                  # shipped head
     python examples/wrap_psmnet.py --train --scenes 6 --epochs 3    # retrain a small head first
     python examples/wrap_psmnet.py --elfnet-checkpoint elfnet.tar   # also fuse with ELFNet by ⊕
-    python examples/wrap_psmnet.py --elfnet-checkpoint default --scale 0.5  # with the shipped default
+    python examples/wrap_psmnet.py --elfnet-checkpoint lite --scale 0.5  # with the shipped ELFNet-lite
     python examples/wrap_psmnet.py --output motorcycle_psmnet.json  # keep every number as JSON
 
 Runs on the CPU (about a minute per full-resolution forward pass) or on ``--device cuda``.
@@ -80,8 +80,9 @@ def build_model(args: argparse.Namespace) -> tuple[EvidentialFusion, dict]:
         from backbones.elfnet.cli import PROFILE
         from evidential_fusion.tool import load_model
 
-        checkpoint = None if args.elfnet_checkpoint == "default" else args.elfnet_checkpoint
-        elfnet = load_model(PROFILE, None, checkpoint)  # "default": the project's shipped ELFNet-lite
+        lite = args.elfnet_checkpoint == "lite"  # the project's shipped ELFNet-lite, by name
+        elfnet = load_model(PROFILE, "elfnet_lite.synthetic" if lite else None,
+                            None if lite else args.elfnet_checkpoint)
         branches = {"pcwnet": elfnet.pcwnet, "sttr": elfnet.sttr, "psmnet": branch}
     # The shipped head file carries a calibration of PSMNet's predictive (fitted on synthetic scenes);
     # in a larger fusion only PSMNet's own map applies. A retrained head has none.
@@ -152,9 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", type=int, default=6, help="synthetic training scenes (with --train)")
     parser.add_argument("--epochs", type=int, default=3, help="training epochs (with --train)")
     parser.add_argument("--elfnet-checkpoint", default=None,
-                        help="an ELFNet checkpoint to fuse with, or 'default' for the project's default model")
+                        help="an ELFNet checkpoint to fuse with, or 'lite' for the project's shipped ELFNet-lite")
     parser.add_argument("--scale", type=float, default=1.0,
-                        help="resize the pair first (0.5 suits the default ELFNet-lite, trained for 48 px)")
+                        help="resize the pair first (0.5 suits the shipped ELFNet-lite, trained for 48 px)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--output", type=Path, default=None, help="write all numbers to this JSON file")

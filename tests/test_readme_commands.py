@@ -24,7 +24,7 @@ LITE_TRAIN = ("--model lite --recipe elfnet_lite --dataset synthetic --num-sampl
               "--max-steps 1")
 REDUCED = {
     "python examples/wrap_psmnet.py": "--scale 0.25",
-    "python examples/wrap_psmnet.py --elfnet-checkpoint default --scale 0.5": "--scale 0.3",
+    "python examples/wrap_psmnet.py --elfnet-checkpoint lite --scale 0.5": "--scale 0.3",
     "elfnet predict left.png right.png -o out/": "",
     "elfnet predict 'left/*.png' 'right/*.png' -o out/ --max-uncertainty 4": "",
     "evidential-fusion models": "",
@@ -48,7 +48,7 @@ NOT_RUN = {
     "make test": "CI's second set-up command, which runs this test",
     "elfnet evaluate --dataset middlebury --root MiddEval3 --sgbm -o eval/": "needs the MiddEval3 dataset",
     "elfnet train --dataset sceneflow --root FlyingThings3D --output-dir runs/elfnet": "needs Scene Flow",
-    "make default-model": "90 minutes of training; tests/backbones/test_default_model.py reruns its first steps",
+    "make default-model": "2 hours of training; tests/backbones/test_default_model.py reruns its first steps",
     "make bench": "the whole benchmark set (hours); its scripts run below at a reduced size",
     "python -m venv .venv && . .venv/bin/activate": "the CPU install recipe: `make` builds .venv/ the same way",
     'pip install -c constraints-cpu.txt --extra-index-url https://download.pytorch.org/whl/cpu ".[sample]"':

@@ -83,7 +83,8 @@ def calibrate_model_file(
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The options of the calibrate command (for ``python -m backbones.elfnet.calibrate`` and a CLI
     subcommand ``elfnet calibrate`` alike)."""
-    parser.add_argument("--checkpoint", default="default", help="model file to calibrate ('default': the shipped one)")
+    parser.add_argument("--checkpoint", default="default",
+                        help="model file to calibrate ('default': the shipped ELFNet-lite, backbones/elfnet/default/)")
     parser.add_argument("--output", required=True, help="model file to write (may be the input)")
     return add_synthetic_calibration_arguments(parser, SCENES, FAMILY)
 

@@ -1,14 +1,14 @@
 """``elfnet``: the tool of :mod:`evidential_fusion.tool` with ELFNet's defaults.
 
-    elfnet demo                                        # = evidential-fusion demo --model elfnet_lite.synthetic
+    elfnet demo                                        # = evidential-fusion demo --model elfnet_psm.photo
     elfnet predict LEFT RIGHT -o OUT --checkpoint elfnet_pretrain.tar   # an official checkpoint
     elfnet evaluate --model elfnet.reference_seed0     # the untrained parity weights
     elfnet train --dataset synthetic --output-dir runs/try --max-steps 10   # the official configuration
     elfnet train --model lite ...                      # ELFNet-lite, its trunk from PSMNet's KITTI 2015 weights
 
-What differs from ``evidential-fusion``: the default model is the shipped ELFNet-lite
-(``elfnet_lite.synthetic``); ``train`` trains the official ELFNet by default and takes ``--model lite``
-for ``elfnet_lite.psmnet_trunk``; a ``--checkpoint`` given without ``--model`` is any file ELFNet
+What differs from ``evidential-fusion``: the default model is the shipped ELFNet-PSM
+(``elfnet_psm.photo``, the zoo's default too); ``train`` trains the official ELFNet by default and
+takes ``--model lite`` for ``elfnet_lite.psmnet_trunk``; a ``--checkpoint`` given without ``--model`` is any file ELFNet
 loads (an official ``.tar``/``.pth``, a model file, a checkpoint of ``elfnet train``), in whichever
 configuration it fits; ``calibrate`` re-fits an ELFNet model file in place of its own calibration.
 """
@@ -23,7 +23,7 @@ from typing import Any
 from evidential_fusion.tool import ToolProfile
 from evidential_fusion.tool import main as tool_main
 
-DEFAULT_MODEL = "elfnet_lite.synthetic"
+DEFAULT_MODEL = "elfnet_psm.photo"
 
 
 def _load_checkpoint(path: str) -> Any:

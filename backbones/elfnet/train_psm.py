@@ -427,7 +427,8 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     metadata: dict[str, Any] = {
         "name": recipe.title(), "file": recipe.model_file_name(), "scene_kind": recipe.scene_kind,
         "trained_on": recipe.describe_scenes(),
-        "command": recipe.command(), "make_target": recipe.make_target(), "recipe": dataclasses.asdict(recipe), "seed": recipe.seed, "steps": recipe.steps,
+        "command": recipe.command(), "make_target": recipe.make_target(), "recipe": dataclasses.asdict(recipe),
+        "seed": recipe.seed, "steps": recipe.steps,
         "training_seconds": round(sum(float(r["time_s"]) for r in records), 1),
         "psmnet_weights": f"PSMNet KITTI 2015 (pretrained_model_KITTI2015.tar, sha256 {WEIGHTS_SHA256}), frozen, "
                           f"with the evidence head {recipe.psmnet_head or SHIPPED_HEAD}",

@@ -1,9 +1,10 @@
 """ELFNet's entries in the model zoo: ``elfnet`` (the official configuration), ``elfnet_lite`` and
-``elfnet_psm`` (PSMNet ⊕ STTR-lite on PSMNet's features; no weight set: train one with
-``backbones/elfnet/train_psm.py`` and pass its file).
+``elfnet_psm`` (PSMNet ⊕ STTR-lite on PSMNet's features; weight set ``photo``, trained on photo-based
+scenes by ``backbones/elfnet/train_psm.py``).
 
     from evidential_fusion import create_model
-    model = create_model("elfnet_lite.synthetic")                          # the shipped default
+    model = create_model("elfnet_psm.photo")                               # the shipped default
+    model = create_model("elfnet_lite.synthetic")                          # the earlier default
     model = create_model("elfnet.reference_seed0")                         # untrained parity weights
     model = create_model("elfnet", checkpoint_path="elfnet_pretrain.tar")  # an official checkpoint
 
@@ -14,6 +15,7 @@ it on first use).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from evidential_fusion.compose import EvidentialFusion
@@ -23,6 +25,9 @@ from .lite import LITE_CONFIG
 from .model import build_elfnet
 from .pretrained import DEFAULT_MODEL, load_any, load_model
 from .reference_weights import make_reference_state_dict
+
+#: ELFNet-PSM trained on photo-based scenes (``make psm-photo-model``), shipped with its card and log.
+PSM_PHOTO_MODEL = Path(__file__).with_name("psm_photo") / "elfnet_psm_photo.pt"
 
 PROJECT_LICENCE = "MIT (this project)"
 
@@ -76,6 +81,13 @@ def _load_psmnet_trunk(model: EvidentialFusion) -> None:
     load_psmnet_trunk(model, fetch_kitti2015_weights())
 
 
+def _load_psm_photo(model: EvidentialFusion) -> EvidentialFusion:
+    """The shipped ELFNet-PSM trained on photo scenes, with its calibration."""
+    from evidential_fusion.model_file import load_model_file
+
+    return load_model_file(PSM_PHOTO_MODEL)[0]
+
+
 def _load_default(model: EvidentialFusion) -> EvidentialFusion:
     """The shipped file, as it is (with whatever it carries beyond the weights)."""
     return load_model(DEFAULT_MODEL)[0]
@@ -102,4 +114,9 @@ register_weights("elfnet_lite", WeightSet(
     "`make default-model`", load=_load_psmnet_trunk))
 register_model("elfnet_psm", build_elfnet_psm_model,
                description="ELFNet-PSM: PSMNet (public KITTI 2015 weights) ⊕ STTR-lite on PSMNet's features")
-set_default_model("elfnet_lite.synthetic")
+register_weights("elfnet_psm", WeightSet(
+    "photo", source=f"file shipped in the package: backbones/elfnet/psm_photo/{PSM_PHOTO_MODEL.name}", kind="file",
+    licence=f"{PROJECT_LICENCE}; its frozen local branch is PSMNet's KITTI 2015 release (MIT)",
+    trained_on="800 photo-based scenes of the training photographs (docs/photo_scenes.md), PSMNet frozen with "
+    "its public KITTI 2015 weights; see backbones/elfnet/psm_photo/MODEL_CARD.md", load=_load_psm_photo))
+set_default_model("elfnet_psm.photo")

@@ -176,9 +176,10 @@ CASES = (
          2, "has a valid ground-truth pixel", creates="out_nan_gt/metrics.json"),
     Case("a crop larger than the image", "evaluate --crop 1000x1000 -o out_big_crop --no-plots", 2,
          "is larger than the image", creates="out_big_crop"),
-    Case("a 20×20 crop (below STTR's 121×121)", "evaluate --crop 20x20 -o out_crop --no-plots", 0,
+    Case("a 20×20 crop (below STTR's 121×121)",
+         "evaluate --crop 20x20 -o out_crop --no-plots --model elfnet_lite.synthetic", 0,
          "padded (edge replication) and the outputs cropped back"),
-    Case("a 1-pixel-wide pair", "predict thin_left.png thin_right.png -o out_thin", 0,
+    Case("a 1-pixel-wide pair", "predict thin_left.png thin_right.png -o out_thin --model elfnet_lite.synthetic", 0,
          "padded (edge replication) and the outputs cropped back"),
 )
 

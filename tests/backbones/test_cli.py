@@ -77,7 +77,7 @@ def test_predict_on_the_motorcycle_pair_writes_every_file(tiny, motorcycle_pair,
     left, right = motorcycle_pair
     assert cli.main(["predict", str(left), str(right), "-o", str(tmp_path / "out"), "--device", "cpu"]) == 0
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(output_names("im0").values())
-    assert tiny == [("elfnet_lite.synthetic", None)]  # no --model, no --checkpoint: the shipped default model
+    assert tiny == [("elfnet_psm.photo", None)]  # no --model, no --checkpoint: the shipped default model
     out = capsys.readouterr().out
     assert "[1/1] im0: 500x741" in out and "predicted 1 pair(s) on cpu" in out
 

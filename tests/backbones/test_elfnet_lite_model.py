@@ -1,12 +1,7 @@
-"""The shipped default model: what it records, the demo's numbers against the README (they are
-computed now, from the checkpoint), its uncertainty on Motorcycle, and the reproducibility of its
-training recipe."""
+"""The shipped ELFNet-lite (``elfnet_lite.synthetic``, the earlier default): what it records, its
+uncertainty and calibration on Motorcycle, and the reproducibility of its training recipe."""
 
 from __future__ import annotations
-
-import math
-import re
-from pathlib import Path
 
 import pytest
 import torch
@@ -15,25 +10,6 @@ from backbones.elfnet import train_default
 from backbones.elfnet.lite import LITE_CONFIG
 from backbones.elfnet.pretrained import DEFAULT_DIR, DEFAULT_MODEL, load_model, read_model_file
 from evidential_fusion.tool import demo
-
-REPO = Path(__file__).resolve().parents[2]
-TABLE_START, TABLE_END = "<!-- demo-table:start -->", "<!-- demo-table:end -->"
-# How far a number may move between machines (float32 kernels differ slightly across CPUs).
-TOLERANCE = {"EPE (px)": 0.01, "D1-1px (%)": 0.1, "D1-3px (%)": 0.1}
-DEFAULT_TOLERANCE = 0.01
-
-
-def readme_demo_table() -> dict[str, dict[str, float | None]]:
-    """The demo table of README.md, as {row label: {column header: value or None for —}}."""
-    text = (REPO / "README.md").read_text(encoding="utf-8")
-    block = text[text.index(TABLE_START) + len(TABLE_START) : text.index(TABLE_END)]
-    lines = [line.strip() for line in block.splitlines() if line.strip().startswith("|")]
-    headers = [cell.strip() for cell in lines[0].strip("|").split("|")]
-    table = {}
-    for line in lines[2:]:
-        cells = [cell.strip() for cell in line.strip("|").split("|")]
-        table[cells[0]] = {h: (None if c == "—" else float(c)) for h, c in zip(headers[1:], cells[1:])}
-    return table
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +23,7 @@ def pooled(run, name: str) -> dict[str, float]:
     return run.result.summary[name]["pooled"]
 
 
-def test_default_model_is_small_and_records_how_it_was_made():
+def test_the_lite_model_file_is_small_and_records_how_it_was_made():
     assert DEFAULT_MODEL.stat().st_size < 25 * 2**20
     payload = read_model_file(DEFAULT_MODEL)
     assert payload["config"] == LITE_CONFIG
@@ -57,22 +33,6 @@ def test_default_model_is_small_and_records_how_it_was_made():
     log = train_default.read_log(DEFAULT_DIR / train_default.LOG_NAME)
     assert [record["step"] for record in log] == list(range(1, metadata["steps"] + 1))
     assert metadata["train_arguments"] == train_default.train_arguments("RUN")
-
-
-@pytest.mark.slow  # 14 s: the demo's run of the default model (shared fixture)
-def test_demo_numbers_are_the_ones_the_readme_shows(demo_run):
-    claimed = readme_demo_table()
-    computed = {demo_run.result.labels[name]: name for name in demo_run.result.summary}
-    assert set(claimed) == set(computed)
-    for label, row in claimed.items():
-        values = pooled(demo_run, computed[label])
-        for column in demo.DEMO_COLUMNS:
-            shown, value = row[column.header], values.get(column.key)
-            if shown is None:
-                assert value is None or not math.isfinite(value), (label, column.header)
-                continue
-            tolerance = TOLERANCE.get(column.header, DEFAULT_TOLERANCE)
-            assert abs(value * column.factor - shown) <= tolerance, (label, column.header, value * column.factor)
 
 
 @pytest.mark.slow  # the demo's run (shared fixture)
@@ -103,25 +63,6 @@ def test_recipe_reproduces_the_logged_loss_curve(tmp_path):
         tolerance = 1e-5 if mine["step"] == 1 else 1e-2
         for key in ("loss", "l1_pcw", "l1", "l1_combine", "epe_combine"):
             assert mine[key] == pytest.approx(theirs[key], rel=tolerance), (mine["step"], key)
-
-
-def test_readme_table_is_delimited_once():
-    text = (REPO / "README.md").read_text(encoding="utf-8")
-    assert text.count(TABLE_START) == text.count(TABLE_END) == 1
-    assert re.search(r"\| fused \(ELFNet\)", text)
-
-
-@pytest.mark.slow  # 12 s: the example in a subprocess
-def test_the_example_assembles_elfnet_by_hand_and_gets_the_demo_numbers():
-    import subprocess
-    import sys
-
-    done = subprocess.run([sys.executable, str(REPO / "examples" / "elfnet.py")], capture_output=True, text=True,
-                          timeout=300, check=True)
-    rows = {line.split()[0]: float(line.split()[1]) for line in done.stdout.splitlines()[1:]}
-    table = readme_demo_table()
-    for name, label in (("pcwnet", "local (pcwnet)"), ("sttr", "global (sttr)"), ("fused", "fused (ELFNet)")):
-        assert abs(rows[name] - table[label]["EPE (px)"]) <= TOLERANCE["EPE (px)"], name
 
 
 @pytest.mark.slow  # the demo's run (shared fixture)

@@ -21,15 +21,15 @@ def _same_state(a: torch.nn.Module, b: torch.nn.Module) -> None:
 
 def test_weight_sets_are_listed_with_source_and_licence():
     names = list_models(pretrained=True)
-    assert {"elfnet_lite.synthetic", "psmnet.kitti2015", "elfnet.reference_seed0"} <= set(names)
+    assert {"elfnet_psm.photo", "elfnet_lite.synthetic", "psmnet.kitti2015", "elfnet.reference_seed0"} <= set(names)
     rows = {row["name"]: row for row in describe_weights()}
     assert rows["psmnet.kitti2015"]["kind"] == "download" and "sha256" in rows["psmnet.kitti2015"]["source"]
-    assert rows["elfnet_lite.synthetic"]["kind"] == "file"
+    assert rows["elfnet_lite.synthetic"]["kind"] == rows["elfnet_psm.photo"]["kind"] == "file"
     assert all(row["licence"] and row["trained_on"] and row["source"] for row in rows.values())
     assert {"elfnet", "elfnet_lite", "psmnet", "pcwnet", "sttr"} <= set(list_models())
 
 
-def test_the_default_by_name_reproduces_the_demo_exactly():
+def test_the_lite_model_by_name_is_its_shipped_file_and_reproduces_its_demo_exactly():
     by_name = create_model("elfnet_lite.synthetic").eval()
     shipped, _ = load_model(DEFAULT_MODEL)
     _same_state(by_name, shipped)
@@ -54,7 +54,7 @@ def test_the_models_command_lists_every_weight_set_with_source_and_licence(capsy
 
     assert tool(["models"]) == 0
     text = capsys.readouterr().out
-    assert "elfnet_lite.synthetic  (default)" in text and "psmnet.kitti2015\n" in text
+    assert "elfnet_psm.photo  (default)" in text and "psmnet.kitti2015\n" in text
     assert "without weight sets" in text and "pcwnet" in text.rsplit("without weight sets", 1)[1]
     assert tool(["models", "psmnet*", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
