@@ -55,6 +55,14 @@ def random_image(height, width, seed):
     return np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
 
 
+def write_random_pair(folder, seed):
+    """Random 24×40 images written as ``folder``/l.png and r.png (seeds ``seed``, ``seed`` + 1); returns them."""
+    left, right = random_image(24, 40, seed), random_image(24, 40, seed + 1)
+    write_rgb(folder / "l.png", left)
+    write_rgb(folder / "r.png", right)
+    return left, right
+
+
 @pytest.fixture
 def motorcycle_files(motorcycle_png_pair):
     return motorcycle_png_pair
@@ -86,9 +94,7 @@ def test_motorcycle_pair_writes_every_promised_file_with_the_model_values(motorc
 
 
 def test_confidence_filter_marks_uncertain_pixels_invalid(tmp_path):
-    left, right = random_image(24, 40, 0), random_image(24, 40, 1)
-    write_rgb(tmp_path / "l.png", left)
-    write_rgb(tmp_path / "r.png", right)
+    left, right = write_random_pair(tmp_path, 0)
     disparity, aleatoric, epistemic = direct_maps(pixel_model(), left, right)
     threshold = float(np.median(aleatoric + epistemic))
     predict_files(pixel_model(), tmp_path / "l.png", tmp_path / "r.png", tmp_path / "out", device="cpu",
@@ -287,9 +293,7 @@ def test_legend_sidecar_states_every_encoding_and_round_trips_the_scales(tmp_pat
 
     from evidential_fusion.viz import colorize
 
-    left, right = random_image(24, 40, 5), random_image(24, 40, 6)
-    write_rgb(tmp_path / "l.png", left)
-    write_rgb(tmp_path / "r.png", right)
+    left, right = write_random_pair(tmp_path, 5)
     _, aleatoric, epistemic = direct_maps(pixel_model(), left, right)
     threshold = float(np.median(aleatoric + epistemic))
     out = tmp_path / "out"
