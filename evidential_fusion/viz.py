@@ -196,6 +196,12 @@ def _finite(values: np.ndarray, valid: Any = None) -> np.ndarray:
     return values[keep]
 
 
+def _scale_top(top: float, round_up: bool) -> float:
+    """The top of a scale whose largest shown value is ``top``: rounded up by :func:`nice_ceil`, or exactly
+    (1 where ``top`` is not > 0)."""
+    return nice_ceil(top) if round_up else (top if top > 0 else 1.0)
+
+
 def disparity_scale(disparity: Any, valid: Any = None, max_disparity: float | None = None,
                     colormap: str = "magma", round_up: bool = True, also: Sequence[Any] = ()) -> ColourScale:
     """The 0–``max_disparity`` px scale of one or more disparity maps (H, W): by default the largest
@@ -209,8 +215,7 @@ def disparity_scale(disparity: Any, valid: Any = None, max_disparity: float | No
     """
     values = _finite(_as_map(disparity, "disparity").astype(np.float64), valid)
     if max_disparity is None:
-        top = float(values.max()) if values.size else 1.0
-        max_disparity = nice_ceil(top) if round_up else (top if top > 0 else 1.0)
+        max_disparity = _scale_top(float(values.max()) if values.size else 1.0, round_up)
     others = [_finite(_as_map(m, "disparity").astype(np.float64)) for m in also]
     clipped = any(bool((v > max_disparity).any()) for v in [values, *others])
     return ColourScale(0.0, float(max_disparity), colormap, "px", "disparity", clipped)
@@ -230,8 +235,7 @@ def uncertainty_scale(std: Any, valid: Any = None, vmax: float | None = None, pe
     """
     values = _finite(_as_map(std, "std").astype(np.float64), valid)
     if vmax is None:
-        top = float(np.percentile(values, percentile)) if values.size else 1.0
-        vmax = nice_ceil(top) if round_up else (top if top > 0 else 1.0)
+        vmax = _scale_top(float(np.percentile(values, percentile)) if values.size else 1.0, round_up)
     return ColourScale(0.0, float(vmax), colormap, "px", quantity, bool((values > vmax).any()))
 
 

@@ -362,15 +362,16 @@ def run_fusion_stage(output_dir: str | os.PathLike, model: EvidentialFusion, rec
         load_evidence_heads(model, state["heads"])
         return state["record"]
     started = time.time()
+    photo_scenes = dataclasses.replace(PHOTO_FUSION_STAGE, num_scenes=stage.scenes)
     if recipe.scene_kind == "photo":
-        dataset = dataclasses.replace(PHOTO_FUSION_STAGE, num_scenes=stage.scenes).dataset()
+        dataset = photo_scenes.dataset()
         scenes = cache_fusion_scenes(model.eval(), lambda index, _: dataset[index], stage, None, log)
     else:
         scenes = cache_fusion_scenes(model.eval(), recipe.scene, stage, photometric_augmentation(), log)
     cache_seconds = time.time() - started
     record = fusion_stage_record(stage, train_fusion_stage(model, scenes, stage, log), cache_seconds)
     if recipe.scene_kind == "photo":
-        record["scenes"] = dataclasses.replace(PHOTO_FUSION_STAGE, num_scenes=stage.scenes).describe()
+        record["scenes"] = photo_scenes.describe()
     save_atomic({"heads": evidence_head_state(model), "record": record}, path)
     return record
 

@@ -111,16 +111,21 @@ def cgroup_free_bytes(v2: Path = CGROUP_V2, v1: Path = CGROUP_V1) -> int | None:
     return None
 
 
-def _address_space_in_use() -> int | None:
-    """This process's virtual size (VmSize of /proc/self/status), in bytes."""
+def _proc_kib_field(path: str, field: str) -> int | None:
+    """The ``field:  N kB`` line of a /proc file, in bytes; None where the file or the line is missing."""
     try:
-        with open("/proc/self/status") as stream:
+        with open(path) as stream:
             for line in stream:
-                if line.startswith("VmSize:"):
+                if line.startswith(f"{field}:"):
                     return int(line.split()[1]) * 1024
     except (OSError, ValueError, IndexError):
         pass
     return None
+
+
+def _address_space_in_use() -> int | None:
+    """This process's virtual size (VmSize of /proc/self/status), in bytes."""
+    return _proc_kib_field("/proc/self/status", "VmSize")
 
 
 def address_space_room(limit: Callable[[], int | None] | None = None,
@@ -150,13 +155,9 @@ def _rlimit_as() -> int | None:
 
 def _mem_available() -> int | None:
     """The kernel's MemAvailable (else the free physical pages), in bytes."""
-    try:
-        with open("/proc/meminfo") as stream:
-            for line in stream:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
+    available = _proc_kib_field("/proc/meminfo", "MemAvailable")
+    if available is not None:
+        return available
     if hasattr(os, "sysconf"):
         try:
             return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
