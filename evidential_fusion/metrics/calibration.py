@@ -9,8 +9,10 @@ St(δ, β(1+γ)/(γα), 2α), evaluated in float64):
 * **Coverage error** (mean absolute coverage error): mean over the levels of |coverage(p) − p|, a
   fraction (× 100: percentage points). 0 for calibrated intervals at every level.
 * **Width** (sharpness) at p: the interval's length, 2·scale·t⁻¹_{2α}((1 + p)/2), in px, averaged
-  over the scored pixels. The Student-t quantile is scipy's ``stdtrit`` per pixel
-  (:func:`~evidential_fusion.nig.standard_t_icdf`), each lower-tail probability computed once.
+  over the scored pixels. :func:`interval_width` takes the Student-t quantile from scipy's ``stdtrit``
+  per pixel (:func:`~evidential_fusion.nig.standard_t_icdf`); :class:`IntervalCalibration`, which
+  needs every bound of every level at every pixel, from a cached table in 1/ν interpolated per pixel
+  (:mod:`evidential_fusion.metrics.t_quantile_table`, relative error below 1e-6).
 * **NLL**: mean −log p(y) of the Student-t predictive (nats).
 * **Recalibrated predictives.** Every function and :class:`IntervalCalibration` take an optional
   ``recalibration``: a monotone map R of PIT values (e.g.
@@ -32,6 +34,7 @@ import torch
 from torch import Tensor
 
 from evidential_fusion.metrics.inputs import ArrayLike
+from evidential_fusion.metrics.t_quantile_table import tabulated_t_quantiles
 from evidential_fusion.metrics.uncertainty import NIGLike, _check_levels, _select
 from evidential_fusion.nig import NIG, standard_t_icdf
 
@@ -180,7 +183,7 @@ class IntervalCalibration:
         distance = (2 * u - 1).abs().cpu()
         covered = (distance[:, None] <= levels[None, :]).double()
         bounds = [q for level in self.levels for q in _interval_probabilities(level, recalibration)]
-        quantiles = _quantiles(bounds, predictive.dof)
+        quantiles = tabulated_t_quantiles(bounds, predictive.dof)  # one stdtrit per pixel and bound costs ~20×
         width = torch.stack([high - low for low, high in zip(quantiles[0::2], quantiles[1::2])], dim=1)
         width = (predictive.scale[:, None] * width).cpu()
         nll = nll.cpu()

@@ -17,6 +17,7 @@ from evidential_fusion.metrics.calibration import (
     interval_width,
     standard_t_quantile,
 )
+from evidential_fusion.metrics.t_quantile_table import RELATIVE_ERROR_BOUND
 
 
 def random_case(shape, seed):
@@ -97,7 +98,8 @@ def test_streaming_metric_pools_and_averages_per_image():
     widths = np.stack([np.subtract(*dist.interval(p)[::-1]) for p in levels], axis=-1)
     nll = -dist.logpdf(target.numpy())
     np.testing.assert_allclose(out["coverage_pooled"], covered[keep].mean(0))
-    np.testing.assert_allclose(out["width_pooled"], widths[keep].mean(0), rtol=1e-10)
+    # the widths come from the tabulated quantile (metrics/t_quantile_table.py): within its bound
+    np.testing.assert_allclose(out["width_pooled"], widths[keep].mean(0), rtol=RELATIVE_ERROR_BOUND)
     assert out["nll_pooled"] == pytest.approx(nll[keep].mean())
     assert out["coverage_error_pooled"] == pytest.approx(np.abs(covered[keep].mean(0) - levels).mean())
     per_image = [covered[b][keep[b]].mean(0) for b in range(2)]
