@@ -35,7 +35,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from .nig import NIG
+from .nig import NIG, broadcast_shape
 
 
 def _as_weight(index: int, weight: float | Tensor, like: Tensor) -> Tensor:
@@ -67,7 +67,7 @@ def _check_shapes(nigs: Sequence[NIG], masks: Sequence[Tensor | None] | None,
         shapes += [(f"{kind} of source {i}", tuple(v.shape)) for i, v in enumerate(values or ())
                    if isinstance(v, Tensor)]
     try:
-        torch.broadcast_shapes(*(shape for _, shape in shapes))
+        broadcast_shape(*(shape for _, shape in shapes))
     except RuntimeError:
         listed = ", ".join(f"{name} {shape}" for name, shape in shapes)
         raise ValueError(f"MoNIG's inputs do not broadcast to one shape: {listed}; give sources (and masks, "

@@ -241,7 +241,7 @@ class NIG(Distribution):
             if not torch.is_floating_point(value):
                 raise NIGValidationError(f"NIG field {name} must be a floating tensor, got {value.dtype}")
         try:
-            return torch.broadcast_shapes(*(f.shape for f in self.as_tuple()))
+            return broadcast_shape(*(f.shape for f in self.as_tuple()))
         except RuntimeError:
             shapes = ", ".join(f"{n}={tuple(f.shape)}" for n, f in zip(FIELDS, self.as_tuple()))
             raise NIGValidationError(f"NIG fields do not broadcast to one shape ({shapes})") from None
@@ -520,7 +520,7 @@ class StudentTPredictive(_TorchStudentT):
     def icdf(self, value: Tensor | float) -> Tensor:
         """Quantile function: the y with P(Y ≤ y) = value (scipy's stdtrit, float64, no gradient); shape
         S, loc's dtype. ``value`` must lie in [0, 1] (ValueError otherwise); 0 and 1 give −inf and +inf."""
-        shape = torch.broadcast_shapes(self.loc.shape, torch.as_tensor(value).shape)
+        shape = broadcast_shape(self.loc.shape, torch.as_tensor(value).shape)
         p = torch.as_tensor(value, dtype=torch.float64, device=self.loc.device).expand(shape)
         z = standard_t_icdf(p, self.df.expand(shape))
         return (self.loc + self.scale * z.to(self.loc.dtype)).to(self.loc.dtype)
@@ -605,6 +605,23 @@ class UncertaintyDecomposition(nn.Module):
         return uncertainty_decomposition(nig)
 
 
+
+def broadcast_shape(*shapes: Sequence[int]) -> torch.Size:
+    """The shape that ``shapes`` broadcast to, as ``torch.broadcast_shapes`` (RuntimeError when they do
+    not), by NumPy's rule in eager mode: torch's first call imports its symbolic-shape machinery (sympy),
+    about 0.6 s of a process's first forward; under ``torch.compile`` it is torch's own.
+
+    Example:
+        >>> broadcast_shape((2, 1, 4), (3, 1))
+        torch.Size([2, 3, 4])
+    """
+    if torch.compiler.is_compiling():
+        return torch.broadcast_shapes(*shapes)
+    try:
+        return torch.Size(np.broadcast_shapes(*(tuple(shape) for shape in shapes)))
+    except ValueError as err:
+        raise RuntimeError(str(err)) from None
+
 # --------------------------------------------------------------------------- special functions (scipy)
 def _float64_numpy(t: Tensor) -> np.ndarray:
     """``t`` as a float64 NumPy array on the CPU, outside autograd (scipy evaluates it)."""
@@ -634,7 +651,7 @@ def standard_t_cdf(z: Tensor, dof: Tensor) -> Tensor:
     from scipy.special import stdtr
 
     z = torch.as_tensor(z)
-    shape = torch.broadcast_shapes(z.shape, torch.as_tensor(dof).shape)
+    shape = broadcast_shape(z.shape, torch.as_tensor(dof).shape)
     cdf = np.asarray(stdtr(_float64_numpy(torch.as_tensor(dof)), _float64_numpy(z)), dtype=np.float64)
     return torch.from_numpy(cdf.reshape(shape)).to(z.device)
 
@@ -657,7 +674,7 @@ def standard_t_icdf(p: Tensor, dof: Tensor) -> Tensor:
 
     p = torch.as_tensor(p)
     dof = torch.as_tensor(dof)
-    shape = torch.broadcast_shapes(p.shape, dof.shape)
+    shape = broadcast_shape(p.shape, dof.shape)
     _check_probabilities(p)  # before broadcasting: a scalar p is checked once, not once per pixel
     p64, dof64 = _float64_numpy(p), _float64_numpy(dof)
     lower = np.minimum(p64, 1 - p64)  # exact for p in [½, 1]
