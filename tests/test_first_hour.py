@@ -281,3 +281,19 @@ def test_the_slow_marker_is_registered_and_deselects_the_slow_tests():
     assert "tests/engine/test_distributed.py::test_detect_launch_reads_torchrun_environment" in collected
     assert not any("test_torchrun_two_gloo" in line for line in collected), collected
     assert "(1 deselected)" in done.stdout
+
+
+def test_one_cache_variable_moves_every_cache_folder(tmp_path, monkeypatch):
+    from backbones.common.native import build as native_build
+    from backbones.psmnet import weights
+    from evidential_fusion.cache import CACHE_VARIABLE
+    from evidential_fusion.data import photos
+
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "cache"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    folders = {"psmnet": weights.default_cache_dir(), "photos": photos.cache_dir(), "native": native_build.cache_dir()}
+    assert folders == {name: tmp_path / "cache" / name for name in folders}
+    assert weights.CACHE_ENV == photos.CACHE_ENV == CACHE_VARIABLE  # what their error messages name
+    monkeypatch.delenv(CACHE_VARIABLE)
+    monkeypatch.setenv("XDG_CACHE_HOME", "")  # empty is unset, as the XDG specification says
+    assert native_build.cache_dir() == Path.home() / ".cache" / "evidential_fusion" / "native"

@@ -36,10 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cache import CACHE_VARIABLE
+from ..cache import cache_dir as project_cache_dir
 from ..integrity import sha256_of
 from .image_io import read_rgb
 
-CACHE_ENV = "EVIDENTIAL_FUSION_CACHE"
+CACHE_ENV = CACHE_VARIABLE
 
 
 class PhotosUnavailableError(RuntimeError):
@@ -109,11 +111,8 @@ class Photo:
 
 
 def cache_dir() -> Path:
-    """``$EVIDENTIAL_FUSION_CACHE/photos``, else ``$XDG_CACHE_HOME`` (or ``~/.cache``)/evidential_fusion/photos."""
-    root = os.environ.get(CACHE_ENV)
-    default = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "evidential_fusion"
-    base = Path(root) if root else default
-    return base.expanduser() / "photos"
+    """``photos/`` in the project's cache folder (:func:`evidential_fusion.cache.cache_root`)."""
+    return project_cache_dir("photos")
 
 
 def _write_atomic(data: bytes, destination: Path) -> None:

@@ -280,8 +280,8 @@ def test_command_line_check_reports_a_missing_cache(tmp_path, capsys):
 
 
 def test_cache_folder_follows_the_environment(tmp_path, monkeypatch):
-    monkeypatch.setenv(weights.CACHE_ENV, str(tmp_path / "psm"))
-    assert weights.default_cache_dir() == tmp_path / "psm"
+    monkeypatch.setenv(weights.CACHE_ENV, str(tmp_path / "cache"))
+    assert weights.default_cache_dir() == tmp_path / "cache" / "psmnet"
     monkeypatch.delenv(weights.CACHE_ENV)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert weights.default_cache_dir() == tmp_path / "evidential_fusion" / "psmnet"

@@ -25,6 +25,7 @@ import tempfile
 from functools import cache
 from pathlib import Path
 
+from evidential_fusion.cache import cache_dir as project_cache_dir
 from evidential_fusion.checkpoint import remove_stale_temporaries
 
 SOURCE = Path(__file__).with_name("kernels.c")
@@ -35,9 +36,8 @@ _BUILD_TEMPORARY = re.compile(r"^\.kernels-[a-z0-9_]{8}\.so$")
 
 
 def cache_dir() -> Path:
-    root = os.environ.get("EVIDENTIAL_FUSION_CACHE")
-    base = Path(root) if root else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "evidential_fusion"
-    return base / "native"
+    """``native/`` in the project's cache folder (:func:`evidential_fusion.cache.cache_root`)."""
+    return project_cache_dir("native")
 
 
 def _compiler() -> str | None:
