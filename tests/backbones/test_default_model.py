@@ -153,3 +153,21 @@ def test_the_photo_recipe_reproduces_the_recorded_curve(tmp_path):
     for mine, theirs in zip(rerun, recorded, strict=True):
         for key in ("loss", "epe_local", "epe_global", "epe_fused"):
             assert mine[key] == pytest.approx(theirs[key], rel=1e-3, abs=1e-3), (mine["step"], key)
+
+
+CALIBRATION_ROWS = {"fused": "fused", "PSMNet's head": "psmnet", "STTR-lite": "sttr"}
+
+
+@pytest.mark.slow  # the demo's run (shared fixture)
+def test_the_readme_calibration_rows_for_motorcycle_are_what_the_file_gives(demo_run):
+    # README, "Calibrated uncertainty": raw → calibrated coverage error, 90 % coverage and NLL on Motorcycle
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    rows = re.findall(r"^\| (fused|PSMNet's head|STTR-lite) \| Motorcycle 250×370 \| (.+) → (.+) \| (.+) → (.+) \| "
+                      r"(.+) → (.+) \|$", text, flags=re.MULTILINE)
+    assert sorted(row[0] for row in rows) == sorted(CALIBRATION_ROWS)
+    for label, *shown in rows:
+        values = pooled(demo_run, CALIBRATION_ROWS[label])
+        computed = [100 * values["raw/coverage_error"], 100 * values["coverage_error"],
+                    100 * values["raw/coverage_0.9"], 100 * values["coverage_0.9"], values["raw/nll"], values["nll"]]
+        for number, value, tolerance in zip(map(float, shown), computed, (0.1, 0.1, 0.1, 0.1, 0.002, 0.002)):
+            assert abs(number - value) <= tolerance, (label, number, value)
