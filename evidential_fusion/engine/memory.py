@@ -7,10 +7,12 @@ The estimate has two parts:
   the sizes the model really sees (raised to its ``min_input_size``) and ``bytes_per_pixel`` is what the
   model declares in ``inference_bytes_per_pixel`` (a composition adds up its branches'; the numbers come
   from ``benchmarks/memory_per_pixel.py``), or :data:`DEFAULT_BYTES_PER_PIXEL` for one that declares none;
-* the host's, for inputs read from files and outputs written at the input's size H × W (``predict``):
-  one image decoded at full size (:data:`DECODE_BYTES_PER_PIXEL`) beside its file, the batch's maps at
-  H × W (:data:`MAP_BYTES_PER_PIXEL`) and one pair's encoded outputs (:data:`ENCODE_BYTES_PER_PIXEL`).
-  These do not shrink with ``--scale``, so a scale is suggested only where one fits.
+* the host's, for inputs read from files (``predict``): one image decoded at its full size H × W
+  (:data:`DECODE_BYTES_PER_PIXEL`) beside its file, the batch's maps (:data:`MAP_BYTES_PER_PIXEL`) and one
+  pair's encoded outputs (:data:`ENCODE_BYTES_PER_PIXEL`) at the size they are written: H × W for outputs
+  at the input's size, which do not shrink with ``--scale``, or the size the model runs at for outputs
+  written there (``--output-size processed``). A scale is suggested only where one fits, with the option
+  that writes the outputs at the processed size where only that makes one fit.
 
 What may still be taken on the CPU is the least of the kernel's MemAvailable, the room under the
 cgroup's memory limit (v2 ``memory.max`` or v1 ``memory.limit_in_bytes``) and the room under the address
@@ -36,7 +38,7 @@ from torch import nn
 
 DEFAULT_BYTES_PER_PIXEL = 16_384  # for a model that declares nothing: above every model measured here
 IMAGE_BYTES_PER_PIXEL = 2 * (3 + 3 * 4)  # two decoded uint8 RGB images and their float32 copies
-DECODE_BYTES_PER_PIXEL = 2 * 3  # one uint8 RGB image at full size and its colour-converted copy
+DECODE_BYTES_PER_PIXEL = 2 * 3  # one uint8 RGB image at full size and its RGB copy; bounds a reduced decode too
 MAP_BYTES_PER_PIXEL = 5 * 4 * 2  # up to five float32 maps per pair at H x W, each beside its resize
 ENCODE_BYTES_PER_PIXEL = 90  # one pair's files (3 PFM, 2 NPY, 4 PNG) and their float64/RGB intermediates
 
@@ -67,20 +69,25 @@ def estimate_inference_bytes(model: nn.Module, height: int, width: int, batch: i
     return parameters + batch * pixels * (bytes_per_pixel(model) + IMAGE_BYTES_PER_PIXEL)
 
 
-def estimate_host_bytes(input_size: tuple[int, int] | None, batch: int = 1, file_bytes: int = 0) -> int:
-    """Host bytes that do not shrink with the scale: an image decoded at its full (H, W) beside its file
-    of ``file_bytes``, the batch's maps at (H, W) and one pair's encoded outputs (0 without an input size).
+def estimate_host_bytes(input_size: tuple[int, int] | None, batch: int = 1, file_bytes: int = 0,
+                        output_size: tuple[int, int] | None = None) -> int:
+    """Host bytes of a run on image files: an image decoded at its full ``input_size`` (H, W) beside its
+    file of ``file_bytes``, the batch's maps and one pair's encoded outputs at ``output_size`` (h, w), the
+    size they are written at (default: the input's); 0 without an input size.
 
     Example:
         >>> estimate_host_bytes((1000, 1000)) // 10**6
         136
+        >>> estimate_host_bytes((1000, 1000), output_size=(100, 100)) // 10**6
+        7
         >>> estimate_host_bytes(None)
         0
     """
     if input_size is None:
         return 0
-    pixels = input_size[0] * input_size[1]
-    return file_bytes + pixels * (DECODE_BYTES_PER_PIXEL + batch * MAP_BYTES_PER_PIXEL + ENCODE_BYTES_PER_PIXEL)
+    out_h, out_w = output_size or input_size
+    decoded = input_size[0] * input_size[1] * DECODE_BYTES_PER_PIXEL
+    return file_bytes + decoded + out_h * out_w * (batch * MAP_BYTES_PER_PIXEL + ENCODE_BYTES_PER_PIXEL)
 
 
 def _read_int(path: Path) -> int | None:
@@ -190,11 +197,13 @@ def _floor_2_digits(value: float) -> float:
 
 
 def _needs(model: nn.Module, size: tuple[int, int], batch: int, device: torch.device,
-           input_size: tuple[int, int] | None, file_bytes: int) -> list[tuple[torch.device, int]]:
-    """(device, bytes) the run needs at a model input of ``size``: all on the CPU for a CPU run; the model's
-    part on the device and the host's on the CPU otherwise."""
+           input_size: tuple[int, int] | None, file_bytes: int,
+           processed_outputs: bool = False) -> list[tuple[torch.device, int]]:
+    """(device, bytes) the run needs at a model input of ``size`` (outputs written at ``size`` where
+    ``processed_outputs``, else at ``input_size``): all on the CPU for a CPU run; the model's part on the
+    device and the host's on the CPU otherwise."""
     model_part = estimate_inference_bytes(model, *size, batch)
-    host_part = estimate_host_bytes(input_size, batch, file_bytes)
+    host_part = estimate_host_bytes(input_size, batch, file_bytes, size if processed_outputs else None)
     if device.type == "cpu":
         return [(device, model_part + host_part)]
     return [(device, model_part), (torch.device("cpu"), host_part)]
@@ -212,9 +221,11 @@ def _first_shortfall(needs: list[tuple[torch.device, int]],
 
 def fitting_scale(model: nn.Module, full_size: tuple[int, int], batch: int, device: torch.device | str,
                   input_size: tuple[int, int] | None = None, file_bytes: int = 0, start: float = 1.0,
-                  free: Callable[[torch.device], int | None] | None = None) -> float | None:
+                  free: Callable[[torch.device], int | None] | None = None,
+                  processed_outputs: bool = False) -> float | None:
     """The largest two-digit scale below ``start`` at which the run passes the check (the same estimate,
     the same free memory), or None where no scale fits (the parts at the input's size alone are too much).
+    ``processed_outputs``: the outputs are written at the size the model runs at, so they shrink with it.
 
     Example:
         >>> model = nn.Conv2d(3, 4, 1)
@@ -223,13 +234,16 @@ def fitting_scale(model: nn.Module, full_size: tuple[int, int], batch: int, devi
         >>> scale = fitting_scale(model, (1000, 1000), 1, "cpu", start=1.0, free=room)
         >>> scale, fitting_scale(model, (1000, 1000), 1, "cpu", (1000, 1000), start=1.0, free=room)
         (0.31, None)
+        >>> fitting_scale(model, (1000, 1000), 1, "cpu", (1000, 1000), start=1.0, free=room, processed_outputs=True)
+        0.28
     """
     device = torch.device(device)
     free = free or available_bytes  # looked up now, so that a test's stand-in is the one used
 
     def fits(scale: float) -> bool:
         size = (max(1, round(full_size[0] * scale)), max(1, round(full_size[1] * scale)))
-        return _first_shortfall(_needs(model, size, batch, device, input_size, file_bytes), free) is None
+        needs = _needs(model, size, batch, device, input_size, file_bytes, processed_outputs)
+        return _first_shortfall(needs, free) is None
 
     high, low = start, start / 2
     while not fits(low):  # halve until a scale fits (memory only grows with the scale)
@@ -243,29 +257,65 @@ def fitting_scale(model: nn.Module, full_size: tuple[int, int], batch: int, devi
     return scale if scale > 0 and fits(scale) else None
 
 
+def _way_out(model: nn.Module, size: tuple[int, int], full: tuple[int, int], batch: int, device: torch.device,
+             input_size: tuple[int, int] | None, file_bytes: int, current_scale: float, scale_option: str,
+             processed_outputs: bool, processed_option: str | None) -> str:
+    """The way out of a refusal at a model input of ``size``: a scale that passes the same check; else,
+    where the outputs at the input's size are what does not fit, a scale that passes it with the outputs
+    written at the processed size (``processed_option``); else why no scale fits."""
+    scale = fitting_scale(model, full, batch, device, input_size, file_bytes, start=current_scale,
+                          processed_outputs=processed_outputs)
+    if scale is not None:
+        return f"use {scale_option} {scale:g} or less, smaller images"
+    at_input = _gb(estimate_host_bytes(input_size, batch, file_bytes))
+    if processed_option is not None and not processed_outputs and input_size is not None:
+        needs = _needs(model, size, batch, device, input_size, file_bytes, processed_outputs=True)
+        scale = (current_scale if _first_shortfall(needs, available_bytes) is None else
+                 fitting_scale(model, full, batch, device, input_size, file_bytes, start=current_scale,
+                               processed_outputs=True))
+        if scale is not None:
+            return (f"no {scale_option} fits with the outputs at the input's size {full[0]}x{full[1]}, which alone "
+                    f"need {at_input}; use {scale_option} {scale:g} {processed_option} (or a smaller scale) to "
+                    "write them at the size the model runs at, crop or downscale the images first")
+    if processed_outputs and input_size is not None:
+        decode = _gb(file_bytes + input_size[0] * input_size[1] * DECODE_BYTES_PER_PIXEL)
+        return (f"no {scale_option} fits, even with the outputs at the processed size (decoding the input at its "
+                f"size {full[0]}x{full[1]} alone needs {decode}); crop or downscale the images first")
+    return (f"no {scale_option} fits, as the outputs at the input's size {full[0]}x{full[1]} alone need {at_input}; "
+            "crop or downscale the images first")
+
+
 def check_inference_memory(model: nn.Module, height: int, width: int, *, batch: int = 1,
                            device: torch.device | str = "cpu", what: str = "the images",
                            override_flag: str = "--no-memory-check", scale_option: str = "--scale",
                            current_scale: float = 1.0, input_size: tuple[int, int] | None = None,
-                           file_bytes: int = 0) -> int:
+                           file_bytes: int = 0, processed_outputs: bool = False,
+                           processed_option: str | None = None) -> int:
     """Raise :class:`MemoryBudgetError` when the estimated peak of a run exceeds the free memory.
 
     ``height`` × ``width`` is what the model sees (at ``current_scale``); ``input_size`` (H, W) and
-    ``file_bytes`` add what a run on image files needs at the input's size (decode, outputs), which no
-    scale reduces. Returns the estimate in bytes (all devices together). The message names the numbers and
-    the ways out: a ``scale_option`` value that then passes this same check (none where none does), smaller
-    images, or ``override_flag`` to run anyway.
+    ``file_bytes`` add what a run on image files needs besides the model: the decode at the input's size
+    and the outputs at the size they are written, the input's (no scale reduces them) or, with
+    ``processed_outputs``, ``height`` × ``width``. Returns the estimate in bytes (all devices together).
+    The message names the numbers and the ways out: a ``scale_option`` value that then passes this same
+    check, or one that passes it together with ``processed_option`` (the option that writes the outputs
+    at the processed size, e.g. ``--output-size processed``) where only that makes one fit (none where
+    none does), smaller images, or ``override_flag`` to run anyway.
+
+    Example:
+        >>> model = nn.Conv2d(3, 4, 1)
+        >>> model.inference_bytes_per_pixel = 1000
+        >>> check_inference_memory(model, 10, 10) > 0
+        True
     """
     device = torch.device(device)
-    needs = _needs(model, (height, width), batch, device, input_size, file_bytes)
+    needs = _needs(model, (height, width), batch, device, input_size, file_bytes, processed_outputs)
     shortfall = _first_shortfall(needs, available_bytes)
     if shortfall is not None:
         where, needed, free = shortfall
         full = input_size or (max(1, round(height / current_scale)), max(1, round(width / current_scale)))
-        scale = fitting_scale(model, full, batch, device, input_size, file_bytes, start=current_scale)
-        way = (f"use {scale_option} {scale:g} or less, smaller images" if scale is not None else
-               f"no {scale_option} fits, as the outputs at the input's size {full[0]}x{full[1]} alone need "
-               f"{_gb(estimate_host_bytes(input_size, batch, file_bytes))}; crop or downscale the images first")
+        way = _way_out(model, (height, width), full, batch, device, input_size, file_bytes, current_scale,
+                       scale_option, processed_outputs, processed_option)
         raise MemoryBudgetError(
             f"{what} ({height}x{width}, batch {batch}) would need about {_gb(needed)} on {where} but "
             f"{_gb(free)} is free; {way}, or {override_flag} to try anyway")

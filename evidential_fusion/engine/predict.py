@@ -22,8 +22,14 @@ Outputs, for a pair named ``NAME`` (the left file's stem), in the output folder:
 ``NAME_aleatoric_color.png``    colour pictures of the two uncertainties as standard deviations (px),
 ``NAME_epistemic_color.png``    each from 0 to its 99th percentile rounded up (values above clipped)
 ``NAME_legend.json``            what every file above holds: quantity, unit, encoding, invalid marker,
-                                and for each colour picture its colour map and range in px
+                                for each colour picture its colour map and range in px, and the size
+                                of the maps, the input's and the scale (``size``)
 ==============================  ====================================================================
+
+Output size (``output_size``): ``"input"`` (default) writes every map at the input images' size, resized
+back from the size the model ran at (``scale``); ``"processed"`` writes them at the size the model ran at,
+disparities and bounds in pixels of that size and variances in its px² (the legend's ``size`` gives the
+factors back to the input's pixels), so that a huge pair run at a small scale needs no input-size maps.
 
 Confidence filtering (``max_uncertainty``): pixels whose chosen uncertainty (``aleatoric``,
 ``epistemic`` or ``variance`` = their sum, all px²) is above the threshold are marked invalid in the
@@ -70,6 +76,8 @@ from .progress import ProgressDisplay
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 UNCERTAINTY_KINDS = ("aleatoric", "epistemic", "variance")
+OUTPUT_SIZES = ("input", "processed")  # maps at the input images' size, or at the size the model ran at
+PROCESSED_OUTPUT_OPTION = "--output-size processed"  # what the memory guard suggests where only it fits
 _GLOB_CHARACTERS = set("*?[")
 _MAX_KITTI_DISPARITY = np.iinfo(np.uint16).max / KITTI_DISPARITY_SCALE
 
@@ -470,13 +478,45 @@ def _colour_png(scale: ColourScale, invalid: str | None = None) -> dict[str, obj
     return entry
 
 
+def size_legend(shape: tuple[int, int], input_size: tuple[int, int] | None = None,
+                scale: float = 1.0) -> dict[str, object]:
+    """The legend's ``size`` entry: the (h, w) ``shape`` of the maps, the input's (H, W) (default: the
+    maps'), the scale the model ran at, and the factors from a map's pixels to the input's.
+
+    Example:
+        >>> size = size_legend((100, 150), (20000, 30000), 0.005)
+        >>> size["maps_at"], size["x_to_input"], size["y_to_input"]
+        ('processed', 200.0, 200.0)
+        >>> size_legend((24, 40))["maps_at"]
+        'input'
+    """
+    height, width = int(shape[0]), int(shape[1])
+    input_h, input_w = (height, width) if input_size is None else (int(input_size[0]), int(input_size[1]))
+    return {"maps_at": "input" if (height, width) == (input_h, input_w) else "processed",
+            "height": height, "width": width, "input_height": input_h, "input_width": input_w,
+            "scale": float(scale), "x_to_input": input_w / width, "y_to_input": input_h / height}
+
+
+def _size_note(size: Mapping[str, object]) -> str:
+    """The legend's note on the maps' resolution and units (see :func:`size_legend`)."""
+    if size["maps_at"] == "input":
+        return "all maps at the input images' resolution; disparities and bounds in px, variances in px^2"
+    return (f"all maps at the processed resolution {size['height']}x{size['width']} (the input's "
+            f"{size['input_height']}x{size['input_width']} at scale {size['scale']:g}, the size the model ran at); "
+            "disparities and bounds in px of that resolution (times size.x_to_input for px of the input), "
+            "variances in its px^2 (times size.x_to_input squared); map pixel (i, j) covers the input's rows "
+            "i*y_to_input to (i+1)*y_to_input and columns j*x_to_input to (j+1)*x_to_input")
+
+
 def prediction_legend(name: str, shape: tuple[int, int], disparity: ColourScale,
                       uncertainties: Mapping[str, ColourScale], max_uncertainty: float | None = None,
                       uncertainty_kind: str = "variance", filtered: int = 0,
-                      interval: float | None = None) -> dict[str, object]:
+                      interval: float | None = None, input_size: tuple[int, int] | None = None,
+                      scale: float = 1.0) -> dict[str, object]:
     """The ``NAME_legend.json`` content of one pair: per output file its quantity, unit, encoding and
-    invalid marker, and the colour scales (``disparity``, and ``uncertainties`` = kind → scale of the
-    standard deviation) that its pictures were drawn on.
+    invalid marker, the colour scales (``disparity``, and ``uncertainties`` = kind → scale of the
+    standard deviation) that its pictures were drawn on, and the maps' (h, w) ``shape`` beside the
+    input's ``input_size`` (H, W; default the maps') and the ``scale`` (:func:`size_legend`).
 
     Example:
         >>> from evidential_fusion.viz import ColourScale
@@ -516,16 +556,18 @@ def prediction_legend(name: str, shape: tuple[int, int], disparity: ColourScale,
     confidence = None if max_uncertainty is None else {
         "uncertainty": uncertainty_kind, "max_variance": float(max_uncertainty), "unit": "px^2",
         "filtered_pixels": int(filtered)}
-    return {"pair": name, "height": int(shape[0]), "width": int(shape[1]),
-            "note": "all maps at the input images' resolution; disparities and bounds in px, variances in px^2",
-            "confidence_filter": confidence, "files": files}
+    size = size_legend(shape, input_size, scale)
+    return {"pair": name, "height": int(shape[0]), "width": int(shape[1]), "note": _size_note(size),
+            "size": size, "confidence_filter": confidence, "files": files}
 
 
 def encode_prediction(prediction: PairPrediction, name: str, max_disparity: float | None = None,
                       interval: float | None = None, max_uncertainty: float | None = None,
-                      uncertainty_kind: str = "variance") -> dict[str, bytes]:
+                      uncertainty_kind: str = "variance", input_size: tuple[int, int] | None = None,
+                      scale: float = 1.0) -> dict[str, bytes]:
     """File name → bytes of every output of one pair (see the module docstring), the legend
-    ``NAME_legend.json`` included (``max_uncertainty``/``uncertainty_kind``: the filter it states)."""
+    ``NAME_legend.json`` included (``max_uncertainty``/``uncertainty_kind``: the filter it states;
+    ``input_size``/``scale``: the input's (H, W) and the scale, for maps at the processed size)."""
     disparity = prediction.disparity.astype(np.float32)
     keep = prediction.keep & np.isfinite(disparity)
     filtered = np.where(keep, disparity, np.float32(np.nan)).astype(np.float32)
@@ -553,7 +595,8 @@ def encode_prediction(prediction: PairPrediction, name: str, max_disparity: floa
             contents[bounds[f"interval_{side}_pfm"]] = encode_pfm(values)
             contents[bounds[f"interval_{side}_npy"]] = encode_npy(values)
     legend = prediction_legend(name, disparity.shape, disparity_colours, scales, max_uncertainty, uncertainty_kind,
-                               int((~keep).sum()), interval if prediction.interval is not None else None)
+                               int((~keep).sum()), interval if prediction.interval is not None else None,
+                               input_size, scale)
     contents[names["legend"]] = (json.dumps(legend, indent=2, allow_nan=False) + "\n").encode()
     return contents
 
@@ -676,6 +719,7 @@ def validate_prediction_inputs(
     uncertainty_kind: str = "variance",
     scale: float = 1.0,
     interval: float | None = None,
+    output_size: str = "input",
 ) -> tuple[list[StereoPairFiles], dict[str, tuple[int, int]], torch.device]:
     """Check every input of :func:`predict_files` (images by their headers only) and write nothing.
 
@@ -695,6 +739,8 @@ def validate_prediction_inputs(
         problems.append(f"the uncertainty threshold must be a number >= 0, got {max_uncertainty}")
     if batch_size < 1:
         problems.append(f"batch size must be >= 1, got {batch_size}")
+    if output_size not in OUTPUT_SIZES:
+        problems.append(f"the output size must be one of {', '.join(OUTPUT_SIZES)}, got {output_size!r}")
     if not (math.isfinite(scale) and scale > 0):
         problems.append(f"the scale must be a number > 0, got {scale}")
     if interval is not None and not 0 < interval < 1:
@@ -726,12 +772,16 @@ def validate_prediction_inputs(
     return pairs, sizes, torch_device
 
 
-def _undecodable(pairs: Sequence[StereoPairFiles]) -> list[str]:
-    """One line per image of ``pairs`` whose pixels do not decode."""
+def _undecodable(pairs: Sequence[StereoPairFiles], sizes: Mapping[str, tuple[int, int]],
+                 scale: float = 1.0) -> list[str]:
+    """One line per image of ``pairs`` whose pixels do not decode, each decoded as the run will
+    (reduced where the run's size allows, :func:`read_resized`), so the check holds no more than it."""
     problems = []
-    for path in dict.fromkeys(p for pair in pairs for p in (pair.left, pair.right)):
+    reductions = {path: reduction_for(sizes[pair.name], scaled_size(*sizes[pair.name], scale))
+                  for pair in pairs for path in (pair.left, pair.right)}
+    for path, factor in reductions.items():
         try:
-            read_rgb(path)
+            read_rgb(path, factor)
         except (OSError, DataFormatError) as err:
             problems.append(_one_line(err))
     return problems
@@ -822,6 +872,7 @@ def predict_files(
     scale: float = 1.0,
     interval: float | None = None,
     memory_check: bool = True,
+    output_size: str = "input",
     log: Log | None = print,
     progress: bool = True,
 ) -> PredictionReport:
@@ -838,12 +889,15 @@ def predict_files(
         preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input.
         max_uncertainty: confidence filter threshold (px²) on ``uncertainty_kind``; None = no filter.
         max_disparity: top of the disparity colour scale (default: each map's largest value).
-        scale: run the model on each pair resized by this factor (outputs at the input size).
+        scale: run the model on each pair resized by this factor (outputs at the input size unless
+            ``output_size`` is ``"processed"``).
         interval: also write the bounds of the fused central predictive interval of this probability
             (``NAME_interval90_low/high`` .pfm/.npy for 0.9), recalibrated when the model carries a
             calibration: the maps whose meaning calibration fixes.
         memory_check: refuse (:class:`~.memory.MemoryBudgetError`) a batch whose estimated peak memory
             exceeds the free memory, before any image is decoded.
+        output_size: ``"input"``: every map at its pair's size; ``"processed"``: at the size the model
+            ran at, disparities in its pixels (the legend states that size and the scale).
         log: where notices and the closing line go (None: silent).
         progress: one line per pair, or a live bar on a terminal (stderr).
 
@@ -855,7 +909,8 @@ def predict_files(
     started = time.perf_counter()
     pairs, sizes, torch_device = validate_prediction_inputs(
         left, right, output_dir, batch_size=batch_size, device=device, max_uncertainty=max_uncertainty,
-        uncertainty_kind=uncertainty_kind, scale=scale, interval=interval)
+        uncertainty_kind=uncertainty_kind, scale=scale, interval=interval, output_size=output_size)
+    processed = output_size == "processed"
     if not isinstance(model, nn.Module):
         model = model()
 
@@ -872,8 +927,9 @@ def predict_files(
         file_bytes = max(path.stat().st_size for pair in pairs for path in (pair.left, pair.right))
         check_inference_memory(model, height, width, batch=len(largest), device=torch_device,
                                what=f"pair {largest[0].name!r}" + (f" at scale {scale:g}" if scale != 1 else ""),
-                               current_scale=scale, input_size=sizes[largest[0].name], file_bytes=file_bytes)
-    undecodable = _undecodable(pairs)  # headers can be intact where the pixel data is truncated
+                               current_scale=scale, input_size=sizes[largest[0].name], file_bytes=file_bytes,
+                               processed_outputs=processed, processed_option=PROCESSED_OUTPUT_OPTION)
+    undecodable = _undecodable(pairs, sizes, scale)  # headers can be intact where the pixel data is truncated
     if undecodable:
         raise PredictionInputError(undecodable)
     _note_small_inputs(model, sizes, scale, log)
@@ -884,14 +940,15 @@ def predict_files(
         run_size = scaled_size(*full_size, scale)
         lefts = read_resized([p.left for p in batch], full_size, run_size)
         rights = read_resized([p.right for p in batch], full_size, run_size)
-        maps = run_model(model, lefts, rights, torch_device, preprocess, interval=interval, output_size=full_size)
+        maps = run_model(model, lefts, rights, torch_device, preprocess, interval=interval,
+                         output_size=None if processed else full_size)  # None: at the run size
         disparity, aleatoric, epistemic, seconds = maps.disparity, maps.aleatoric, maps.epistemic, maps.seconds
         for index, pair in enumerate(batch):
             keep = confidence_mask(aleatoric[index], epistemic[index], max_uncertainty, uncertainty_kind)
             bounds = None if maps.interval is None else (maps.interval[0][index], maps.interval[1][index])
             prediction = PairPrediction(disparity[index], aleatoric[index], epistemic[index], keep, bounds)
             contents = encode_prediction(prediction, pair.name, max_disparity, interval, max_uncertainty,
-                                         uncertainty_kind)
+                                         uncertainty_kind, full_size, scale)
             report.files[pair.name] = write_files_atomically({out / n: c for n, c in contents.items()})
             report.model_seconds[pair.name] = seconds / len(batch)
             done += 1
@@ -899,7 +956,9 @@ def predict_files(
             if log is not None and bar.mode != "bar":
                 height, width = sizes[pair.name]
                 kept = f", {100 * keep.mean():.1f}% kept" if max_uncertainty is not None else ""
-                log(f"[{done}/{len(pairs)}] {pair.name}: {height}x{width}, model {seconds / len(batch):.2f} s{kept}")
+                written = f" (maps at {run_size[0]}x{run_size[1]})" if processed and run_size != full_size else ""
+                log(f"[{done}/{len(pairs)}] {pair.name}: {height}x{width}{written}, model {seconds / len(batch):.2f} s"
+                    f"{kept}")
     bar.close()
     report.total_seconds = time.perf_counter() - started
     if log is not None:

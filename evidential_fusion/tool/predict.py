@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ..engine.predict import UNCERTAINTY_KINDS, imagenet_preprocess, predict_files
+from ..engine.predict import OUTPUT_SIZES, UNCERTAINTY_KINDS, imagenet_preprocess, predict_files
 from . import models
 from .arguments import add_model_options, non_empty_path, positive_float, positive_int
 from .models import ToolProfile
@@ -22,7 +22,12 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
                          help="output folder (created if missing)")
     predict.add_argument("--batch-size", type=positive_int, default=1, help="pairs of one size per forward pass")
     predict.add_argument("--scale", type=positive_float, default=1.0,
-                         help="run the model on each pair resized by this factor (outputs at the input size)")
+                         help="run the model on each pair resized by this factor (outputs at the input size "
+                         "unless --output-size processed)")
+    predict.add_argument("--output-size", choices=OUTPUT_SIZES, default="input",
+                         help="size of the written maps: input = the input images' (resized back from the model's), "
+                         "processed = the size the model ran at (disparities in its pixels; the legend records "
+                         "that size and the scale)")
     predict.add_argument("--max-uncertainty", type=float, default=None, metavar="PX2",  # checked with the inputs
                          help="confidence filter: pixels whose uncertainty is above this are marked invalid")
     predict.add_argument("--uncertainty", choices=UNCERTAINTY_KINDS, default="variance",
@@ -43,5 +48,5 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     predict_files(model, args.left, args.right, args.output, batch_size=args.batch_size, device=args.device,
                   preprocess=imagenet_preprocess, max_uncertainty=args.max_uncertainty,
                   uncertainty_kind=args.uncertainty, max_disparity=args.max_disparity_color, scale=args.scale,
-                  interval=args.interval, memory_check=not args.no_memory_check)
+                  interval=args.interval, memory_check=not args.no_memory_check, output_size=args.output_size)
     return 0

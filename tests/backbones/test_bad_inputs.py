@@ -194,6 +194,7 @@ def normalise(line: str) -> str:
     """The answer without what changes from machine to machine (free memory, the scale that fits)."""
     line = re.sub(r"[0-9.]+ GB is free", "N GB is free", line)
     line = re.sub(r"object [\w.]*\.Opaque", "object Opaque", line)  # __main__ or the test module
+    line = re.sub(r"--scale [0-9.e-]+ --output-size processed", "--scale S --output-size processed", line)
     return re.sub(r"--scale [0-9.e-]+ or less", "--scale S or less", line)
 
 

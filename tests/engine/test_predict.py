@@ -343,3 +343,50 @@ def test_legend_states_a_given_disparity_colour_top(tmp_path):
     pfm, _ = read_pfm(tmp_path / "out" / "l_disp.pfm")
     assert disparity["vmax"] == 12.0 and disparity["clipped_above_vmax"] == bool((pfm > 12.0).any())
     assert legend["confidence_filter"] is None
+
+
+def test_processed_output_size_writes_the_maps_at_the_size_the_model_ran_at(tmp_path):
+    """Issue 28, defect 5: ``output_size="processed"`` writes every map at the run size, disparities in its
+    pixels (no resize back, no factor), and the legend states that size, the input's and the scale."""
+    import json
+
+    from evidential_fusion.engine.predict import read_resized
+
+    for name, seed in (("l.png", 11), ("r.png", 12)):
+        write_rgb(tmp_path / name, random_image(48, 80, seed))
+    lines: list[str] = []
+    predict_files(pixel_model(), tmp_path / "l.png", tmp_path / "r.png", tmp_path / "out", device="cpu", scale=0.5,
+                  output_size="processed", interval=0.9, log=lines.append, progress=False)
+    out, names = tmp_path / "out", output_names("l", 0.9)
+    left, right = (read_resized([tmp_path / n], (48, 80), (24, 40))[0] for n in ("l.png", "r.png"))
+    disparity, aleatoric, epistemic = direct_maps(pixel_model(), left, right)
+    np.testing.assert_array_equal(read_pfm(out / names["disparity_pfm"])[0], disparity)
+    np.testing.assert_array_equal(np.load(out / names["aleatoric_npy"]), aleatoric)
+    np.testing.assert_array_equal(np.load(out / names["epistemic_npy"]), epistemic)
+    assert read_pfm(out / names["interval_low_pfm"])[0].shape == (24, 40)
+    for kind in ("disparity_color", "aleatoric_color", "epistemic_color"):
+        assert read_rgb(out / names[kind]).shape == (24, 40, 3)
+    assert read_kitti_disparity(out / names["disparity_png16"])[0].shape == (24, 40)
+    legend = json.loads((out / names["legend"]).read_text())
+    assert (legend["height"], legend["width"]) == (24, 40)
+    assert legend["size"] == {"maps_at": "processed", "height": 24, "width": 40, "input_height": 48,
+                              "input_width": 80, "scale": 0.5, "x_to_input": 2.0, "y_to_input": 2.0}
+    assert "processed resolution 24x40" in legend["note"] and "px of that resolution" in legend["note"]
+    assert any("l: 48x80 (maps at 24x40)" in line for line in lines)
+
+
+def test_the_default_output_size_is_still_the_input_size(tmp_path):
+    import json
+
+    for name, seed in (("l.png", 13), ("r.png", 14)):
+        write_rgb(tmp_path / name, random_image(48, 80, seed))
+    predict_files(pixel_model(), tmp_path / "l.png", tmp_path / "r.png", tmp_path / "out", device="cpu", scale=0.5,
+                  log=None, progress=False)
+    assert np.load(tmp_path / "out" / "l_aleatoric.npy").shape == (48, 80)
+    legend = json.loads((tmp_path / "out" / "l_legend.json").read_text())
+    assert legend["size"]["maps_at"] == "input" and legend["size"]["scale"] == 0.5
+    assert legend["note"] == "all maps at the input images' resolution; disparities and bounds in px, variances in px^2"
+    with pytest.raises(PredictionInputError, match="output size must be one of input, processed"):
+        predict_files(pixel_model(), tmp_path / "l.png", tmp_path / "r.png", tmp_path / "out2", device="cpu",
+                      output_size="model", log=None)
+    assert not (tmp_path / "out2").exists()
