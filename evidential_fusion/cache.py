@@ -1,7 +1,7 @@
 """The one cache folder of the project, and the one variable that moves it.
 
-Everything fetched or built once per machine lives under :func:`cache_root`: PSMNet's public weights
-(``psmnet/``), the training photographs (``photos/``) and the compiled CPU kernels (``native/``).
+Everything fetched or built once per machine lives under :func:`cache_root`, one folder per kind
+(pretrained weights, the training photographs in ``photos/``, compiled CPU kernels).
 ``$EVIDENTIAL_FUSION_CACHE`` moves all of it; otherwise it is ``$XDG_CACHE_HOME/evidential_fusion``
 (``~/.cache/evidential_fusion`` when ``XDG_CACHE_HOME`` is unset or empty).
 """
@@ -21,8 +21,8 @@ def cache_root() -> Path:
     Example:
         >>> import os
         >>> os.environ[CACHE_VARIABLE] = "/tmp/ef-cache"
-        >>> str(cache_root()), str(cache_dir("psmnet"))
-        ('/tmp/ef-cache', '/tmp/ef-cache/psmnet')
+        >>> str(cache_root()), str(cache_dir("photos"))
+        ('/tmp/ef-cache', '/tmp/ef-cache/photos')
         >>> del os.environ[CACHE_VARIABLE]
     """
     override = os.environ.get(CACHE_VARIABLE)
@@ -33,5 +33,5 @@ def cache_root() -> Path:
 
 
 def cache_dir(name: str) -> Path:
-    """The cache folder ``name`` (e.g. ``"psmnet"``, ``"photos"``, ``"native"``) under :func:`cache_root`."""
+    """The cache folder ``name`` (e.g. ``"photos"``) under :func:`cache_root`."""
     return cache_root() / name

@@ -1,10 +1,13 @@
-"""Official parity on the CPU kernels of another instruction set than this machine's.
+"""Official parity on the CPU kernels of another instruction set than this machine's, and with the
+project's native kernels switched off.
 
 oneDNN and PyTorch pick their kernels by CPU (AVX-512 here, AVX2 on many CI machines), and their float
 rounding differs between kernels. STTR's disparity mode is a discrete choice that an ulp can flip, so
 an arithmetic that matches the official fixtures on one instruction set need not on another (a
 recomposed in-place batch norm once passed on AVX-512 and failed on AVX2). The parity
-tests are rerun in a fresh process capped at AVX2, where both libraries read the cap at start-up.
+tests are rerun in a fresh process capped at AVX2, where both libraries read the cap at start-up. They
+are also rerun with ``EVIDENTIAL_FUSION_NATIVE=0``: the PyTorch forms that a machine without a C compiler
+runs must match the official outputs as the fused kernels do.
 """
 
 from __future__ import annotations
@@ -24,12 +27,23 @@ PARITY_TESTS = (
 )
 
 
+def rerun_parity(environment: dict[str, str]) -> subprocess.CompletedProcess:
+    """The parity tests in a fresh process with ``environment`` over this one's."""
+    return subprocess.run(
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-q", *PARITY_TESTS],
+        cwd=ROOT, env={**os.environ, **environment}, capture_output=True, text=True, timeout=600,
+    )
+
+
 @pytest.mark.slow  # 43 s: the parity tests rerun in a second process
 def test_official_parity_holds_on_avx2_kernels():
     capped = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"} if platform.machine() in (
         "x86_64", "AMD64") else {}
-    done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-q", *PARITY_TESTS],
-        cwd=ROOT, env={**os.environ, **capped}, capture_output=True, text=True, timeout=600,
-    )
+    done = rerun_parity(capped)
+    assert done.returncode == 0, done.stdout[-3000:]
+
+
+@pytest.mark.slow  # about a minute: the parity tests rerun on the PyTorch forms of the fused kernels
+def test_official_parity_holds_with_the_native_kernels_off():
+    done = rerun_parity({"EVIDENTIAL_FUSION_NATIVE": "0"})
     assert done.returncode == 0, done.stdout[-3000:]

@@ -2,6 +2,7 @@
 
 import doctest
 import hashlib
+import os
 import subprocess
 import sys
 
@@ -24,11 +25,25 @@ def test_the_examples_run() -> None:
     assert result.attempted >= 3 and result.failed == 0
 
 
-def test_the_kernels_build_here() -> None:
-    # CI machines have a C compiler; without one everything still runs, on the PyTorch kernels.
-    assert native.available()
+def _compiler_works() -> bool:
+    compiler = build._compiler()
+    return compiler is not None and subprocess.run([compiler, "--version"], capture_output=True).returncode == 0
 
 
+#: The comparisons of a kernel with its PyTorch form need the kernels built: where no C compiler works
+#: (none installed, or CC=/bin/false) the PyTorch forms run alone and these have nothing to compare.
+#: CI has a compiler, and there test_the_kernels_build_wherever_a_compiler_works makes sure they run.
+needs_kernels = pytest.mark.skipif(not native.available(), reason="no working C compiler here: the kernels are "
+                                   f"not built ({build.unavailable_reason()})")
+
+
+def test_the_kernels_build_wherever_a_compiler_works() -> None:
+    switched_off = os.environ.get(build.DISABLE_VARIABLE, "1").strip().lower() in ("0", "false", "no", "off")
+    assert native.available() == (_compiler_works() and not switched_off), build.unavailable_reason()
+    assert (build.unavailable_reason() is None) == native.available()
+
+
+@needs_kernels
 @pytest.mark.parametrize("size", [1, 7, 8, 9, 17, 1000, (1 << 16) + 3])  # tails and a threaded split
 def test_native_mish_matches_float64(size: int) -> None:
     x = torch.randn(size, generator=torch.Generator().manual_seed(size)) * 40
@@ -44,6 +59,7 @@ def test_native_mish_matches_float64(size: int) -> None:
     assert torch.equal(ours[x > 20], x[x > 20])
 
 
+@needs_kernels
 def test_native_mish_agrees_with_the_torch_form_and_propagates_non_finite(monkeypatch) -> None:
     x = torch.randn(3, 5, 33, 17) * 40
     x.view(-1)[:4] = torch.tensor([float("nan"), float("inf"), -float("inf"), -1e-40])
@@ -83,6 +99,7 @@ def _inputs(rows: int, width: int, heads: int, dim: int, seed: int = 0):
     return attention, q, k, v, tables
 
 
+@needs_kernels
 @pytest.mark.parametrize("width", [1, 5, 15, 16, 17, 29, 30, 33, 63, 64, 65, 85, 171])
 @pytest.mark.parametrize("dim", [12, 16])
 @pytest.mark.parametrize("causal", [False, True])
@@ -99,6 +116,7 @@ def test_native_row_attention_matches_the_float64_torch_form(width, dim, causal,
     torch.testing.assert_close(fused.double(), reference.permute(1, 2, 0, 3), rtol=1e-5, atol=2e-6)
 
 
+@needs_kernels
 def test_native_row_attention_treats_every_row_and_head_alone_on_any_thread_count() -> None:
     _, q, k, v, tables = _inputs(6, 40, 4, 16, seed=1)
     threads = torch.get_num_threads()
@@ -114,6 +132,7 @@ def test_native_row_attention_treats_every_row_and_head_alone_on_any_thread_coun
     assert torch.equal(whole, serial)
 
 
+@needs_kernels
 def test_attention_module_gives_the_same_output_with_either_kernel(monkeypatch) -> None:
     attention, *_ = _inputs(1, 8, 8, 16)
     query, key, table = torch.randn(4, 57, 128), torch.randn(4, 57, 128), torch.randn(113, 128)
@@ -125,6 +144,7 @@ def test_attention_module_gives_the_same_output_with_either_kernel(monkeypatch) 
     torch.testing.assert_close(fused, plain, rtol=1e-5, atol=1e-5)
 
 
+@needs_kernels
 def test_switched_off_runs_the_torch_forms_inside_the_block_only() -> None:
     x = torch.randn(100)
     with native.switched_off():
@@ -140,15 +160,19 @@ def test_native_row_attention_declines_what_it_does_not_cover() -> None:
     assert native.row_attention(wide, wide, wide, None, False) is None
 
 
-def test_a_failed_build_falls_back_with_one_line(tmp_path, monkeypatch, capsys) -> None:
+def test_a_failed_build_falls_back_silently_and_says_why_when_asked(tmp_path, monkeypatch, capsys) -> None:
     monkeypatch.setenv("EVIDENTIAL_FUSION_CACHE", str(tmp_path))
     monkeypatch.setattr(build, "_compiler", lambda: "false")  # a "compiler" that always fails
     build.library.cache_clear()
     try:
         assert build.library() is None
-        lines = capsys.readouterr().err.strip().splitlines()
-        assert len(lines) == 1 and "could not be built" in lines[0] and "PyTorch kernels" in lines[0]
+        assert capsys.readouterr() == ("", "")  # a command's own output (one line for a bad input) is kept
+        reason = build.unavailable_reason()
+        assert "could not be built" in reason and "false failed" in reason and "PyTorch kernels" in reason
         assert not list((tmp_path / "native").glob("*.so"))  # nothing half-written is left
+        monkeypatch.setattr(build, "_compiler", lambda: None)
+        build.library.cache_clear()
+        assert build.library() is None and "no C compiler" in build.unavailable_reason()
     finally:
         build.library.cache_clear()
 

@@ -24,9 +24,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .build import library
+from .build import library, unavailable_reason
 
-__all__ = ["available", "dense_flat", "disparity_regression", "mish_", "row_attention", "switched_off"]
+__all__ = ["available", "dense_flat", "disparity_regression", "mish_", "row_attention", "switched_off",
+           "unavailable_reason"]
 
 # Below this many elements (or items) a call runs on one thread: the hand-off would cost more.
 _SERIAL_BELOW = 1 << 15

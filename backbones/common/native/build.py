@@ -6,8 +6,9 @@ The library is built with the system C compiler (``$CC``, else ``cc`` or ``gcc``
 so a changed kernel or another machine gets its own build. Each build records its sha256 beside it
 (``kernels-KEY.so.sha256``); a cached library that does not match its record is rebuilt, not loaded.
 The first build takes about a second and
-prints nothing, so a command's own output (one line for a bad input) stays as it is; a build that cannot
-run (no compiler, a read-only cache) prints one line and leaves the PyTorch kernels in use.
+prints nothing, so a command's own output (one line for a bad input) stays as it is. A build that cannot
+run (no compiler, a read-only cache) prints nothing either and leaves the PyTorch kernels in use, which
+compute the same functions (the official-parity tests run on both); :func:`unavailable_reason` says why.
 ``EVIDENTIAL_FUSION_NATIVE=0`` turns the native kernels off.
 """
 
@@ -20,7 +21,6 @@ import platform
 import re
 import shutil
 import subprocess
-import sys
 import tempfile
 from functools import cache
 from pathlib import Path
@@ -71,8 +71,19 @@ def _library_path(compiler: str) -> Path:
     return cache_dir() / f"kernels-{key.hexdigest()[:16]}.so"
 
 
-def _note(message: str) -> None:
-    print(f"evidential_fusion: {message}", file=sys.stderr, flush=True)
+_reason: str | None = None  # why the last call of library() found no library
+
+
+def unavailable_reason() -> str | None:
+    """Why the native kernels are not in use (switched off, no compiler, a failed build), or None when
+    the library is loaded (or has not been asked for yet)."""
+    library()
+    return _reason
+
+
+def _unavailable(message: str | None) -> None:
+    global _reason
+    _reason = message
 
 
 def checksum_path(library_path: Path) -> Path:
@@ -151,13 +162,15 @@ def _compile(compiler: str, target: Path) -> None:
 
 @cache
 def library() -> ctypes.CDLL | None:
-    """The loaded kernel library, or None when the native kernels are off or cannot be built (said
-    once on stderr). Built on first use; later processes load the cached file."""
+    """The loaded kernel library, or None when the native kernels are off or cannot be built (silently:
+    :func:`unavailable_reason` says why). Built on first use; later processes load the cached file."""
+    _unavailable(None)
     if os.environ.get(DISABLE_VARIABLE, "1").strip().lower() in ("0", "false", "no", "off"):
+        _unavailable(f"switched off by {DISABLE_VARIABLE}={os.environ[DISABLE_VARIABLE]}")
         return None
     compiler = _compiler()
     if compiler is None:
-        _note(f"no C compiler found (set CC); using the PyTorch kernels ({DISABLE_VARIABLE}=0 silences this)")
+        _unavailable("no C compiler found ($CC, cc or gcc); the PyTorch kernels run")
         return None
     try:
         path = _library_path(compiler)
@@ -165,7 +178,7 @@ def library() -> ctypes.CDLL | None:
             _compile(compiler, path)
         return _declare(ctypes.CDLL(str(path)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
-        _note(f"the CPU kernels could not be built ({error}); using the PyTorch kernels")
+        _unavailable(f"the CPU kernels could not be built ({error}); the PyTorch kernels run")
         return None
 
 
