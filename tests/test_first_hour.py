@@ -270,6 +270,7 @@ def test_make_test_runs_everything_with_durations_and_test_fast_leaves_out_the_s
     assert "$(VENV)/bin/ruff check ." in fast and '$(PY) -m pytest -m "not slow"' in fast
 
 
+@pytest.mark.slow  # 5 s on the AMD kind: pytest's collection in a subprocess
 def test_the_slow_marker_is_registered_and_deselects_the_slow_tests():
     """Collected (not run) with ``-m "not slow"`` under ``--strict-markers``: the torchrun run is left out, the
     quick tests of its file stay."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from backbones.elfnet import cli
@@ -12,6 +13,7 @@ from evidential_fusion import create_model
 from evidential_fusion.model_file import load_model_file, save_model
 
 
+@pytest.mark.slow  # 7 s on the AMD kind: calibrate and evaluate commands
 def test_calibrate_command_then_raw_and_calibrated_evaluation(tmp_path, capsys):
     calibrated = tmp_path / "calibrated.pt"
     assert cli.main(["calibrate", "--checkpoint", "default", "--output", str(calibrated), "--num-scenes", "2",

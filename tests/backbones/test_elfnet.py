@@ -113,6 +113,7 @@ def test_bad_inputs_get_clear_errors(elfnet):
         elfnet(good, torch.full_like(good, float("inf")))
 
 
+@pytest.mark.slow  # 35 s on the AMD kind (bf16 autocast): the official configuration's forward
 @pytest.mark.parametrize("autocast", [False, True])
 def test_random_initialisation_gives_finite_outputs(autocast):
     """fp32 with the official configuration; bf16 autocast with ELFNet-lite (the same layer types and

@@ -156,6 +156,7 @@ def test_fusion_stage_trains_only_the_evidence_heads_and_its_pixels_match_the_fu
     assert any(k.startswith(heads[0]) for k in changed) and any(k.startswith(heads[1]) for k in changed)
 
 
+@pytest.mark.slow  # 5 s on the AMD kind: photo scenes and the stage
 def test_the_photo_recipe_runs_its_stage_on_fresh_training_photo_scenes_with_reset_attention_heads(tmp_path):
     from backbones.elfnet.psm_fusion_stage import FusionStageRecipe
     from backbones.elfnet.psm_report import PHOTO_FUSION_STAGE

@@ -90,6 +90,7 @@ def test_lite_configuration_is_what_its_documentation_says():
     assert sum(p.numel() for p in model.parameters()) < 12_500_000  # < 25 MB in fp16
 
 
+@pytest.mark.slow  # 23 s on the AMD kind: ELFNet-lite forwards and a file round trip
 def test_model_file_round_trip_in_fp16_and_clear_errors(tmp_path):
     torch.manual_seed(1)
     model = build_elfnet_lite().eval()
@@ -126,6 +127,7 @@ def test_model_file_round_trip_in_fp16_and_clear_errors(tmp_path):
         load_model(tmp_path / "missing.pt")
 
 
+@pytest.mark.slow  # 11 s on the AMD kind: CLI runs
 def test_elfnet_commands_load_model_files_and_lite_training_checkpoints(tmp_path):
     from backbones.elfnet.cli import PROFILE
     from evidential_fusion.engine.config import TrainConfig

@@ -177,6 +177,7 @@ def test_a_failed_build_falls_back_silently_and_says_why_when_asked(tmp_path, mo
         build.library.cache_clear()
 
 
+@pytest.mark.slow  # 9 s on the AMD kind: three fresh processes and a build
 def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) -> None:
     probe = "from backbones.common import native; print(native.available())"
     env = {"EVIDENTIAL_FUSION_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}

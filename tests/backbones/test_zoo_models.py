@@ -3,6 +3,7 @@ weights the older entry points load."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from backbones.elfnet.model import build_elfnet
@@ -29,6 +30,7 @@ def test_weight_sets_are_listed_with_source_and_licence():
     assert {"elfnet", "elfnet_lite", "psmnet", "pcwnet", "sttr"} <= set(list_models())
 
 
+@pytest.mark.slow  # 15 s on the AMD kind: the lite model's demo
 def test_the_lite_model_by_name_is_its_shipped_file_and_reproduces_its_demo_exactly():
     by_name = create_model("elfnet_lite.synthetic").eval()
     shipped, _ = load_model(DEFAULT_MODEL)

@@ -76,6 +76,7 @@ def run_cli(folder: Path, *argv: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *argv], cwd=folder, env=env, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow  # 3 s each on the AMD kind: CLI subprocesses
 @pytest.mark.parametrize("argv", [
     ["-m", "evidential_fusion.tool", "predict", "left.png", "right.png", "-o", "out", "--model", "run.pt"],
     ["-m", "evidential_fusion.tool", "predict", "left.png", "right.png", "-o", "out", "--checkpoint", "module.pt"],
@@ -127,6 +128,7 @@ def test_a_trusted_builder_loads_the_file(trusted_file):
     assert model.branch_names == ("a", "b") and model.a.head.body[0].out_channels == 3
 
 
+@pytest.mark.slow  # 3 s on the AMD kind: a CLI subprocess
 def test_the_command_line_loads_it_with_trust_builder(trusted_file):
     folder = trusted_file.parent
     rng = np.random.default_rng(1)

@@ -276,6 +276,7 @@ def test_heatmap_colours_follow_the_correlation(tmp_path):
     assert colour[3] == (245, 245, 245)  # 0 is white
 
 
+@pytest.mark.slow  # 6 s on the AMD kind: a model on Motorcycle, with plots
 def test_motorcycle_sample_gives_the_table_and_the_plots(tmp_path):
     sample = load_sample("motorcycle")
     result = evaluate(toy_model(), [sample], device="cpu", dataset_name="Motorcycle", log=None)

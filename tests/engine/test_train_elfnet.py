@@ -1,6 +1,7 @@
 """The real ELFNet (both branches at full width, reduced disparity range and attention depth) trains
 with the official objective through the engine: loss and fused EPE go down on a synthetic scene."""
 
+import pytest
 import torch
 
 from backbones.elfnet import ELFNetLoss, build_elfnet
@@ -8,6 +9,7 @@ from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset,
 from evidential_fusion.engine import BatchObjective, load_recipe, train
 
 
+@pytest.mark.slow  # 80 s on the AMD kind: a reduced ELFNet trained to overfit a scene
 def test_reduced_elfnet_overfits_one_synthetic_scene(tmp_path):
     torch.manual_seed(0)
     model = build_elfnet(pcwnet={"max_disp": 48}, sttr={"num_attn_layers": 2})
