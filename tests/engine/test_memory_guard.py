@@ -136,10 +136,9 @@ def test_a_reduced_decode_is_chosen_only_where_it_keeps_the_run_size(tmp_path):
         read_rgb(tmp_path / "a.png", 3)
 
 
-def test_predict_refuses_and_then_runs_at_its_suggested_scale(tmp_path, monkeypatch, capsys):
+def tiny_fusion(bytes_per_pixel: int | None = None) -> nn.Module:
+    """Two one-layer evidential branches on the stacked pair, fused (declaring ``bytes_per_pixel``)."""
     from evidential_fusion import BranchOutput, EvidentialFusion, NIGHead
-    from evidential_fusion.tool import main as tool
-    from evidential_fusion.zoo import register_model, unregister_model
 
     class Tiny(nn.Module):
         def __init__(self) -> None:
@@ -149,12 +148,22 @@ def test_predict_refuses_and_then_runs_at_its_suggested_scale(tmp_path, monkeypa
         def forward(self, left, right, **unused):
             return BranchOutput(self.head(torch.cat([left, right], 1)))
 
-    register_model("issue28_memory_tiny", lambda: EvidentialFusion({"a": Tiny(), "b": Tiny()}), force=True)
+    model = EvidentialFusion({"a": Tiny(), "b": Tiny()})
+    if bytes_per_pixel is not None:
+        model.inference_bytes_per_pixel = bytes_per_pixel
+    return model
+
+
+def test_predict_refuses_and_then_runs_at_its_suggested_scale(tmp_path, monkeypatch, capsys):
+    from evidential_fusion.tool import main as tool
+    from evidential_fusion.zoo import register_model, unregister_model
+
+    register_model("issue28_memory_tiny", tiny_fusion, force=True)
     monkeypatch.chdir(tmp_path)
     rng = np.random.default_rng(0)
     for side in ("L", "R"):
         write_rgb(tmp_path / f"{side}.png", rng.integers(0, 256, (96, 128, 3), dtype=np.uint8))
-    model_part = memory.estimate_inference_bytes(EvidentialFusion({"a": Tiny(), "b": Tiny()}), 96, 128)
+    model_part = memory.estimate_inference_bytes(tiny_fusion(), 96, 128)
     room = estimate_host_bytes((96, 128), file_bytes=(tmp_path / "L.png").stat().st_size) + model_part // 4
     monkeypatch.setattr(memory, "available_bytes", lambda device="cpu": room)
     argv = ["predict", "L.png", "R.png", "-o", "out", "--model", "issue28_memory_tiny", "--device", "cpu"]
@@ -224,22 +233,11 @@ def test_where_the_decode_alone_is_too_much_nothing_is_suggested(free):
 
 
 def test_predict_suggests_the_processed_output_size_and_then_runs_with_it(tmp_path, monkeypatch, capsys):
-    from evidential_fusion import BranchOutput, EvidentialFusion, NIGHead
     from evidential_fusion.tool import main as tool
     from evidential_fusion.zoo import register_model, unregister_model
 
-    class Tiny(nn.Module):
-        def __init__(self) -> None:
-            super().__init__()
-            self.head = NIGHead(6, hidden_channels=4, num_layers=0)
-
-        def forward(self, left, right, **unused):
-            return BranchOutput(self.head(torch.cat([left, right], 1)))
-
     def build() -> nn.Module:
-        model = EvidentialFusion({"a": Tiny(), "b": Tiny()})
-        model.inference_bytes_per_pixel = 100  # so that the maps at the input's size are what does not fit
-        return model
+        return tiny_fusion(bytes_per_pixel=100)  # so that the maps at the input's size are what does not fit
 
     register_model("issue28_output_size_tiny", build, force=True)
     monkeypatch.chdir(tmp_path)
