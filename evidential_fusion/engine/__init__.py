@@ -17,6 +17,7 @@ from .sampling import BatchPlan, EpochDataset, collate_samples, epoch_permutatio
 from .state import Progress, load_training_state
 from .trainer import (
     BatchObjective,
+    RunFolderInUseError,
     Trainer,
     TrainResult,
     default_model_inputs,
@@ -35,6 +36,7 @@ __all__ = [
     "ParamGroupRule",
     "Progress",
     "ProgressDisplay",
+    "RunFolderInUseError",
     "TrainConfig",
     "TrainResult",
     "Trainer",

@@ -81,6 +81,22 @@ DIVERGENCE_PATIENCE = 3
 ModelInputs = Callable[[Mapping[str, Any]], tuple[tuple[Any, ...], dict[str, Any]]]
 
 
+class RunFolderInUseError(FileExistsError):
+    """A fresh run (no ``resume``) into an ``output_dir`` that holds an earlier run's log or checkpoints,
+    without ``overwrite=True``: the new run would mix its steps with the old and prune the old checkpoints.
+
+    Example:
+        >>> str(RunFolderInUseError("runs/a", ["log.jsonl"]))[:60]
+        'output_dir runs/a holds an earlier run (log.jsonl); continue'
+    """
+
+    def __init__(self, output_dir: str | Path, held: list[str]) -> None:
+        self.output_dir, self.held = Path(output_dir), held
+        super().__init__(f"output_dir {output_dir} holds an earlier run ({', '.join(held)}); continue it with "
+                         "resume='latest', start afresh with overwrite=True (removes its log and checkpoints), or "
+                         "give another output_dir")
+
+
 class TrainingDivergedError(RuntimeError):
     """Training diverged: ``step`` (where it began), the ``learning_rates`` in use ({group: lr}) and
     the last finite ``checkpoint`` (``None`` when none was written) are attributes and in the message.
@@ -361,6 +377,16 @@ class Trainer:
             seed_global_rngs(derive_seed(self.config.seed, self.context.rank, self.progress.step, _GLOBAL_RNG_STREAM))
         return self.progress
 
+    def _claim_output_dir(self, overwrite: bool) -> None:
+        """Refuse (or, with ``overwrite``, remove on the main process) an earlier run in ``output_dir``."""
+        held = [path.name for path in run_entries(self.output_dir)]
+        if held and not overwrite:
+            raise RunFolderInUseError(self.output_dir, held)
+        if held and self.context.is_main:
+            remove_run(self.output_dir)
+        if overwrite:
+            dist_utils.barrier(self.context)  # no process writes before the old run is gone
+
     def _resolve_resume(self, resume: str | Path | None) -> Path | None:
         if resume is None:
             return None
@@ -406,9 +432,15 @@ class Trainer:
             )
 
     # ------------------------------------------------------------------ the loop
-    def fit(self, resume: str | Path | None = None) -> TrainResult:
+    def fit(self, resume: str | Path | None = None, overwrite: bool = False) -> TrainResult:
         """Train until :attr:`total_steps`; ``resume``: a checkpoint path or ``"latest"`` (newest in
-        ``output_dir``, or a fresh start when there is none)."""
+        ``output_dir``, or a fresh start when there is none). A fresh run into an ``output_dir`` that
+        holds an earlier run is refused (:class:`RunFolderInUseError`) unless ``overwrite``, which
+        removes that run's log and checkpoints first (:func:`remove_run`)."""
+        if resume is None and self.output_dir is not None:
+            self._claim_output_dir(overwrite)
+        elif overwrite:
+            raise ValueError("overwrite=True starts afresh and resume continues: give one of them")
         resume_path = self._resolve_resume(resume)
         if resume_path is not None:
             try:
@@ -694,16 +726,18 @@ def train(
     transform: SampleTransform | None = None,
     collate_fn: Collate | None = None,
     model_inputs: ModelInputs | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train ``model`` (one process, or each process of a ``torchrun`` job); see :class:`Trainer`.
 
     ``resume``: a training checkpoint path, or ``"latest"`` to continue from the newest one in
-    ``config.output_dir`` if any. Under ``torchrun`` the process group is joined at the start and left
-    at the end.
+    ``config.output_dir`` if any. Without it, an ``output_dir`` that holds an earlier run is refused
+    (:class:`RunFolderInUseError`) unless ``overwrite=True``, which removes that run first. Under
+    ``torchrun`` the process group is joined at the start and left at the end.
     """
     trainer = Trainer(model, objective, dataset, config, transform=transform, collate_fn=collate_fn,
                       model_inputs=model_inputs)
     try:
-        return trainer.fit(resume=resume)
+        return trainer.fit(resume=resume, overwrite=overwrite)
     finally:
         trainer.close()

@@ -147,7 +147,8 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
         if removed:
             print(f"--overwrite: removed {', '.join(removed)} of the earlier run in {args.output_dir}")
     try:
-        result = train(model, objective, dataset, config, resume=args.resume, transform=transform)
+        result = train(model, objective, dataset, config, resume=args.resume, transform=transform,
+                       overwrite=args.overwrite)  # the other processes of a torchrun job wait for the removal
     except TrainingDivergedError as err:
         raise UsageError(f"{err}{_diverged_hint(args, err)}") from None
     if int(os.environ.get("RANK", "0")) == 0:

@@ -104,6 +104,35 @@ def test_pruning_never_deletes_the_newest_checkpoint_of_the_run(tmp_path):
     assert written.is_file() and trainer.last_checkpoint == written
 
 
+def test_the_librarys_train_refuses_a_used_run_folder_unless_resume_or_overwrite(tmp_path):
+    from engine_toys import ToyObjective, build_model, train_dataset
+
+    from evidential_fusion.engine import RunFolderInUseError, TrainConfig, train
+
+    def config(steps: int) -> TrainConfig:
+        return TrainConfig(epochs=4, max_steps=steps, batch_size=2, checkpoint_every=1, keep_checkpoints=None,
+                           output_dir=str(tmp_path / "run"), progress=False, device="cpu", seed=0)
+
+    def run(steps: int, **options):
+        return train(build_model(seed=0), ToyObjective(), train_dataset(4), config(steps), **options)
+
+    run(3)
+    log = tmp_path / "run" / "log.jsonl"
+    before = {path.name: path.read_bytes() for path in [log, *sorted((tmp_path / "run" / "checkpoints").iterdir())]}
+    with pytest.raises(RunFolderInUseError, match=r"resume='latest'.*overwrite=True") as refused:
+        run(2)
+    assert refused.value.held == ["log.jsonl", "checkpoints"]
+    after = {path.name: path.read_bytes() for path in [log, *sorted((tmp_path / "run" / "checkpoints").iterdir())]}
+    assert after == before  # the earlier run is untouched
+    with pytest.raises(ValueError, match="give one of them"):
+        run(2, resume="latest", overwrite=True)
+    assert run(4, resume="latest").step == 4  # continues the earlier run
+    assert run(2, overwrite=True).step == 2  # starts afresh: the earlier run's steps are gone
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [1, 2]
+    assert [p.name for p in sorted((tmp_path / "run" / "checkpoints").iterdir())] == ["step_00000001.pt",
+                                                                                      "step_00000002.pt"]
+
+
 # ----------------------------------------------------------------------------- defect 3: predict
 @pytest.mark.parametrize("output", ["L", "R", "L/."])
 def test_predict_refuses_an_input_folder_as_output(tiny, capsys, output):
