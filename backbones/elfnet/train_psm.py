@@ -27,6 +27,7 @@ import dataclasses
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ import torch
 from torch import Tensor
 
 from backbones.psmnet.train_head import photometric_augmentation
-from evidential_fusion.checkpoint import load_safely, save_atomic
+from evidential_fusion.checkpoint import CheckpointError, load_safely, save_atomic
 from evidential_fusion.compose import BranchOutput, EvidentialFusion, FusionOutput
 from evidential_fusion.data.generated import generated_item
 from evidential_fusion.data.photo_scenes import PhotoSceneConfig
@@ -213,7 +214,7 @@ def load_or_build_cache(model: EvidentialFusion, recipe: PSMRecipe, folder: Path
         kind = "" if recipe.scene_kind == "flat" else f"{recipe.scene_kind}_"
         path = folder / f"scenes_{kind}{recipe.scene_seed}_{indices.start:06d}_{indices.stop:06d}.pt"
         if path.is_file():
-            shards.append(load_safely(path))
+            shards.append(read_scene_shard(path))
             continue
         shard = cache_scenes(model, recipe, indices)
         save_atomic(shard, path)
@@ -263,6 +264,57 @@ def trainable_parameters(model: EvidentialFusion) -> list[torch.nn.Parameter]:
     return [p for p in model.branch(GLOBAL).parameters() if p.requires_grad]
 
 
+def _tensor_dict(value: Any) -> bool:
+    return isinstance(value, dict) and all(isinstance(k, str) and isinstance(v, Tensor) for k, v in value.items())
+
+
+def _read_checked(path: str | os.PathLike, fields: Mapping[str, Callable[[Any], bool]], what: str) -> dict[str, Any]:
+    """``path`` loaded weights-only, refused in one line (CheckpointError) unless it is a dict whose
+    ``fields`` each pass their check."""
+    payload = load_safely(path)
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{str(path)!r} is not {what} (it holds a {type(payload).__name__}); delete it to "
+                              "rebuild it, or use a new --output-dir")
+    for name, valid in fields.items():
+        if name not in payload or not valid(payload[name]):
+            raise CheckpointError(f"{str(path)!r} is not {what} (its {name!r} entry is missing or malformed); "
+                                  "delete it to rebuild it, or use a new --output-dir")
+    return payload
+
+
+#: What a run's checkpoint.pt holds (``save_checkpoint``), each with its check.
+CHECKPOINT_FIELDS: dict[str, Callable[[Any], bool]] = {
+    "step": lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+    "model": _tensor_dict,
+    "optimizer": lambda v: isinstance(v, dict) and isinstance(v.get("state"), dict)
+    and isinstance(v.get("param_groups"), list),
+    "recipe": lambda v: isinstance(v, dict) and set(v) <= {f.name for f in dataclasses.fields(PSMRecipe)},
+    "rng": lambda v: isinstance(v, dict),
+}
+#: What the fusion stage's file holds (``run_fusion_stage``).
+FUSION_STAGE_FIELDS: dict[str, Callable[[Any], bool]] = {"heads": _tensor_dict, "record": lambda v: isinstance(v, dict)}
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """A run's ``checkpoint.pt`` (step, weights of the attention branch, optimiser, recipe, RNG states),
+    checked field by field; CheckpointError (one line) for anything else."""
+    return _read_checked(path, CHECKPOINT_FIELDS, "a train_psm checkpoint")
+
+
+def read_fusion_stage(path: str | os.PathLike) -> dict[str, Any]:
+    """A run's fusion-stage file (the evidence heads and the stage's record), checked; CheckpointError otherwise."""
+    return _read_checked(path, FUSION_STAGE_FIELDS, "a fusion-stage file")
+
+
+def read_scene_shard(path: str | os.PathLike) -> dict[str, Tensor]:
+    """One cached shard of scenes (:data:`CACHE_FIELDS`, tensors of one length), checked; CheckpointError otherwise."""
+    shard = _read_checked(path, {name: lambda v: isinstance(v, Tensor) for name in CACHE_FIELDS}, "a scene shard")
+    if len({int(shard[name].shape[0]) if shard[name].dim() else -1 for name in CACHE_FIELDS}) != 1:
+        raise CheckpointError(f"{str(path)!r} is not a scene shard (its fields differ in length); delete it to "
+                              "rebuild it")
+    return shard
+
+
 def save_checkpoint(path: Path, model: EvidentialFusion, optimizer: torch.optim.Optimizer, step: int,
                     recipe: PSMRecipe) -> None:
     state = {key: value for key, value in model.state_dict().items() if key.startswith(f"{GLOBAL}.")}
@@ -289,7 +341,7 @@ def train(output_dir: str | os.PathLike, recipe: PSMRecipe = PSMRecipe(), max_st
     log_path = output_dir / LOG_NAME
     step = 0
     if checkpoint.is_file():
-        state = load_safely(checkpoint)
+        state = read_checkpoint(checkpoint)
         if state["recipe"] != dataclasses.asdict(recipe):
             raise ValueError(f"{checkpoint} was written by another recipe; use a new --output-dir")
         model.load_state_dict(state["model"], strict=False)
@@ -358,7 +410,7 @@ def run_fusion_stage(output_dir: str | os.PathLike, model: EvidentialFusion, rec
     stage = stage or stage_of(recipe) or FusionStageRecipe()
     path = Path(output_dir) / FUSION_STAGE_FILE
     if path.is_file():
-        state = load_safely(path)
+        state = read_fusion_stage(path)
         load_evidence_heads(model, state["heads"])
         return state["record"]
     started = time.time()
@@ -412,7 +464,7 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
 
     run_dir = Path(run_dir)
     destination = run_dir / "export" if destination is None else Path(destination)
-    state = load_safely(run_dir / "checkpoint.pt")
+    state = read_checkpoint(run_dir / "checkpoint.pt")
     recipe = PSMRecipe(**state["recipe"])
     calibration_scenes, held_out_scenes = recipe.evaluation_scenes()
     records = read_log(run_dir / LOG_NAME)
@@ -420,7 +472,7 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
         raise ValueError(f"the run in {run_dir} stopped at step {state['step']} of {recipe.steps}; resume it first")
     model = build_elfnet_psm(PSM_CONFIG, psmnet_weights=True, psmnet_head=recipe.head())
     model.load_state_dict(state["model"], strict=False)
-    stage = load_safely(run_dir / FUSION_STAGE_FILE) if (run_dir / FUSION_STAGE_FILE).is_file() else None
+    stage = read_fusion_stage(run_dir / FUSION_STAGE_FILE) if (run_dir / FUSION_STAGE_FILE).is_file() else None
     if stage is None and stage_of(recipe) is not None:
         raise ValueError(f"the run in {run_dir} has not run its fusion stage yet; run the training command again")
     if stage is not None:
@@ -581,11 +633,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     recipe = PSMRecipe(**{f.name: getattr(args, f.name) for f in dataclasses.fields(PSMRecipe)})
-    model = train(args.output_dir, recipe, args.max_steps)
-    if (args.fusion_stage or stage_of(recipe)) and (args.max_steps is None or args.max_steps >= recipe.steps):
-        run_fusion_stage(args.output_dir, model, recipe)
-    if args.export is not None:
-        print(f"exported {export_run(args.output_dir, args.export or None)}")
+    try:
+        model = train(args.output_dir, recipe, args.max_steps)
+        if (args.fusion_stage or stage_of(recipe)) and (args.max_steps is None or args.max_steps >= recipe.steps):
+            run_fusion_stage(args.output_dir, model, recipe)
+        if args.export is not None:
+            print(f"exported {export_run(args.output_dir, args.export or None)}")
+    except (CheckpointError, ValueError) as err:  # a damaged or foreign run file, another recipe's run folder
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -16,6 +16,7 @@ from backbones.elfnet.train_psm import PSMRecipe, read_log, scenes_of_steps, tra
 from backbones.psmnet import build_psmnet
 from backbones.sttr.feature_branch import FeatureSTTRBranch
 from backbones.sttr.regression import Sampling
+from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.validation import StereoInputError
 
 TINY = {"psmnet": {"max_disp": 32}, "sttr": {"hidden_dim": 16, "num_heads": 2, "num_attn_layers": 1,
@@ -117,6 +118,28 @@ def test_training_resumes_exactly_and_a_short_run_caches_only_the_scenes_it_draw
                                                       read_log(tmp_path / "cut" / "log.jsonl"))]
     for (key, a), (_, b) in zip(whole.state_dict().items(), resumed.state_dict().items()):
         assert torch.equal(a, b), key
+
+
+@pytest.mark.parametrize("damage", ["random bytes", "a list", "a step that is text", "no optimiser"])
+def test_a_damaged_run_checkpoint_is_one_line_and_exit_2(tmp_path, capsys, damage):
+    from backbones.elfnet import train_psm
+
+    run = tmp_path / "run"
+    run.mkdir()
+    good = {"step": 1, "model": {}, "optimizer": {"state": {}, "param_groups": []},
+            "recipe": dataclasses.asdict(RECIPE), "rng": {}}
+    payload = {"a list": [1, 2], "a step that is text": {**good, "step": "1"},
+               "no optimiser": {k: v for k, v in good.items() if k != "optimizer"}}.get(damage)
+    if payload is None:
+        (run / "checkpoint.pt").write_bytes(np.random.default_rng(0).bytes(3000))
+    else:
+        torch.save(payload, run / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match=r"checkpoint\.pt"):
+        train_psm.read_checkpoint(run / "checkpoint.pt")
+    threads = str(torch.get_num_threads())  # main sets the process's thread count: keep it
+    assert train_psm.main(["--output-dir", str(run), "--max-steps", "1", "--threads", threads]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 1 and "checkpoint.pt" in errors[0] and "Traceback" not in errors[0], errors
 
 
 def test_training_batches_are_a_function_of_the_step_and_stay_aligned():

@@ -138,9 +138,18 @@ def templates(tmp_path_factory) -> dict[str, Any]:
     from backbones.psmnet.evidence_head import EvidenceVolumeHead
 
     save_evidence_head(EvidenceVolumeHead(in_channels=4), folder / "head.pt", recipe={"epochs": 1})
+    import dataclasses
+
+    from backbones.elfnet import train_psm
+
+    weights = dict(model.state_dict())
     yield {"model_file": load_safely(folder / "model.pt"), "training_state": state,
            "state_dict": {"state_dict": model.state_dict()},
-           "evidence_head": load_safely(folder / "head.pt")}  # each also written in the legacy format
+           "evidence_head": load_safely(folder / "head.pt"),  # each also written in the legacy format
+           "train_psm_checkpoint": {"step": 1, "model": weights, "optimizer": optimizer.state_dict(),
+                                    "recipe": dataclasses.asdict(train_psm.PSMRecipe()), "rng": capture_rng_state()},
+           "train_psm_fusion_stage": {"heads": weights, "record": {"epochs": 1}},
+           "train_psm_scene_shard": {name: torch.zeros(2, 3) for name in train_psm.CACHE_FIELDS}}
     unregister_model(ZOO_NAME)
 
 
@@ -163,6 +172,7 @@ def loaders(templates) -> dict[str, Callable[[Path], Any]]:
             warnings.simplefilter("ignore")  # a changed config field warns (the resume is not exact): not the point
             return trainer.load_checkpoint(path)
 
+    from backbones.elfnet import train_psm
     from backbones.elfnet.pretrained import read_model_file
     from backbones.psmnet.checkpoint import load_evidence_head, load_head_calibration
     from backbones.psmnet.evidence_head import EvidenceVolumeHead
@@ -179,6 +189,9 @@ def loaders(templates) -> dict[str, Callable[[Path], Any]]:
         "elfnet read_model_file": read_model_file,
         "psmnet load_evidence_head": lambda path: load_evidence_head(EvidenceVolumeHead(in_channels=4), path),
         "psmnet load_head_calibration": load_head_calibration,
+        "train_psm read_checkpoint": train_psm.read_checkpoint,
+        "train_psm read_fusion_stage": train_psm.read_fusion_stage,
+        "train_psm read_scene_shard": train_psm.read_scene_shard,
     }
 
 
