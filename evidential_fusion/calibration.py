@@ -44,6 +44,7 @@ whole composition on held-out data.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -351,10 +352,9 @@ class OutputCalibration(nn.Module):
 
     def forward(self, output: Any) -> Any:
         """Attach this calibration to a :class:`~evidential_fusion.compose.FusionOutput` (a copy with
-        ``calibration`` set; the NIGs are shared, unchanged)."""
-        from .compose import FusionOutput
-
-        return FusionOutput(fused=output.fused, branches=output.branches, calibration=self)
+        ``calibration`` set; the NIGs are shared, unchanged). A dataclass copy, so that this module
+        needs no import of the composition's (which imports this one)."""
+        return dataclasses.replace(output, calibration=self)
 
     def subset(self, names: Sequence[str]) -> OutputCalibration:
         """A calibration with only the maps of ``names`` (e.g. one branch's map, for a new fusion)."""

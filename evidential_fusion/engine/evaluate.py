@@ -73,6 +73,7 @@ from evidential_fusion.metrics import (
 )
 from evidential_fusion.nig import NIG
 
+from .evaluation_layout import CORRELATION_VARIABLES, UNCERTAINTIES
 from .memory import check_inference_memory
 from .predict import (
     ImagePreprocess,
@@ -90,8 +91,6 @@ class NoGroundTruthError(ValueError):
 
 
 FUSED = "fused"
-UNCERTAINTIES = ("aleatoric", "epistemic")
-CORRELATION_VARIABLES = ("EPE", "aleatoric", "epistemic")
 
 
 @dataclass(frozen=True)

@@ -15,15 +15,18 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from evidential_fusion.data.optional import MissingOptionalDependencyError, import_optional
 
-from .evaluate import CORRELATION_VARIABLES, UNCERTAINTIES, EvaluationResult
+from .evaluation_layout import CORRELATION_VARIABLES, UNCERTAINTIES
 from .predict import Log, encode_png, write_files_atomically
+
+if TYPE_CHECKING:  # the evaluator imports this module when it writes plots
+    from .evaluate import EvaluationResult
 
 PLOT_BACKENDS = ("auto", "matplotlib", "opencv")
 

@@ -19,6 +19,7 @@ from evidential_fusion.calibration import (
     set_calibration_enabled,
     uncalibrated,
 )
+from evidential_fusion.compose import FusionOutput
 
 
 def some_map() -> QuantileRecalibration:
@@ -139,7 +140,7 @@ def test_interval_maps_match_the_exact_quantiles():
               torch.rand(1, 2, 3, generator=g) * 5 + 1.1, torch.rand(1, 2, 3, generator=g) + 0.1)
     model = toy_model()
     model.calibration = OutputCalibration({}, fused=some_map())
-    out = model.calibration(type("Raw", (), {"fused": nig, "branches": {}})())
+    out = model.calibration(FusionOutput(nig, {}))
     low, high = interval_maps(out, "fused", 0.9)
     exact = RecalibratedStudentT(nig.map(lambda f: f.double()).predictive(), some_map()).interval(0.9)
     torch.testing.assert_close(low, exact[0], rtol=1e-5, atol=1e-6)
