@@ -41,18 +41,23 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .calibration import CALIBRATION_PREFIX, calibration_from_state_dict
 from .checkpoint import (
     CheckpointError,
-    check_state_dict,
-    extract_state_dict,
-    load_matching_state_dict,
     load_safely,
     save_atomic,
 )
+from .weights_file import (  # noqa: F401  (public names re-exported)
+    MODEL_FILE_FORMAT,
+    MODEL_FILE_VERSION,
+    check_model_file_payload,
+    float_state,
+    is_castable_weight,
+    is_model_file_payload,
+    load_state_into,
+    load_weights_file,
+)
+from .zoo import ModelZooError, build_from_config, build_from_spec, is_callable_spec, is_trusted_spec
 
-MODEL_FILE_FORMAT = "evidential_fusion.model"
-MODEL_FILE_VERSION = 1
 #: The name ending of a model file (what the tool writes and the shipped files have).
 MODEL_FILE_SUFFIX = ".pt"
 
@@ -89,50 +94,12 @@ def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, An
     problem = _replacement_problem(Path(path))
     if problem is not None:
         raise CheckpointError(problem)
-    stored = {key: value.detach().to("cpu", dtype) if _castable(key, value) else value.detach().cpu()
+    stored = {key: value.detach().to("cpu", dtype) if is_castable_weight(key, value) else value.detach().cpu()
               for key, value in state.items()}
     payload = {"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": name,
                "config": _json_safe(dict(config), "configuration"), "state_dict": stored,
                "metadata": _json_safe(dict(metadata or {}), "metadata")}
     return save_atomic(payload, path)
-
-
-def is_model_file_payload(payload: Any) -> bool:
-    """Whether a loaded payload is a model file of this format (any version)."""
-    return isinstance(payload, Mapping) and _equals(payload.get("format"), MODEL_FILE_FORMAT)
-
-
-def _equals(value: Any, expected: str | int) -> bool:
-    """``value == expected`` for a value of the same type only (a tensor or list read from a corrupt
-    file compares as not equal instead of raising)."""
-    return type(value) is type(expected) and value == expected
-
-
-def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
-    """The payload, checked (format, version, entries), or :class:`CheckpointError` naming the problem."""
-    if not is_model_file_payload(payload):
-        raise CheckpointError(f"{str(path)!r} is not a model file ({MODEL_FILE_FORMAT})")
-    if not _equals(payload.get("version"), MODEL_FILE_VERSION):
-        raise CheckpointError(f"{str(path)!r} is model-file version {_shown(payload.get('version'))}; this version "
-                              f"of evidential-fusion reads version {MODEL_FILE_VERSION}")
-    for key, kind in (("model", str), ("config", dict), ("state_dict", dict)):
-        if not isinstance(payload.get(key), kind):
-            raise CheckpointError(f"model file {str(path)!r} has no valid {key!r} entry; the file is incomplete "
-                                  "or not of this format")
-    if not all(isinstance(key, str) for key in payload["config"]):
-        raise CheckpointError(f"model file {str(path)!r} has a 'config' whose keys are not all names; the file is "
-                              "corrupt or not of this format")
-    if not isinstance(payload.get("metadata", {}), Mapping):
-        raise CheckpointError(f"model file {str(path)!r} has a 'metadata' entry that is not a dict; the file is "
-                              "corrupt or not of this format")
-    check_state_dict(payload["state_dict"], f"model file {str(path)!r}")
-    return dict(payload)
-
-
-def _shown(value: Any) -> str:
-    """A value read from a file, shortened for a one-line message."""
-    text = " ".join(repr(value).split())
-    return text if len(text) <= 40 else text[:39] + "…"
 
 
 def model_file_destination_problem(path: str | os.PathLike) -> str | None:
@@ -174,30 +141,6 @@ def _replacement_problem(path: Path) -> str | None:
     return None
 
 
-def _castable(key: str, value: Tensor) -> bool:
-    """Floating weights change precision in a file; a post-hoc calibration's maps keep theirs (float64:
-    their tail knots would merge in lower precision)."""
-    return value.is_floating_point() and not key.startswith(CALIBRATION_PREFIX)
-
-
-def float_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
-    """The state dict with its floating weights in float32 (calibration maps as stored)."""
-    return {key: value.float() if _castable(key, value) else value for key, value in state.items()}
-
-
-def _load_into(model: nn.Module, state: Mapping[str, Tensor], what: str) -> None:
-    """Strict load, with the post-hoc calibration the state carries attached to the model first."""
-    state = check_state_dict(state, what)
-    try:
-        calibration = calibration_from_state_dict(state)
-    except (ValueError, TypeError, KeyError, IndexError, RuntimeError, AttributeError) as err:
-        raise CheckpointError(f"{what}: its calibration tensors are corrupt or not of this format "
-                              f"({' '.join(str(err).split())[:160]})") from None
-    if calibration is not None:
-        model.calibration = calibration
-    load_matching_state_dict(model, float_state(state), what=what)
-
-
 class UntrustedBuilderError(CheckpointError):
     """A model file names an import path the user has not trusted; nothing of it was imported."""
 
@@ -219,8 +162,6 @@ def check_builder_trusted(spec: str, path: str | os.PathLike, trust_builder: str
         ...
         evidential_fusion.model_file.UntrustedBuilderError: model file 'evil.pt' names the builder 'subprocess:run', ...
     """
-    from .zoo import is_callable_spec, is_trusted_spec
-
     if trust_builder is not None and not is_callable_spec(trust_builder):
         raise ValueError(f"trust_builder must be package.module:function, got {trust_builder!r}")
     if is_trusted_spec(spec) or spec == trust_builder:
@@ -252,36 +193,29 @@ def model_from_payload(payload: Mapping[str, Any], path: str | os.PathLike,
     """The model of a checked model-file payload (see :func:`check_model_file_payload`), eval mode:
     its builder checked as trusted before any import, its configuration against the builder's
     signature before the builder runs."""
-    from .zoo import ModelZooError, build_from_config
-
     check_builder_trusted(payload["model"], path, trust_builder)
     try:
         model = build_from_config(payload["model"], payload["config"])
     except ModelZooError as err:
         raise CheckpointError(f"model file {str(path)!r}: {err}") from None
-    _load_into(model, payload["state_dict"], f"model file {path}")
+    load_state_into(model, payload["state_dict"], f"model file {path}")
     return model.eval()
 
 
-def load_weights_file(model: nn.Module, path: str | os.PathLike, *, branch: str | None = None) -> nn.Module:
-    """Load a model file's weights, or a plain state dict (``{"state_dict": ...}``, a training
-    checkpoint's ``"model"`` or the tensors themselves, ``module.`` prefixes removed), into ``model``
-    strictly. ``branch``: ``model`` is that branch of a one-branch composition too, so a state whose
-    every key starts with ``branch.`` (what training it as such writes) loads with that prefix removed."""
-    payload = load_safely(path)
-    if is_model_file_payload(payload):
-        state = check_model_file_payload(payload, path)["state_dict"]
-    else:
-        state = {key.removeprefix("module."): value for key, value in extract_state_dict(payload).items()}
-    if branch is not None:
-        state = _without_branch_prefix(state, model, f"{branch}.")
-    _load_into(model, state, f"checkpoint {path}")
-    return model
+def resolve_model(spec: str, *, trust_builder: str | None = None, **config: Any) -> nn.Module:
+    """The model a command-line ``--model`` names: ``NAME`` or ``NAME.TAG`` of the zoo (a tag loads
+    its weights), a model file (this module's format), or ``package.module:function``
+    (typed by the user, so trusted). A model file naming any other import path than an installed entry
+    point loads only when ``trust_builder`` names that same builder.
 
-
-def _without_branch_prefix(state: Mapping[str, Tensor], model: nn.Module, prefix: str) -> Mapping[str, Tensor]:
-    """``state`` with ``prefix`` removed when every key has it and none of the model's does."""
-    own = model.state_dict()
-    if state and all(key.startswith(prefix) for key in state) and not any(key.startswith(prefix) for key in own):
-        return {key.removeprefix(prefix): value for key, value in state.items()}
-    return state
+    Raises:
+        ModelZooError: an unknown name or tag, a file that is not a model file, an import that fails.
+        CheckpointError: a model file that cannot be read, names an untrusted builder or does not fit.
+    """
+    if Path(spec).is_file():
+        payload = load_safely(spec)
+        if not is_model_file_payload(payload):
+            raise ModelZooError(f"{spec} is not a model file of evidential-fusion; pass --model NAME and the file "
+                                "as --checkpoint (a model's own checkpoint formats), or save one with save_model")
+        return load_model_file(spec, payload, trust_builder=trust_builder)[0]
+    return build_from_spec(spec, **config)

@@ -225,7 +225,7 @@ def _create_model(name: str, pretrained: bool | None, checkpoint_path: str | Non
             raise ModelZooError(f"{base!r} is a backbone without registered weight sets; create it without a tag")
         model = create_backbone(base, **config)
         if checkpoint_path is not None:  # its own state dict, or a one-branch composition's (train --model NAME)
-            from .model_file import load_weights_file
+            from .weights_file import load_weights_file
 
             load_weights_file(model, checkpoint_path, branch=base)
         return _remember(model, base, None, config)
@@ -240,7 +240,7 @@ def _create_model(name: str, pretrained: bool | None, checkpoint_path: str | Non
         if entry.load_file is not None:
             entry.load_file(model, str(checkpoint_path))
         else:
-            from .model_file import load_weights_file
+            from .weights_file import load_weights_file
 
             load_weights_file(model, checkpoint_path)
     return _remember(model, base, chosen.tag if chosen else None, merged)
@@ -380,30 +380,6 @@ def _one_line(err: BaseException, limit: int = 240) -> str:
     return text if len(text) <= limit else text[:limit - 1] + "…"
 
 
-def resolve_model(spec: str, *, trust_builder: str | None = None, **config: Any) -> nn.Module:
-    """The model a command-line ``--model`` names: ``NAME`` or ``NAME.TAG`` of the zoo (a tag loads
-    its weights), a model file of :mod:`evidential_fusion.model_file`, or ``package.module:function``
-    (typed by the user, so trusted). A model file naming any other import path than an installed entry
-    point loads only when ``trust_builder`` names that same builder.
-
-    Raises:
-        ModelZooError: an unknown name or tag, a file that is not a model file, an import that fails.
-        CheckpointError: a model file that cannot be read, names an untrusted builder or does not fit.
-    """
-    from pathlib import Path
-
-    if Path(spec).is_file():
-        from .checkpoint import load_safely
-        from .model_file import is_model_file_payload, load_model_file
-
-        payload = load_safely(spec)
-        if not is_model_file_payload(payload):
-            raise ModelZooError(f"{spec} is not a model file of evidential-fusion; pass --model NAME and the file "
-                                "as --checkpoint (a model's own checkpoint formats), or save one with save_model")
-        return load_model_file(spec, payload, trust_builder=trust_builder)[0]
-    return build_from_spec(spec, **config)
-
-
 def _remember(model: nn.Module, name: str, tag: str | None, config: Mapping[str, Any]) -> nn.Module:
     model.model_name, model.model_tag, model.model_config = name, tag, dict(config)
     return model
@@ -485,7 +461,6 @@ __all__ = [
     "list_models",
     "register_model",
     "register_weights",
-    "resolve_model",
     "set_default_model",
     "split_name",
     "unregister_model",

@@ -82,7 +82,7 @@ def report_table(report: dict[str, dict[str, float]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from evidential_fusion.zoo import resolve_model
+    from evidential_fusion.model_file import resolve_model
 
     parser = argparse.ArgumentParser(prog="python -m backbones.elfnet.psm_report", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

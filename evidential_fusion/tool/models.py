@@ -26,13 +26,13 @@ from torch import nn
 from ..calibration import set_calibration_enabled
 from ..compose import EvidentialFusion, is_branch_name
 from ..engine.predict import Log
+from ..model_file import resolve_model
 from ..zoo import (
     ModelZooError,
     WeightsNotAvailableError,
     create_model,
     default_model,
     is_callable_spec,
-    resolve_model,
     split_name,
     weight_set,
 )
@@ -147,7 +147,7 @@ def _model_from_spec(spec: str, checkpoint: str | None, trust: str | None) -> nn
     if Path(spec).is_file():
         raise UsageError("a model file carries its weights; give it as --model alone, without --checkpoint")
     if is_callable_spec(spec):
-        from ..model_file import load_weights_file
+        from ..weights_file import load_weights_file
 
         return load_weights_file(resolve_model(spec), checkpoint)
     return create_model(spec, checkpoint_path=checkpoint)  # a tag's configuration applies, its weights do not

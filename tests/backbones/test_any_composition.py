@@ -14,9 +14,8 @@ import pytest
 import torch
 
 from evidential_fusion.data.image_io import write_rgb
-from evidential_fusion.model_file import load_model_file, save_model
+from evidential_fusion.model_file import load_model_file, resolve_model, save_model
 from evidential_fusion.tool import main as tool
-from evidential_fusion.zoo import resolve_model
 
 OUTSIDE_MODULE = '''
     import torch

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from evidential_fusion.data.image_io import write_rgb
+from evidential_fusion.model_file import resolve_model
 from evidential_fusion.tool import as_composition
 from evidential_fusion.tool import main as tool
-from evidential_fusion.zoo import resolve_model
 
 
 @pytest.fixture

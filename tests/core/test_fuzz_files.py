@@ -33,10 +33,11 @@ from evidential_fusion.model_file import (
     MODEL_FILE_VERSION,
     load_model_file,
     load_weights_file,
+    resolve_model,
     write_model_file,
 )
 from evidential_fusion.tool import main as tool
-from evidential_fusion.zoo import ModelZooError, create_model, register_model, resolve_model, unregister_model
+from evidential_fusion.zoo import ModelZooError, create_model, register_model, unregister_model
 
 SEED = 2028
 ZOO_NAME = "fuzz_tiny"

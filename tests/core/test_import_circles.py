@@ -8,11 +8,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = "evidential_fusion"
-#: Circles still there, each with what removes it; the test fails when one goes, so that it is struck here.
-KNOWN_CIRCLES = {
-    frozenset({"evidential_fusion.model_file", "evidential_fusion.zoo"}):
-        "issue 25 item 2: one build path, the zoo building and a loader above both reading files",
-}
 
 
 def module_name(path: Path) -> str:
@@ -70,4 +65,4 @@ def test_no_two_core_modules_import_each_other():
     known = {module_name(path) for path in files}
     imports = {module_name(path): imported_modules(path, known) for path in files}
     circles = {frozenset({a, b}) for a, targets in imports.items() for b in targets if a in imports.get(b, set())}
-    assert circles == set(KNOWN_CIRCLES), sorted(sorted(pair) for pair in circles)
+    assert not circles, sorted(sorted(pair) for pair in circles)

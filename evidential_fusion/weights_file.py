@@ -1,0 +1,105 @@
+"""Weights into a built model: a model file's (its format check), a plain state dict's, a training
+checkpoint's. The layer below both the zoo (``create_model(..., checkpoint_path=...)``) and
+:mod:`evidential_fusion.model_file` (which builds the model a file names, through the zoo): it builds
+nothing itself.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from torch import Tensor, nn
+
+from .calibration import CALIBRATION_PREFIX, calibration_from_state_dict
+from .checkpoint import CheckpointError, check_state_dict, extract_state_dict, load_matching_state_dict, load_safely
+
+MODEL_FILE_FORMAT = "evidential_fusion.model"
+MODEL_FILE_VERSION = 1
+
+
+def is_model_file_payload(payload: Any) -> bool:
+    """Whether a loaded payload is a model file of this format (any version)."""
+    return isinstance(payload, Mapping) and _equals(payload.get("format"), MODEL_FILE_FORMAT)
+
+
+def _equals(value: Any, expected: str | int) -> bool:
+    """``value == expected`` for a value of the same type only (a tensor or list read from a corrupt
+    file compares as not equal instead of raising)."""
+    return type(value) is type(expected) and value == expected
+
+
+def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
+    """The payload, checked (format, version, entries), or :class:`CheckpointError` naming the problem."""
+    if not is_model_file_payload(payload):
+        raise CheckpointError(f"{str(path)!r} is not a model file ({MODEL_FILE_FORMAT})")
+    if not _equals(payload.get("version"), MODEL_FILE_VERSION):
+        raise CheckpointError(f"{str(path)!r} is model-file version {_shown(payload.get('version'))}; this version "
+                              f"of evidential-fusion reads version {MODEL_FILE_VERSION}")
+    for key, kind in (("model", str), ("config", dict), ("state_dict", dict)):
+        if not isinstance(payload.get(key), kind):
+            raise CheckpointError(f"model file {str(path)!r} has no valid {key!r} entry; the file is incomplete "
+                                  "or not of this format")
+    if not all(isinstance(key, str) for key in payload["config"]):
+        raise CheckpointError(f"model file {str(path)!r} has a 'config' whose keys are not all names; the file is "
+                              "corrupt or not of this format")
+    if not isinstance(payload.get("metadata", {}), Mapping):
+        raise CheckpointError(f"model file {str(path)!r} has a 'metadata' entry that is not a dict; the file is "
+                              "corrupt or not of this format")
+    check_state_dict(payload["state_dict"], f"model file {str(path)!r}")
+    return dict(payload)
+
+
+def _shown(value: Any) -> str:
+    """A value read from a file, shortened for a one-line message."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 40 else text[:39] + "…"
+
+
+def is_castable_weight(key: str, value: Tensor) -> bool:
+    """Floating weights change precision in a file; a post-hoc calibration's maps keep theirs (float64:
+    their tail knots would merge in lower precision)."""
+    return value.is_floating_point() and not key.startswith(CALIBRATION_PREFIX)
+
+
+def float_state(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
+    """The state dict with its floating weights in float32 (calibration maps as stored)."""
+    return {key: value.float() if is_castable_weight(key, value) else value for key, value in state.items()}
+
+
+def load_state_into(model: nn.Module, state: Mapping[str, Tensor], what: str) -> None:
+    """Strict load, with the post-hoc calibration the state carries attached to the model first."""
+    state = check_state_dict(state, what)
+    try:
+        calibration = calibration_from_state_dict(state)
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError, AttributeError) as err:
+        raise CheckpointError(f"{what}: its calibration tensors are corrupt or not of this format "
+                              f"({' '.join(str(err).split())[:160]})") from None
+    if calibration is not None:
+        model.calibration = calibration
+    load_matching_state_dict(model, float_state(state), what=what)
+
+
+def load_weights_file(model: nn.Module, path: str | os.PathLike, *, branch: str | None = None) -> nn.Module:
+    """Load a model file's weights, or a plain state dict (``{"state_dict": ...}``, a training
+    checkpoint's ``"model"`` or the tensors themselves, ``module.`` prefixes removed), into ``model``
+    strictly. ``branch``: ``model`` is that branch of a one-branch composition too, so a state whose
+    every key starts with ``branch.`` (what training it as such writes) loads with that prefix removed."""
+    payload = load_safely(path)
+    if is_model_file_payload(payload):
+        state = check_model_file_payload(payload, path)["state_dict"]
+    else:
+        state = {key.removeprefix("module."): value for key, value in extract_state_dict(payload).items()}
+    if branch is not None:
+        state = _without_branch_prefix(state, model, f"{branch}.")
+    load_state_into(model, state, f"checkpoint {path}")
+    return model
+
+
+def _without_branch_prefix(state: Mapping[str, Tensor], model: nn.Module, prefix: str) -> Mapping[str, Tensor]:
+    """``state`` with ``prefix`` removed when every key has it and none of the model's does."""
+    own = model.state_dict()
+    if state and all(key.startswith(prefix) for key in state) and not any(key.startswith(prefix) for key in own):
+        return {key.removeprefix(prefix): value for key, value in state.items()}
+    return state
