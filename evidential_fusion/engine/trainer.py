@@ -378,14 +378,15 @@ class Trainer:
         return self.progress
 
     def _claim_output_dir(self, overwrite: bool) -> None:
-        """Refuse (or, with ``overwrite``, remove on the main process) an earlier run in ``output_dir``."""
+        """Refuse (or, with ``overwrite``, remove on the main process) an earlier run in ``output_dir``.
+        Every process of a torchrun job looks before any of them writes (the barrier), so that none
+        mistakes the main process's first log line for an earlier run, and none writes before the removal."""
         held = [path.name for path in run_entries(self.output_dir)]
         if held and not overwrite:
             raise RunFolderInUseError(self.output_dir, held)
         if held and self.context.is_main:
             remove_run(self.output_dir)
-        if overwrite:
-            dist_utils.barrier(self.context)  # no process writes before the old run is gone
+        dist_utils.barrier(self.context)
 
     def _resolve_resume(self, resume: str | Path | None) -> Path | None:
         if resume is None:

@@ -133,6 +133,27 @@ def test_the_librarys_train_refuses_a_used_run_folder_unless_resume_or_overwrite
                                                                                       "step_00000002.pt"]
 
 
+def test_every_process_looks_at_the_run_folder_before_any_writes(tmp_path, monkeypatch):
+    # a torchrun job's other processes must not take the main one's first log line for an earlier run
+    # (seen in CI: rank 1 refused the folder rank 0 had just begun): the check ends at a barrier
+    from engine_toys import ToyObjective, build_model, train_dataset
+
+    from evidential_fusion.engine import TrainConfig, distributed, train
+
+    order: list[str] = []
+    monkeypatch.setattr(distributed, "barrier", lambda context: order.append("barrier"))
+    config = TrainConfig(epochs=1, max_steps=1, batch_size=2, output_dir=str(tmp_path / "run"), progress=False,
+                         device="cpu")
+
+    class Watched(ToyObjective):
+        def __call__(self, output, batch):
+            order.append("step")
+            return super().__call__(output, batch)
+
+    train(build_model(seed=0), Watched(), train_dataset(2), config)
+    assert order[:2] == ["barrier", "step"], order
+
+
 # ----------------------------------------------------------------------------- defect 3: predict
 @pytest.mark.parametrize("output", ["L", "R", "L/."])
 def test_predict_refuses_an_input_folder_as_output(tiny, capsys, output):
