@@ -69,7 +69,7 @@ def tabulated_t_quantiles(probabilities: Sequence[float], dof: Tensor) -> list[T
     tabulated = (inverse_dof >= 0) & (inverse_dof <= MAX_INVERSE_DOF)  # NaN and ν < ½ are not
     position = inverse_dof.clamp(0.0, MAX_INVERSE_DOF).nan_to_num(0.0) * ((GRID_SIZE - 1) / MAX_INVERSE_DOF)
     index = position.floor().clamp(max=GRID_SIZE - 2).long()
-    weight = position - index
+    next_index, weight = index + 1, position - index  # shared by every tail's table
     outside = None if bool(tabulated.all()) else ~tabulated
 
     def lower_quantile(tail: float) -> Tensor:
@@ -80,7 +80,7 @@ def tabulated_t_quantiles(probabilities: Sequence[float], dof: Tensor) -> list[T
         if tail < MIN_TAIL:
             return standard_t_icdf(torch.tensor(tail, dtype=torch.float64), dof)
         row = torch.from_numpy(_log_magnitude_row(tail).copy()).to(dof.device)
-        quantile = -torch.lerp(row[index], row[index + 1], weight).exp()
+        quantile = -torch.lerp(row[index], row[next_index], weight).exp()
         if outside is not None:
             quantile[outside] = standard_t_icdf(torch.tensor(tail, dtype=torch.float64), dof[outside])
         return quantile

@@ -2,7 +2,6 @@
 
 import doctest
 import hashlib
-import os
 import subprocess
 import sys
 
@@ -38,8 +37,8 @@ needs_kernels = pytest.mark.skipif(not native.available(), reason="no working C 
 
 
 def test_the_kernels_build_wherever_a_compiler_works() -> None:
-    switched_off = os.environ.get(build.DISABLE_VARIABLE, "1").strip().lower() in ("0", "false", "no", "off")
-    assert native.available() == (_compiler_works() and not switched_off), build.unavailable_reason()
+    assert native.available() == (_compiler_works() and not build.switched_off_by_environment()), \
+        build.unavailable_reason()
     assert (build.unavailable_reason() is None) == native.available()
 
 

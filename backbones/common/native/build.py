@@ -76,14 +76,14 @@ _reason: str | None = None  # why the last call of library() found no library
 
 def unavailable_reason() -> str | None:
     """Why the native kernels are not in use (switched off, no compiler, a failed build), or None when
-    the library is loaded (or has not been asked for yet)."""
+    the library is loaded."""
     library()
     return _reason
 
 
-def _unavailable(message: str | None) -> None:
-    global _reason
-    _reason = message
+def switched_off_by_environment() -> bool:
+    """Whether ``EVIDENTIAL_FUSION_NATIVE`` turns the kernels off (0, false, no or off)."""
+    return os.environ.get(DISABLE_VARIABLE, "1").strip().lower() in ("0", "false", "no", "off")
 
 
 def checksum_path(library_path: Path) -> Path:
@@ -164,13 +164,14 @@ def _compile(compiler: str, target: Path) -> None:
 def library() -> ctypes.CDLL | None:
     """The loaded kernel library, or None when the native kernels are off or cannot be built (silently:
     :func:`unavailable_reason` says why). Built on first use; later processes load the cached file."""
-    _unavailable(None)
-    if os.environ.get(DISABLE_VARIABLE, "1").strip().lower() in ("0", "false", "no", "off"):
-        _unavailable(f"switched off by {DISABLE_VARIABLE}={os.environ[DISABLE_VARIABLE]}")
+    global _reason
+    _reason = None
+    if switched_off_by_environment():
+        _reason = f"switched off by {DISABLE_VARIABLE}={os.environ[DISABLE_VARIABLE]}"
         return None
     compiler = _compiler()
     if compiler is None:
-        _unavailable("no C compiler found ($CC, cc or gcc); the PyTorch kernels run")
+        _reason = "no C compiler found ($CC, cc or gcc); the PyTorch kernels run"
         return None
     try:
         path = _library_path(compiler)
@@ -178,7 +179,7 @@ def library() -> ctypes.CDLL | None:
             _compile(compiler, path)
         return _declare(ctypes.CDLL(str(path)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
-        _unavailable(f"the CPU kernels could not be built ({error}); the PyTorch kernels run")
+        _reason = f"the CPU kernels could not be built ({error}); the PyTorch kernels run"
         return None
 
 
