@@ -39,7 +39,7 @@ test-fast: $(STAMP) weights
 # The pinned, checksum-verified downloads: PSMNet's public weights and the photographs of the
 # photo-based training scenes (evidential_fusion/data/photos.py); each is fetched once into ~/.cache.
 weights: $(STAMP)
-	$(PY) -m backbones.psmnet
+	$(PY) -m evidential_fusion_backbones.psmnet
 	$(PY) -m evidential_fusion.data.fetch_photos
 
 # Retrain the shipped default model from scratch: ELFNet-PSM on photo-based scenes (PSMNet's evidence
@@ -50,23 +50,23 @@ RUN ?= runs/default
 PHOTO_HEAD := $(RUN)/evidence_head_kitti2015_photo.pt
 $(PHOTO_HEAD): | weights
 	mkdir -p $(RUN)
-	$(PY) -m backbones.psmnet.train_head --output $@ --scene-kind photo --max-disparity 48
+	$(PY) -m evidential_fusion_backbones.psmnet.train_head --output $@ --scene-kind photo --max-disparity 48
 default-model: weights $(PHOTO_HEAD)
-	$(PY) -m backbones.elfnet.train_psm --output-dir $(RUN)/psm --scene-kind photo --max-disparity 33 \
+	$(PY) -m evidential_fusion_backbones.elfnet.train_psm --output-dir $(RUN)/psm --scene-kind photo --max-disparity 33 \
 		--psmnet-head $(PHOTO_HEAD) --export $(RUN)/export
 
 # Retrain the earlier default, ELFNet-lite on synthetic scenes (about 90 minutes on 2 CPU cores), and
 # export it to backbones/elfnet/default/. LITE_RUN is the run folder (resumable).
 LITE_RUN ?= runs/lite
 lite-model: weights
-	$(PY) -m backbones.elfnet.train_default --output-dir $(LITE_RUN) --export
+	$(PY) -m evidential_fusion_backbones.elfnet.train_default --output-dir $(LITE_RUN) --export
 
 # Train ELFNet-PSM (backbones/elfnet/psm.py: PSMNet's public weights ⊕ STTR-lite on its features) by
 # its recipe, about 85 minutes on 2 CPU cores; the model file lands in $(PSM_RUN)/export/ (resumable:
 # run again). Its measured run is recorded in backbones/elfnet/psm_run/.
 PSM_RUN ?= runs/psm
 psm-model: weights
-	$(PY) -m backbones.elfnet.train_psm --output-dir $(PSM_RUN) --export
+	$(PY) -m evidential_fusion_backbones.elfnet.train_psm --output-dir $(PSM_RUN) --export
 
 $(TIMM_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(TIMM_VENV)

@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from backbones.elfnet import build_elfnet  # noqa: E402
+from evidential_fusion_backbones.elfnet import build_elfnet  # noqa: E402
 
 FIXTURES = ROOT / "tests" / "fixtures"
 

@@ -70,10 +70,10 @@ Scenes = list[tuple[dict[str, torch.Tensor], torch.Tensor]]
 
 def _model(model_name: str) -> torch.nn.Module:
     if model_name == "elfnet":
-        from backbones.elfnet.pretrained import load_model
+        from evidential_fusion_backbones.elfnet.pretrained import load_model
 
         return load_model()[0]
-    from backbones.psmnet import psmnet_composition
+    from evidential_fusion_backbones.psmnet import psmnet_composition
 
     return psmnet_composition(calibrated=False)
 

@@ -39,15 +39,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from backbones.elfnet.pretrained import DEFAULT_MODEL, load_model  # noqa: E402
-from backbones.elfnet.psm_report import PHOTO_HELD_OUT  # noqa: E402
-from backbones.psmnet import psmnet_composition  # noqa: E402
-from backbones.psmnet.checkpoint import BUNDLED_HEAD_PATH  # noqa: E402
 from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset, load_sample  # noqa: E402
 from evidential_fusion.engine.evaluate import EvaluationConfig, evaluate  # noqa: E402
 from evidential_fusion.engine.evaluate_plots import plot_reliability_diagram  # noqa: E402
 from evidential_fusion.tool.demo import demo_sample  # noqa: E402
 from evidential_fusion.zoo import create_model  # noqa: E402
+from evidential_fusion_backbones.elfnet.pretrained import DEFAULT_MODEL, load_model  # noqa: E402
+from evidential_fusion_backbones.elfnet.psm_report import PHOTO_HELD_OUT  # noqa: E402
+from evidential_fusion_backbones.psmnet import psmnet_composition  # noqa: E402
+from evidential_fusion_backbones.psmnet.checkpoint import BUNDLED_HEAD_PATH  # noqa: E402
 
 SHIPPED_DEFAULT = "elfnet_psm.photo"
 

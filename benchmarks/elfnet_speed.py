@@ -53,8 +53,8 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
-from backbones.common import native  # noqa: E402
 from evidential_fusion.compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing  # noqa: E402
+from evidential_fusion_backbones.common import native  # noqa: E402
 
 # ----------------------------------------------------------------------------- sgemm rate
 
@@ -107,10 +107,10 @@ class SectionTimer:
 
 def instrument_evidential_parts(model: nn.Module, loss: nn.Module | None) -> SectionTimer:
     """Time the NIG heads, the ⊕ fusions and (when given) the evidential losses of ELFNet."""
-    import backbones.pcwnet.model as pcwnet_model
-    from backbones.sttr.uncertainty_head import UncertaintyHead
+    import evidential_fusion_backbones.pcwnet.model as pcwnet_model
     from evidential_fusion.fusion import MoNIG
     from evidential_fusion.heads import CostVolumeNIGHead, NIGActivation
+    from evidential_fusion_backbones.sttr.uncertainty_head import UncertaintyHead
 
     timer = SectionTimer()
     for module in model.modules():
@@ -129,7 +129,7 @@ def instrument_evidential_parts(model: nn.Module, loss: nn.Module | None) -> Sec
 
 def direct_conv_flops() -> dict[Any, Any]:
     """FLOP formulas for the convolution that the model calls directly (``aten.mkldnn_convolution``,
-    see ``backbones.common.layers.conv3d_inference``), which the counter's registry only knows as
+    see ``evidential_fusion_backbones.common.layers.conv3d_inference``), which the counter's registry only knows as
     ``aten.convolution``."""
     from torch.utils.flop_counter import conv_flop_count
 
@@ -143,8 +143,8 @@ def run_configuration(args: argparse.Namespace) -> dict[str, Any]:
     """Build, warm up and time one configuration in this process; returns the measurement."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from backbones.elfnet import ELFNetLoss, build_elfnet
     from benchmarks.inputs import make_inputs, parse_size
+    from evidential_fusion_backbones.elfnet import ELFNetLoss, build_elfnet
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -13,9 +13,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from backbones.elfnet import normalize_images
 from evidential_fusion.data import load_sample
 from evidential_fusion.data.geometry import left_out_of_view
+from evidential_fusion_backbones.elfnet import normalize_images
 
 
 @dataclass

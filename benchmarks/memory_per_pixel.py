@@ -33,9 +33,9 @@ def measure(config: str, branch: str, height: int, width: int) -> dict:
     """One measurement in this process (call it in a fresh one)."""
     import torch
 
-    from backbones.elfnet.lite import build_elfnet_lite
-    from backbones.elfnet.model import build_elfnet
     from benchmarks.inputs import make_inputs
+    from evidential_fusion_backbones.elfnet.lite import build_elfnet_lite
+    from evidential_fusion_backbones.elfnet.model import build_elfnet
 
     torch.set_num_threads(2)
     model = build_elfnet(reference_seed=0) if config == "official" else build_elfnet_lite()

@@ -14,16 +14,18 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # also from a checkout that is not installed
+# The core from this checkout even where it is not installed; the adapters, the folder backbones/, import only
+# as installed: evidential_fusion_backbones (`make` or `pip install -e .`).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def assemble_elfnet_psm():
     """PSMNet ⊕ STTR-lite in the default model's configuration, untrained."""
-    import backbones.psmnet  # noqa: F401  (registers the backbone)
-    from backbones.elfnet.psm import PSM_CONFIG
-    from backbones.psmnet.model import PSMNetFeatures
-    from backbones.sttr.feature_branch import FeatureSTTRBranch
+    import evidential_fusion_backbones.psmnet  # noqa: F401  (registers the backbone)
     from evidential_fusion import EvidentialFusion, create_backbone
+    from evidential_fusion_backbones.elfnet.psm import PSM_CONFIG
+    from evidential_fusion_backbones.psmnet.model import PSMNetFeatures
+    from evidential_fusion_backbones.sttr.feature_branch import FeatureSTTRBranch
 
     local = create_backbone("psmnet", **PSM_CONFIG["psmnet"])  # local: a cost volume and its evidence head
     trunk = local.psmnet.feature_extraction  # computed once per pair, read by both branches
@@ -72,7 +74,7 @@ def table(rows: list[tuple[str, float, float, float]]) -> list[str]:
 
 if __name__ == "__main__":
     if len(sys.argv) > 1:
-        from backbones.elfnet.cli import main as tool
+        from evidential_fusion_backbones.elfnet.cli import main as tool
 
         sys.exit(tool())
     sys.exit(main())

@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from backbones.elfnet.cli import PROFILE as ELFNET_PROFILE
 from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.tool import build_parser
 from evidential_fusion.tool import main as tool
 from evidential_fusion.tool.app import DEFAULT_PROFILE
 from evidential_fusion.zoo import describe_weights
+from evidential_fusion_backbones.elfnet.cli import PROFILE as ELFNET_PROFILE
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -110,9 +110,9 @@ def test_no_weight_set_reads_trained_on_untrained(capsys):
 
 
 def test_psmnet_fetch_help_names_the_command():
-    done = subprocess.run([sys.executable, "-m", "backbones.psmnet", "--help"], cwd=REPO, capture_output=True,
-                          text=True, timeout=60, check=True)
-    assert done.stdout.startswith("usage: python -m backbones.psmnet ")
+    done = subprocess.run([sys.executable, "-m", "evidential_fusion_backbones.psmnet", "--help"], cwd=REPO,
+                          capture_output=True, text=True, timeout=60, check=True)
+    assert done.stdout.startswith("usage: python -m evidential_fusion_backbones.psmnet ")
 
 
 def test_demo_without_the_sample_extra_says_so_before_loading_the_model(monkeypatch, tmp_path, capsys):
@@ -285,10 +285,10 @@ def test_the_slow_marker_is_registered_and_deselects_the_slow_tests():
 
 
 def test_one_cache_variable_moves_every_cache_folder(tmp_path, monkeypatch):
-    from backbones.common.native import build as native_build
-    from backbones.psmnet import weights
     from evidential_fusion.cache import CACHE_VARIABLE
     from evidential_fusion.data import photos
+    from evidential_fusion_backbones.common.native import build as native_build
+    from evidential_fusion_backbones.psmnet import weights
 
     monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "cache"))
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))

@@ -31,7 +31,8 @@ REDUCED = {
     "evidential-fusion predict left.png right.png -o out/ --model psmnet.kitti2015": "",
     "elfnet predict left.png right.png -o out/ --scale 0.5": "",
     "elfnet evaluate --dataset synthetic --num-samples 8 -o eval/": "--num-samples 1 --synthetic-size 128x160",
-    "torchrun --nproc_per_node=2 -m backbones.elfnet.cli train --dataset synthetic --output-dir runs/ddp": LITE_TRAIN,
+    "torchrun --nproc_per_node=2 -m evidential_fusion_backbones.elfnet.cli train --dataset synthetic "
+    "--output-dir runs/ddp": LITE_TRAIN,
     "elfnet train ... --gradient-checkpointing all": "",
     "elfnet train ... --resume latest": "",
     "elfnet train --model lite --dataset synthetic ... --output-dir runs/lite": "",

@@ -54,7 +54,7 @@ def mish(x: Tensor) -> Tensor:
     exponential instead of ``torch.nn.functional.mish``'s exp, log1p and tanh, in place in the one
     output buffer. It is as close to the float64 Mish as torch's (relative error about 2e-7) and never
     produces a subnormal (|mish(x)| for x < −80 is at most 1.5e-33 either way). For float32 CPU tensors
-    the same formula runs as one fused pass (:mod:`backbones.common.native`) when that is available.
+    the same formula runs as one fused pass (:mod:`evidential_fusion_backbones.common.native`) when that is available.
     Under autograd, or in half precision, it is ``torch.nn.functional.mish`` itself.
 
     Example:

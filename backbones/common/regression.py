@@ -3,7 +3,7 @@
 :class:`evidential_fusion.heads.CostVolumeNIGHead` reads δ and the (γ, α, β) logits out of a chunk of
 pixels as a chain of whole-chunk passes (resize along disparity, softmax, two products). In float32
 CPU inference :class:`FusedCostVolumeNIGHead` computes the same per block of 16 pixels in registers and
-L1 (:func:`backbones.common.native.disparity_regression`); elsewhere it is the core head unchanged.
+L1 (:func:`evidential_fusion_backbones.common.native.disparity_regression`); elsewhere it is the core head unchanged.
 It has no parameters, so it loads and saves the same state as the core head.
 """
 

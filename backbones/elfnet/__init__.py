@@ -1,6 +1,6 @@
 """ELFNet (ICCV 2023) as one composition of two registered evidential branches.
 
-    from backbones.elfnet import build_elfnet, normalize_images, official_outputs
+    from evidential_fusion_backbones.elfnet import build_elfnet, normalize_images, official_outputs
     model = build_elfnet(checkpoint="elfnet_sceneflow.tar").eval()
     out = model(normalize_images(left_u8), normalize_images(right_u8))   # FusionOutput
     out.disparity, out.aleatoric, out.epistemic                          # (B, H, W) each

@@ -1,8 +1,9 @@
 """Fit the post-hoc calibration of an ELFNet model file on held-out synthetic scenes and store it in
 the file (the weights are copied unchanged): one command.
 
-    python -m backbones.elfnet.calibrate --checkpoint default --output calibrated.pt
-    python -m backbones.elfnet.calibrate --checkpoint default --output backbones/elfnet/default/elfnet_lite_synthetic.pt
+    python -m evidential_fusion_backbones.elfnet.calibrate --checkpoint default --output calibrated.pt
+    python -m evidential_fusion_backbones.elfnet.calibrate --checkpoint default \
+        --output backbones/elfnet/default/elfnet_lite_synthetic.pt
 
 The scenes (:data:`SCENES`: 64 scenes of 250×370 with disparities in 1-44 px, seed 2104) are
 synthetic, from a seed the default model was never trained on (it was trained on seed 0), at the size
@@ -81,7 +82,7 @@ def calibrate_model_file(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The options of the calibrate command (for ``python -m backbones.elfnet.calibrate`` and a CLI
+    """The options of the calibrate command (for ``python -m evidential_fusion_backbones.elfnet.calibrate`` and a CLI
     subcommand ``elfnet calibrate`` alike)."""
     parser.add_argument("--checkpoint", default="default",
                         help="model file to calibrate ('default': the shipped ELFNet-lite, backbones/elfnet/default/)")
@@ -99,10 +100,11 @@ def run(args: argparse.Namespace, command: str | None = None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m backbones.elfnet.calibrate", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m evidential_fusion_backbones.elfnet.calibrate", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     args = add_arguments(parser).parse_args(argv)
-    command = "python -m backbones.elfnet.calibrate " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = ("python -m evidential_fusion_backbones.elfnet.calibrate "
+               + " ".join(argv if argv is not None else sys.argv[1:]))
     return run(args, command)
 
 

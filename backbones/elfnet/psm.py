@@ -4,8 +4,8 @@ A local-global evidential fusion in ELFNet's sense, built from the one real-imag
 weights this project can obtain offline:
 
 * the **local** branch ``psmnet`` is PSMNet (stacked hourglass) with its public KITTI 2015 weights,
-  frozen, and its evidence head (:class:`~backbones.psmnet.model.EvidentialPSMNet`);
-* the **global** branch ``sttr`` is :class:`~backbones.sttr.feature_branch.FeatureSTTRBranch`: STTR's
+  frozen, and its evidence head (:class:`~evidential_fusion_backbones.psmnet.model.EvidentialPSMNet`);
+* the **global** branch ``sttr`` is :class:`~evidential_fusion_backbones.sttr.feature_branch.FeatureSTTRBranch`: STTR's
   row transformer, optimal-transport regression, context adjustment and evidential heads on PSMNet's
   32-channel 1/4-resolution SPP features;
 * the features are computed once per pair (``shared={"features": PSMNetFeatures(...)}``) and fed to
@@ -20,11 +20,11 @@ import os
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
-from backbones.psmnet import build_psmnet
-from backbones.psmnet.model import PSMNetFeatures
-from backbones.sttr.feature_branch import FeatureSTTRBranch
 from evidential_fusion.compose import EvidentialFusion
 from evidential_fusion.engine.trainer import GROUND_TRUTH_KEYS, BatchObjective
+from evidential_fusion_backbones.psmnet import build_psmnet
+from evidential_fusion_backbones.psmnet.model import PSMNetFeatures
+from evidential_fusion_backbones.sttr.feature_branch import FeatureSTTRBranch
 
 #: The shipped configuration: PSMNet as published, and the attention branch's size.
 PSM_CONFIG: dict[str, dict[str, Any]] = {
@@ -67,7 +67,8 @@ def build_elfnet_psm(
     Args:
         config: ``{"psmnet": EvidentialPSMNet kwargs, "sttr": FeatureSTTRBranch kwargs}``
             (default :data:`PSM_CONFIG`).
-        psmnet_weights, psmnet_head: as ``pretrained`` and ``head`` of :func:`backbones.psmnet.build_psmnet`.
+        psmnet_weights, psmnet_head: as ``pretrained`` and ``head`` of
+            :func:`evidential_fusion_backbones.psmnet.build_psmnet`.
 
     Example:
         >>> import torch

@@ -11,7 +11,7 @@ evidence head and, with ``attention_heads``, the attention branch's three eviden
 that each branch's γ is high exactly where it is right and the other is not. The disparities are fixed
 functions of the scene here, so per scene the stage renders it, runs the whole model once and keeps,
 at ``pixels_per_scene`` random pixels with ground truth, what PSMNet's head regression needs (its
-volumes, δ and matching weights: :mod:`backbones.psmnet.pixel_regression`), the attention branch's δ
+volumes, δ and matching weights: :mod:`evidential_fusion_backbones.psmnet.pixel_regression`), the attention branch's δ
 there and its final tokens; each step is then only the heads on one scene.
 
 The photo recipe runs it on fresh scenes of its training photographs at the demo's size: on the first
@@ -30,12 +30,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from backbones.psmnet.model import pad_top_right
-from backbones.psmnet.train_head import CachedScene, cache_scene, scene_nig
 from evidential_fusion.compose import EvidentialFusion
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.losses import EvidentialLoss
 from evidential_fusion.nig import NIG
+from evidential_fusion_backbones.psmnet.model import pad_top_right
+from evidential_fusion_backbones.psmnet.train_head import CachedScene, cache_scene, scene_nig
 
 from .psm import GLOBAL, LOCAL
 
@@ -74,7 +74,8 @@ def cache_fusion_scenes(model: EvidentialFusion, scene: Callable[[int, Callable 
                         recipe: FusionStageRecipe, augmentation: Callable | None,
                         log: Callable[[str], None] = print) -> list[FusionScene]:
     """Render the stage's scenes (``scene(index, augmentation)`` for index < ``recipe.scenes``, e.g. a
-    recipe's :meth:`~backbones.elfnet.train_psm.PSMRecipe.scene`) and run both (frozen) branches once on each."""
+    recipe's :meth:`~evidential_fusion_backbones.elfnet.train_psm.PSMRecipe.scene`) and run both (frozen)
+    branches once on each."""
     generator = torch.Generator().manual_seed(recipe.seed)
     scenes, started = [], time.time()
     for index in range(recipe.scenes):

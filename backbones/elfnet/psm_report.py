@@ -1,7 +1,7 @@
 """Score a composition on held-out synthetic scenes: each output's EPE and how its uncertainty follows
 the error (Pearson r and AURG of the aleatoric and epistemic maps), pooled over every scored pixel.
 
-    python -m backbones.elfnet.psm_report --model runs/psm/export/elfnet_psm_synthetic.pt
+    python -m evidential_fusion_backbones.elfnet.psm_report --model runs/psm/export/elfnet_psm_synthetic.pt
 
 The scenes default to :data:`HELD_OUT`: 16 scenes of seed 3002, which no shipped model was trained,
 calibrated or selected on, at the demo's size (250×370) and the training disparity range.
@@ -84,8 +84,8 @@ def report_table(report: dict[str, dict[str, float]]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     from evidential_fusion.model_file import resolve_model
 
-    parser = argparse.ArgumentParser(prog="python -m backbones.elfnet.psm_report", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m evidential_fusion_backbones.elfnet.psm_report",
+                                     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", required=True, help="a zoo name or a model file")
     parser.add_argument("--scenes", choices=("flat", "photo"), default="flat",
                         help="flat synthetic layers, or photo-based scenes of the held-out photographs (default flat)")

@@ -1,10 +1,10 @@
 """Train the project's default model (ELFNet-lite on synthetic scenes) and export it: one command.
 
-    python -m backbones.elfnet.train_default --output-dir runs/default            # the whole recipe
-    python -m backbones.elfnet.train_default --output-dir /tmp/r --max-steps 100  # its first 100 steps
+    python -m evidential_fusion_backbones.elfnet.train_default --output-dir runs/default  # the whole recipe
+    python -m evidential_fusion_backbones.elfnet.train_default --output-dir /tmp/r --max-steps 100 # its first 100 steps
 
 The recipe: :data:`~.lite.LITE_CONFIG`, its PCWNet trunk from PSMNet's public KITTI 2015 weights
-(brought by ``python -m backbones.psmnet``), the training recipe ``elfnet_lite``
+(brought by ``python -m evidential_fusion_backbones.psmnet``), the training recipe ``elfnet_lite``
 (``backbones/elfnet/recipes/elfnet_lite.json``), the loss preset ``official_pretrain``, and
 :data:`SCENES` synthetic scenes of :data:`SCENE_SIZE` pixels with disparities in
 :data:`SCENE_DISPARITY`, drawn from seed :data:`SEED` (textures include the photographs scikit-image
@@ -79,8 +79,8 @@ def git_commit() -> str | None:
 
 def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike = DEFAULT_DIR) -> Path:
     """Write ``destination``/elfnet_lite_synthetic.pt and its training log from a finished run."""
-    from backbones.psmnet.weights import WEIGHTS_SHA256
     from evidential_fusion.engine.trainer import latest_checkpoint
+    from evidential_fusion_backbones.psmnet.weights import WEIGHTS_SHA256
 
     run_dir, destination = Path(run_dir), Path(destination)
     checkpoint = latest_checkpoint(run_dir)
@@ -91,7 +91,7 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike = DEFA
         "name": "ELFNet-lite (synthetic)",
         "trained_on": f"{SCENES} synthetic scenes ({SCENE_SIZE[0]}x{SCENE_SIZE[1]}, disparities "
                       f"{SCENE_DISPARITY[0]:g}-{SCENE_DISPARITY[1]:g} px, seed {SEED})",
-        "command": "python -m backbones.elfnet.train_default --output-dir RUN --export",
+        "command": "python -m evidential_fusion_backbones.elfnet.train_default --output-dir RUN --export",
         "train_arguments": train_arguments("RUN"),
         "recipe": RECIPE, "loss": LOSS, "seed": SEED, "steps": log[-1]["step"] if log else 0,
         "training_seconds": round(sum(float(r.get("time_s", 0.0)) for r in log), 1),
@@ -149,8 +149,8 @@ Training curve (per-step values on the training scenes; the full log is `{LOG_NA
 def main(argv: Sequence[str] | None = None) -> int:
     from .cli import main as elfnet
 
-    parser = argparse.ArgumentParser(prog="python -m backbones.elfnet.train_default", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m evidential_fusion_backbones.elfnet.train_default",
+                                     description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--output-dir", required=True, help="the run folder (log.jsonl, checkpoints/)")
     parser.add_argument("--max-steps", type=int, help="stop early (the first steps of the same run)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --output-dir")

@@ -1,7 +1,7 @@
 """Train ELFNet-PSM (``backbones/elfnet/psm.py``) on synthetic scenes with PSMNet's outputs cached.
 
-    python -m backbones.elfnet.train_psm --output-dir runs/psm              # the whole recipe, resumable
-    python -m backbones.elfnet.train_psm --output-dir /tmp/r --max-steps 200  # its first 200 steps
+    python -m evidential_fusion_backbones.elfnet.train_psm --output-dir runs/psm           # the whole recipe, resumable
+    python -m evidential_fusion_backbones.elfnet.train_psm --output-dir /tmp/r --max-steps 200  # its first 200 steps
 
 PSMNet (public KITTI 2015 weights and shipped evidence head) is frozen, so what it computes for a
 training scene never changes. The recipe therefore runs it **once per scene** and keeps, per scene,
@@ -37,7 +37,6 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from backbones.psmnet.train_head import photometric_augmentation
 from evidential_fusion.checkpoint import CheckpointError, load_safely, save_atomic
 from evidential_fusion.compose import BranchOutput, EvidentialFusion, FusionOutput
 from evidential_fusion.data.generated import generated_item
@@ -45,6 +44,7 @@ from evidential_fusion.data.photo_scenes import PhotoSceneConfig
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.data.synthetic import SyntheticSceneConfig
 from evidential_fusion.engine.state import capture_rng_state, restore_rng_state
+from evidential_fusion_backbones.psmnet.train_head import photometric_augmentation
 
 from .objective import ELFNetLoss
 from .psm import GLOBAL, LOCAL, PSM_CONFIG, build_elfnet_psm
@@ -55,7 +55,7 @@ MODEL_NAME = "elfnet_psm"
 MODEL_FILE_NAME = "elfnet_psm_synthetic.pt"
 #: The record of the measured run of the recipe (its card and training log; the weights are not shipped).
 RECORD_DIR = Path(__file__).with_name("psm_run")
-COMMAND = "python -m backbones.elfnet.train_psm --output-dir RUN --export"
+COMMAND = "python -m evidential_fusion_backbones.elfnet.train_psm --output-dir RUN --export"
 FUSION_STAGE_FILE = "fusion_stage.pt"
 SHIPPED_HEAD = "backbones/psmnet/evidence_head_kitti2015.pt"
 CACHE_FIELDS = ("left", "right", "feat_left", "feat_right", "psm", "disp", "occ", "occ_right")
@@ -455,9 +455,9 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     """Turn a finished run into ``destination`` (default ``run_dir``/export): the model file (float16
     weights, the post-hoc calibration fitted on held-out synthetic scenes, the held-out report and how
     it was all made), its training log and MODEL_CARD.md. Run it with ``--model FILE``."""
-    from backbones.psmnet.weights import WEIGHTS_SHA256
     from evidential_fusion.engine.calibrate import fit_on_synthetic_scenes
     from evidential_fusion.model_file import load_model_file, write_model_file
+    from evidential_fusion_backbones.psmnet.weights import WEIGHTS_SHA256
 
     from .psm_report import held_out_report
     from .train_default import git_commit, machine_description
@@ -604,7 +604,7 @@ Training curve (means of the 50 steps up to each mark, on the training crops; th
 ## Held-out {"photo-based" if photo else "synthetic"} scenes
 
 {held_scenes}, pooled over the pixels with ground truth
-(`python -m backbones.elfnet.psm_report --model {file_name}{" --scenes photo" if photo else ""}`):
+(`python -m evidential_fusion_backbones.elfnet.psm_report --model {file_name}{" --scenes photo" if photo else ""}`):
 
 {report_table(held['report'])}
 
@@ -617,7 +617,7 @@ uncertainty maps. Switch it off with `--raw-uncertainty`.
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m backbones.elfnet.train_psm", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m evidential_fusion_backbones.elfnet.train_psm", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--output-dir", required=True, help="the run folder (cache/, checkpoint.pt, log.jsonl)")
     parser.add_argument("--max-steps", type=int, help="stop after this step (the first steps of the same run)")

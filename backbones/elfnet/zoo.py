@@ -74,7 +74,7 @@ def _load_reference(model: EvidentialFusion) -> None:
 
 def _load_psmnet_trunk(model: EvidentialFusion) -> None:
     """PSMNet's KITTI 2015 trunk into the PCWNet branch (the rest keeps its fresh initialisation)."""
-    from backbones.psmnet.weights import fetch_kitti2015_weights
+    from evidential_fusion_backbones.psmnet.weights import fetch_kitti2015_weights
 
     from .lite import load_psmnet_trunk
 
@@ -108,7 +108,7 @@ register_weights("elfnet_lite", WeightSet(
     "weights; see backbones/elfnet/default/MODEL_CARD.md", load=_load_default))
 register_weights("elfnet_lite", WeightSet(
     "psmnet_trunk", source="the PCWNet trunk from PSMNet's KITTI 2015 release (the pinned, checksum-verified fetch "
-    "of `python -m backbones.psmnet`); every other weight freshly initialised", kind="download",
+    "of `python -m evidential_fusion_backbones.psmnet`); every other weight freshly initialised", kind="download",
     licence="PSMNet's public release, MIT (JiaRenChang/PSMNet)",
     trained_on="trunk: Scene Flow, then KITTI 2015 (PSMNet's authors); the rest untrained: the starting point of "
     "`make default-model`", load=_load_psmnet_trunk))

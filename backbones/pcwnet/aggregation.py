@@ -9,18 +9,18 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from backbones.common.hourglass import hourglass_3d
-from backbones.common.layers import Mish, conv_bn_3d, mish_, upconv_bn_3d, with_activation
+from evidential_fusion_backbones.common.hourglass import hourglass_3d
+from evidential_fusion_backbones.common.layers import Mish, conv_bn_3d, mish_, upconv_bn_3d, with_activation
 
 from .layers import conv_bn_mish_3d
 
 
 class Hourglass(nn.Module):
     """Two stride-2 encoder levels and two transposed-conv decoder levels with 1×1×1 skip paths
-    (:func:`~backbones.common.hourglass.hourglass_3d` with Mish and projection skips).
+    (:func:`~evidential_fusion_backbones.common.hourglass.hourglass_3d` with Mish and projection skips).
 
     (B, C, D, h, w) → (B, C, D, h, w); the widths are C, 2C, 4C. The input may be handed over in a
-    one-element list, which is emptied (see :func:`~backbones.common.hourglass.hourglass_3d`).
+    one-element list, which is emptied (see :func:`~evidential_fusion_backbones.common.hourglass.hourglass_3d`).
     """
 
     def __init__(self, channels: int) -> None:

@@ -2,7 +2,7 @@
 
 * :func:`matching_volume`: the 3-D network's input at one pyramid level, the group-wise correlation
   volume (Guo et al., GwcNet) and the concatenation volume (PSMNet) written side by side into one
-  buffer (both from :mod:`backbones.common.cost_volume`).
+  buffer (both from :mod:`evidential_fusion_backbones.common.cost_volume`).
 * :func:`refinement_correlation`: the 1-group correlation over ±radius column offsets that feeds the
   refinement net, including the official layout of its negative offsets (see there).
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from backbones.common.cost_volume import concatenation_volume, groupwise_correlation_volume
+from evidential_fusion_backbones.common.cost_volume import concatenation_volume, groupwise_correlation_volume
 
 
 def matching_volume(

@@ -13,8 +13,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from backbones.common.layers import ConvBN, activation_factory, conv_bn_2d, residual_stage, with_activation
-from backbones.common.trunk import TRUNK_MODULES, ResidualTrunk
+from evidential_fusion_backbones.common.layers import (
+    ConvBN,
+    activation_factory,
+    conv_bn_2d,
+    residual_stage,
+    with_activation,
+)
+from evidential_fusion_backbones.common.trunk import TRUNK_MODULES, ResidualTrunk
 
 from .layers import projection_head_2d, use_channels_last
 

@@ -1,4 +1,4 @@
-"""Convolution units of the PCWNet branch beyond the shared ones (:mod:`backbones.common.layers`).
+"""Convolution units of the PCWNet branch beyond the shared ones (:mod:`evidential_fusion_backbones.common.layers`).
 
 The layout follows the official ELFNet checkpoint (see the naming scheme of the shared module): Mish
 is PCWNet's activation, and every conv-BN unit folds its BatchNorm in eval mode.
@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from backbones.common.layers import Mish, conv_bn_2d, conv_bn_3d, with_activation
+from evidential_fusion_backbones.common.layers import Mish, conv_bn_2d, conv_bn_3d, with_activation
 
 
 def use_channels_last(training: bool, x: Tensor) -> bool:

@@ -7,7 +7,7 @@ Pipeline for a stereo pair padded to a multiple of 16:
 3. 3-D aggregation: a stem and residual block at 1/4, a pyramid hourglass that takes in the 1/8 and
    1/16 volumes, then two hourglasses, giving three stage volumes;
 4. per stage, a classifier to 4 channels and the core's :class:`CostVolumeNIGHead` (trustworthy
-   regression; its fused CPU readout, :mod:`backbones.common.regression`) to a NIG at full resolution;
+   regression; its fused CPU readout, :mod:`evidential_fusion_backbones.common.regression`) to a NIG at full resolution;
 5. intra fusion of the three stage NIGs with the core's ⊕, folded as ((s0 ⊕ s1) ⊕ s2) like the
    official code (⊕ is associative; this order also reproduces its rounding);
 6. refinement: a residual added to the fused δ (γ, α, β stay those of the unrefined fusion).
@@ -27,15 +27,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.layers import sum_into
-from backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
-from backbones.common.regression import FusedCostVolumeNIGHead
-from backbones.initialization import fan_out_normal_init_
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.fusion import moe_nig
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE
 from evidential_fusion.nig import NIG
 from evidential_fusion.validation import validate_stereo_pair
+from evidential_fusion_backbones.common.layers import sum_into
+from evidential_fusion_backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
+from evidential_fusion_backbones.common.regression import FusedCostVolumeNIGHead
+from evidential_fusion_backbones.initialization import fan_out_normal_init_
 
 from .aggregation import Hourglass, PyramidHourglass, residual_body_3d, stage_classifier, stem_3d
 from .checkpointing import run_segment
@@ -109,7 +109,8 @@ class PCWNetBranch(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """PCWNet's published initialisation (:func:`backbones.initialization.fan_out_normal_init_`)."""
+        """PCWNet's published initialisation
+        (:func:`evidential_fusion_backbones.initialization.fan_out_normal_init_`)."""
         fan_out_normal_init_(self)
 
     # ------------------------------------------------------------------ stages

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.layers import cat_channels, conv_bn_2d, residual_stage, with_activation
+from evidential_fusion_backbones.common.layers import cat_channels, conv_bn_2d, residual_stage, with_activation
 
 from .cost_volume import refinement_correlation
 from .features import REFINE_CHANNELS
@@ -58,7 +58,7 @@ def refinement_input(
         left_features, right_features: (B, 32, H, W) full-resolution refinement features.
         disparity: (B, 1, H, W) the fused disparity δ.
         disparity_embedding: (B, 32, H, W) a learnt embedding of δ.
-        memory_format: the layout of the result (see :func:`~backbones.common.layers.cat_channels`).
+        memory_format: the layout of the result (see :func:`~evidential_fusion_backbones.common.layers.cat_channels`).
 
     Returns:
         (B, 146, H, W): [left − warped right, left, embedding, δ, correlation(left, warped right)].

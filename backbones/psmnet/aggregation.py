@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.hourglass import hourglass_3d
+from evidential_fusion_backbones.common.hourglass import hourglass_3d
 
 from .layers import conv_bn_3d, deconv_bn_3d, relu
 
@@ -51,7 +51,7 @@ class StackedHourglassUnit(nn.Module):
     * ``out`` = conv6(up) at 1/4 (C channels).
 
     Returns ``(out, mid, up)``; the next hourglass takes them as its skips, which is how PSMNet chains
-    its three hourglasses (the computation is :func:`~backbones.common.hourglass.hourglass_3d`).
+    its three hourglasses (the computation is :func:`~evidential_fusion_backbones.common.hourglass.hourglass_3d`).
     """
 
     def __init__(self, channels: int = AGGREGATION_CHANNELS) -> None:

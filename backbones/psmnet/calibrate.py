@@ -1,7 +1,8 @@
 """Fit the post-hoc calibration of PSMNet with an evidence head on held-out synthetic scenes and store
 it in the head file (the head's tensors and recipe are copied unchanged): one command.
 
-    python -m backbones.psmnet.calibrate --head backbones/psmnet/evidence_head_kitti2015.pt --output OUT.pt
+    python -m evidential_fusion_backbones.psmnet.calibrate --head backbones/psmnet/evidence_head_kitti2015.pt \
+        --output OUT.pt
 
 The composition calibrated is ``EvidentialFusion({"psmnet": branch})`` (outputs ``psmnet`` and
 ``fused``, the same NIG); the scenes are :data:`SCENES` (48 synthetic scenes of 256×320, the head's
@@ -79,14 +80,15 @@ def calibrate_head_file(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m backbones.psmnet.calibrate", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m evidential_fusion_backbones.psmnet.calibrate", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--head", default=str(BUNDLED_HEAD_PATH), help="evidence-head file to calibrate")
     parser.add_argument("--output", required=True, help="head file to write (may be the input)")
     parser.add_argument("--weights", default=None, help="PSMNet checkpoint (default: fetched KITTI 2015 weights)")
     args = add_synthetic_calibration_arguments(parser, SCENES, FAMILY).parse_args(argv)
     torch.set_num_threads(args.threads)
-    command = "python -m backbones.psmnet.calibrate " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = ("python -m evidential_fusion_backbones.psmnet.calibrate "
+               + " ".join(argv if argv is not None else sys.argv[1:]))
     calibrate_head_file(args.head, args.output, weights=args.weights, scenes=scenes_from_arguments(args),
                         family=args.family, pixels_per_image=args.pixels_per_image, device=args.device,
                         command=command)

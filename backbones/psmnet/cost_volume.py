@@ -1,7 +1,7 @@
-"""PSMNet's concatenation cost volume; the code is shared with PCWNet in :mod:`backbones.common`."""
+"""PSMNet's concatenation cost volume; the code is shared with PCWNet in :mod:`evidential_fusion_backbones.common`."""
 
 from __future__ import annotations
 
-from backbones.common.cost_volume import concatenation_volume
+from evidential_fusion_backbones.common.cost_volume import concatenation_volume
 
 __all__ = ["concatenation_volume"]

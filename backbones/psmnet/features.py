@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.trunk import ResidualTrunk
+from evidential_fusion_backbones.common.trunk import ResidualTrunk
 
 from .layers import conv_bn, relu
 
@@ -55,7 +55,8 @@ class SPPFeatureExtractor(ResidualTrunk):
     """The feature tower shared by the left and right images: (B, 3, H, W) → (B, 32, H/4, W/4).
 
     H and W should be multiples of 4 (PSMNet itself needs multiples of 16). The trunk
-    (``firstconv``, ``layer1``–``layer4``) is :class:`~backbones.common.trunk.ResidualTrunk` with ReLU.
+    (``firstconv``, ``layer1``–``layer4``) is :class:`~evidential_fusion_backbones.common.trunk.ResidualTrunk`
+    with ReLU.
     """
 
     def __init__(self) -> None:

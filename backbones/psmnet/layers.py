@@ -1,4 +1,4 @@
-"""PSMNet's units: the shared conv-BN blocks of :mod:`backbones.common.layers` with PSMNet's choices.
+"""PSMNet's units: the shared conv-BN blocks of :mod:`evidential_fusion_backbones.common.layers` with PSMNet's choices.
 
 PSMNet activates with an in-place ReLU and runs conv-then-BN as written (``fold=False``: the
 published arithmetic, which the bundled evidence head was fitted on). Parameter names are the shared
@@ -11,7 +11,7 @@ from functools import partial
 
 from torch import nn
 
-from backbones.common import layers as common
+from evidential_fusion_backbones.common import layers as common
 
 relu = partial(nn.ReLU, inplace=True)
 """PSMNet's activation constructor."""

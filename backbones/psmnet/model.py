@@ -22,17 +22,18 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from backbones.common.padding import pad_top_right as pad_pair_image
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, CostVolumeNIGHead
 from evidential_fusion.validation import validate_stereo_pair
+from evidential_fusion_backbones.common.padding import pad_top_right as pad_pair_image
 
 from .evidence_head import EvidenceVolumeHead
 from .network import SIZE_MULTIPLE, PSMNet
 
 
 def pad_top_right(image: Tensor, multiple: int = SIZE_MULTIPLE) -> tuple[Tensor, int, int]:
-    """PSMNet's test-time padding: :func:`backbones.common.padding.pad_top_right` to multiples of 16."""
+    """PSMNet's test-time padding: :func:`evidential_fusion_backbones.common.padding.pad_top_right` to multiples
+    of 16."""
     return pad_pair_image(image, multiple)
 
 

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.initialization import fan_out_normal_init_
+from evidential_fusion_backbones.initialization import fan_out_normal_init_
 
 from .aggregation import AGGREGATION_CHANNELS, StackedHourglassUnit, cost_classifier, cost_residual, cost_stem
 from .cost_volume import concatenation_volume
@@ -80,7 +80,8 @@ class PSMNet(nn.Module):
         return self.max_disp // 4
 
     def reset_parameters(self) -> None:
-        """PSMNet's published initialisation (:func:`backbones.initialization.fan_out_normal_init_`)."""
+        """PSMNet's published initialisation
+        (:func:`evidential_fusion_backbones.initialization.fan_out_normal_init_`)."""
         fan_out_normal_init_(self)
 
     def forward(self, left: Tensor, right: Tensor, features: tuple[Tensor, Tensor] | None = None) -> PSMNetVolumes:

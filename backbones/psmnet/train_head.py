@@ -14,7 +14,7 @@ Recipe (:class:`HeadRecipe`; the shipped head ``evidence_head_kitti2015.pt`` was
 
 Command line::
 
-    python -m backbones.psmnet.train_head --output evidence_head.pt [--num-scenes 28 --epochs 25 ...]
+    python -m evidential_fusion_backbones.psmnet.train_head --output evidence_head.pt [--num-scenes 28 --epochs 25 ...]
 
 Cost, measured on the project's two-core CPU (2 threads, otherwise idle machine, the shipped head):
 6.0 min of wall time in all (``/usr/bin/time``), of which 117 s cache the 28 PSMNet forwards (about 4 s

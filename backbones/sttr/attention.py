@@ -20,7 +20,7 @@ attention) forms them explicitly. Every step works on all heads at once ((heads,
 a few large kernels, which also keeps a busy 2-core CPU efficient.
 
 Float32 inference on the CPU runs all of this (positional terms, softmax, value product) as one fused
-kernel per (head, row) sequence (:func:`backbones.common.native.row_attention`), without forming the
+kernel per (head, row) sequence (:func:`evidential_fusion_backbones.common.native.row_attention`), without forming the
 bias; the code below is its reference and the path for CUDA, half precision and autograd.
 
 Layout: sequences are batch-first, (rows, W, C); heads are split heads-first, (heads, rows, W, d).

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.layers import residual_unit
+from evidential_fusion_backbones.common.layers import residual_unit
 
 from .layers import PairBatchNorm2d, conv3x3
 
@@ -37,7 +37,7 @@ def conv_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> list[n
 class BasicBlock(nn.Module):
     """ResNet basic block (two 3×3 convs) with per-pair BatchNorm and a ReLU after the sum, in the official
     STTR key layout (``conv1``, ``bn1``, ``conv2``, ``bn2``, ``downsample.{0,1}``); the unit itself is
-    :func:`~backbones.common.layers.residual_unit`. (2B, Cin, H, W) → (2B, C, H/s, W/s)."""
+    :func:`~evidential_fusion_backbones.common.layers.residual_unit`. (2B, Cin, H, W) → (2B, C, H/s, W/s)."""
 
     def __init__(self, in_channels: int, channels: int, stride: int = 1) -> None:
         super().__init__()

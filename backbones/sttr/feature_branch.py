@@ -23,11 +23,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.padding import pad_top_right
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, NIGActivation
 from evidential_fusion.nig import NIG
 from evidential_fusion.validation import StereoInputError, validate_stereo_pair
+from evidential_fusion_backbones.common.padding import pad_top_right
 
 from .context_adjustment import ContextAdjustmentLayer
 from .optimal_transport import SINKHORN_ITERATIONS

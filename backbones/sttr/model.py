@@ -15,11 +15,11 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
 from evidential_fusion.compose import BranchOutput
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, NIGActivation
 from evidential_fusion.nig import NIG
 from evidential_fusion.validation import StereoInputError, validate_stereo_pair
+from evidential_fusion_backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
 
 from .backbone import MIN_INPUT_SIZE, SppBackbone
 from .context_adjustment import ContextAdjustmentLayer

@@ -91,7 +91,7 @@ class TransitionUp(nn.Module):
     def row_source(self, x: Tensor, skip: Tensor) -> RowSource:
         """The cropped upsampled map (before the concatenation with ``skip``) as a row source: rows
         [low, high) of the (2B, Cout, H, W) map, each band computed from the input rows it needs by
-        the last transposed conv (:func:`~backbones.sttr.layers.subpixel_rows`; for ×4, the first
+        the last transposed conv (:func:`~evidential_fusion_backbones.sttr.layers.subpixel_rows`; for ×4, the first
         transposed conv and the BN run whole, at half resolution)."""
         stages = list(self.convTrans) if isinstance(self.convTrans, nn.Sequential) else [self.convTrans]
         for stage in stages[:-1]:
@@ -112,7 +112,7 @@ class DoubleConv(nn.Module):
     With autograd off it can take its input as a list of channel parts, tensors or row sources
     (concatenated band by band, never whole), which it empties after the first convolution so that
     they can be freed; the convolutions then run in bands of rows
-    (:func:`~backbones.common.banded.conv3x3_in_bands`, the second one in place), and the batch norms
+    (:func:`~evidential_fusion_backbones.common.banded.conv3x3_in_bands`, the second one in place), and the batch norms
     and ReLUs in place.
     """
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from backbones.common.hourglass import hourglass_3d
+from evidential_fusion_backbones.common.hourglass import hourglass_3d
 
 
 def conv3d_bn_relu(in_channels: int, out_channels: int, stride: int = 1) -> nn.Sequential:
@@ -30,7 +30,7 @@ def upconv3d_bn(in_channels: int, out_channels: int) -> nn.Sequential:
 
 class Hourglass3D(nn.Module):
     """Encoder-decoder with identity skips: (B, C, D, h, w) → (B, C, D, h, w), via 1/2 (2C) and 1/4 (4C)
-    (:func:`~backbones.common.hourglass.hourglass_3d` with ReLU)."""
+    (:func:`~evidential_fusion_backbones.common.hourglass.hourglass_3d` with ReLU)."""
 
     def __init__(self, channels: int) -> None:
         super().__init__()

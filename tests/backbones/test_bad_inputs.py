@@ -47,10 +47,10 @@ def _write(path: Path, image: np.ndarray) -> None:
 
 def make_workspace(root: Path) -> Path:
     """Every file the cases use, in ``root``."""
-    from backbones.elfnet.pretrained import DEFAULT_MODEL, export_model, read_model_file
     from evidential_fusion.data import load_sample
     from evidential_fusion.data.pfm import write_pfm
     from evidential_fusion.model_file import MODEL_FILE_FORMAT, MODEL_FILE_VERSION
+    from evidential_fusion_backbones.elfnet.pretrained import DEFAULT_MODEL, export_model, read_model_file
 
     motorcycle = load_sample("motorcycle")
     left = cv2.resize(motorcycle.left, (185, 125), interpolation=cv2.INTER_AREA)
@@ -200,7 +200,7 @@ def normalise(line: str) -> str:
 
 def run_tool(argv: list[str]) -> int:
     """``elfnet ARGV`` in this process; its exit status (argparse's errors exit through SystemExit)."""
-    from backbones.elfnet.cli import main
+    from evidential_fusion_backbones.elfnet.cli import main
 
     try:
         return main(argv)
@@ -252,7 +252,7 @@ def test_each_bad_input_is_answered_in_one_line_and_the_readme_table_is_true(wor
 
 def test_the_huge_pair_is_refused_fast_and_small(workspace):
     """In a fresh process: refused within 10 s with a peak RSS under 2 GB, nothing written."""
-    script = ("import resource; from backbones.elfnet.cli import main; "
+    script = ("import resource; from evidential_fusion_backbones.elfnet.cli import main; "
               "code = main(['predict', 'big_left.png', 'big_right.png', '-o', 'out_big_fresh']); "
               "print(code, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)")
     started = time.perf_counter()
@@ -266,8 +266,8 @@ def test_the_huge_pair_is_refused_fast_and_small(workspace):
 
 @pytest.mark.parametrize("command", ["predict", "train"])
 def test_ctrl_c_exits_130_with_one_line(workspace, capsys, monkeypatch, command):
-    from backbones.elfnet import cli
     from evidential_fusion.tool import predict, train
+    from evidential_fusion_backbones.elfnet import cli
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import torch
 
-from backbones.elfnet.pretrained import DEFAULT_MODEL, export_model, load_model, read_model_file
-from backbones.psmnet import EvidentialPSMNet, psmnet_composition
-from backbones.psmnet.checkpoint import BUNDLED_HEAD_PATH, load_head_calibration, save_evidence_head
 from evidential_fusion.calibration import OutputCalibration, fit_quantile_recalibration
+from evidential_fusion_backbones.elfnet.pretrained import DEFAULT_MODEL, export_model, load_model, read_model_file
+from evidential_fusion_backbones.psmnet import EvidentialPSMNet, psmnet_composition
+from evidential_fusion_backbones.psmnet.checkpoint import BUNDLED_HEAD_PATH, load_head_calibration, save_evidence_head
+from evidential_fusion_backbones.recorded_commands import current_command
 
 TRAINING_SEEDS = {0, 8}  # ELFNet-lite's scenes, PSMNet's head scenes
 REPORT_SEED = 2103  # benchmarks/calibration_report.py scores on it
@@ -22,7 +23,7 @@ def test_default_model_file_carries_its_calibration_at_full_precision():
                if v.is_floating_point() and not k.startswith("calibration."))
     record = payload["metadata"]["calibration"]
     assert record["data"]["seed"] not in TRAINING_SEEDS | {REPORT_SEED}
-    assert record["command"].startswith("python -m backbones.elfnet.calibrate")
+    assert current_command(record["command"]).startswith("python -m evidential_fusion_backbones.elfnet.calibrate")
     model, metadata = load_model(DEFAULT_MODEL)
     assert model.calibration.outputs == ("pcwnet", "sttr", "fused") and metadata["calibration"] == record
 
@@ -50,8 +51,8 @@ def test_head_file_calibration_round_trips_and_the_bundled_head_has_one(tmp_path
     bundled, record = load_head_calibration(BUNDLED_HEAD_PATH)
     assert bundled.outputs == ("psmnet", "fused")
     assert record["data"]["seed"] not in TRAINING_SEEDS | {REPORT_SEED}
-    assert record["command"].startswith("python -m backbones.psmnet.calibrate")
-    from backbones.psmnet import calibrate
+    assert current_command(record["command"]).startswith("python -m evidential_fusion_backbones.psmnet.calibrate")
+    from evidential_fusion_backbones.psmnet import calibrate
 
     # the bundled map is of the family its command fits by default, and says so in the file and the record
     assert {bundled.map_for(name).family_name for name in bundled.outputs} == {record["family"], calibrate.FAMILY}
@@ -59,7 +60,7 @@ def test_head_file_calibration_round_trips_and_the_bundled_head_has_one(tmp_path
 
 
 def test_psmnet_calibrate_command_keeps_the_head_and_writes_the_chosen_family(tmp_path):
-    from backbones.psmnet import calibrate
+    from evidential_fusion_backbones.psmnet import calibrate
 
     output = tmp_path / "head.pt"
     assert calibrate.main(["--output", str(output), "--num-scenes", "1", "--size", "64x128", "--disparity", "1", "16",
@@ -77,11 +78,11 @@ def test_psmnet_calibrate_command_keeps_the_head_and_writes_the_chosen_family(tm
     calibration, record = load_head_calibration(output)
     assert record["num_pixels"] == 300 and record["data"]["size"] == [64, 128] and record["data"]["seed"] == 77
     assert record["family"] == calibrate.FAMILY == calibration.fused.family_name
-    assert record["command"].startswith("python -m backbones.psmnet.calibrate --output")
+    assert record["command"].startswith("python -m evidential_fusion_backbones.psmnet.calibrate --output")
 
 
 def test_calibrate_command_writes_the_same_weights_and_a_calibration(tmp_path):
-    from backbones.elfnet import calibrate
+    from evidential_fusion_backbones.elfnet import calibrate
 
     output = tmp_path / "calibrated.pt"
     assert calibrate.main(["--checkpoint", "default", "--output", str(output), "--num-scenes", "1", "--size", "128x160",

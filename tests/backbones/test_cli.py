@@ -13,9 +13,6 @@ import pytest
 import torch
 from torch import nn
 
-from backbones.elfnet import cli
-from backbones.elfnet.lite import build_elfnet_lite
-from backbones.elfnet.model import ELFNet
 from evidential_fusion import NIG, BranchOutput, EvidentialFusion
 from evidential_fusion.baselines import fill_invalid_rows, sgbm_disparity
 from evidential_fusion.compose import set_gradient_checkpointing
@@ -23,6 +20,9 @@ from evidential_fusion.data import load_sample, read_pfm, write_rgb
 from evidential_fusion.data.resize import centre_crop, rescale_sample
 from evidential_fusion.engine.predict import output_names
 from evidential_fusion.tool import models as tool_models
+from evidential_fusion_backbones.elfnet import cli
+from evidential_fusion_backbones.elfnet.lite import build_elfnet_lite
+from evidential_fusion_backbones.elfnet.model import ELFNet
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -216,7 +216,7 @@ def test_train_runs_the_engine_and_writes_log_and_checkpoint(tiny, tmp_path, cap
 
 
 def test_gradient_checkpointing_option_switches_every_branch():
-    from backbones.elfnet.lite import build_elfnet_lite
+    from evidential_fusion_backbones.elfnet.lite import build_elfnet_lite
 
     model = build_elfnet_lite()
     flags = lambda: {name: m.gradient_checkpointing for name, m in model.named_modules()  # noqa: E731

@@ -8,9 +8,9 @@ import json
 import pytest
 import torch
 
-from backbones.elfnet import cli
 from evidential_fusion import create_model
 from evidential_fusion.model_file import load_model_file, save_model
+from evidential_fusion_backbones.elfnet import cli
 
 
 @pytest.mark.slow  # 7 s on the AMD kind: calibrate and evaluate commands

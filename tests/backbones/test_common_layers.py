@@ -6,8 +6,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from backbones.common import layers
-from backbones.common.layers import Mish, mish, mish_
+from evidential_fusion_backbones.common import layers
+from evidential_fusion_backbones.common.layers import Mish, mish, mish_
 
 SMALLEST_NORMAL = torch.finfo(torch.float32).tiny
 

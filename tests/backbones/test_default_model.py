@@ -12,14 +12,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from backbones.elfnet import train_psm
-from backbones.elfnet.cli import DEFAULT_MODEL as ELFNET_DEFAULT
-from backbones.elfnet.psm import PSM_CONFIG
-from backbones.elfnet.zoo import PSM_PHOTO_MODEL
 from evidential_fusion import create_model
 from evidential_fusion.model_file import check_model_file_payload
 from evidential_fusion.tool import demo
 from evidential_fusion.zoo import default_model
+from evidential_fusion_backbones.elfnet import train_psm
+from evidential_fusion_backbones.elfnet.cli import DEFAULT_MODEL as ELFNET_DEFAULT
+from evidential_fusion_backbones.elfnet.psm import PSM_CONFIG
+from evidential_fusion_backbones.elfnet.zoo import PSM_PHOTO_MODEL
+from evidential_fusion_backbones.recorded_commands import current_command
 
 REPO = Path(__file__).resolve().parents[2]
 RECORD = PSM_PHOTO_MODEL.parent
@@ -68,14 +69,16 @@ def test_the_default_file_is_small_and_records_how_it_was_made():
     assert content["config"] == PSM_CONFIG
     metadata = content["metadata"]
     recipe = train_psm.PSMRecipe(**metadata["recipe"])
-    assert recipe.scene_kind == "photo" and metadata["command"] == recipe.command()
+    # the file records the command as it was run (`python -m backbones.…`, the adapters' name then)
+    command = current_command(metadata["command"])
+    assert recipe.scene_kind == "photo" and command == recipe.command()
     assert metadata["fusion_stage"]["recipe"] == dataclasses.asdict(train_psm.PHOTO_STAGE)
     assert metadata["calibration"]["data"]["dataset"] == "PhotoStereoDataset"
     assert metadata["calibration"]["data"]["split"] == "train"
     log = train_psm.read_log(RECORD / "training_log.jsonl")
     assert [record["step"] for record in log] == list(range(1, recipe.steps + 1))
     card = (RECORD / "MODEL_CARD.md").read_text(encoding="utf-8")
-    assert metadata["command"] in card and "second stage" in card
+    assert command in card and "second stage" in card
 
 
 @pytest.mark.slow  # 5 s: the demo's run of the default model (shared fixture)
@@ -126,7 +129,7 @@ def test_the_example_assembles_the_default_by_hand_and_gets_the_demo_numbers():
 
 @pytest.mark.slow  # 45 s: 16 held-out photo scenes
 def test_on_held_out_photo_scenes_the_fused_output_beats_each_branch_as_the_file_records():
-    from backbones.elfnet.psm_report import PHOTO_HELD_OUT, held_out_report
+    from evidential_fusion_backbones.elfnet.psm_report import PHOTO_HELD_OUT, held_out_report
 
     recorded = payload()["metadata"]["held_out"]
     assert recorded["scenes"] == PHOTO_HELD_OUT.describe()

@@ -8,7 +8,9 @@ import pytest
 import torch
 from parity import assert_matches, load_fixture, mismatch, reference_outputs
 
-from backbones.elfnet import (
+from evidential_fusion import StereoInputError
+from evidential_fusion.checkpoint import CheckpointError
+from evidential_fusion_backbones.elfnet import (
     build_elfnet,
     load_official_checkpoint,
     normalize_images,
@@ -16,9 +18,7 @@ from backbones.elfnet import (
     official_state_dict,
     save_official_checkpoint,
 )
-from backbones.elfnet.reference_weights import MANIFEST_PATH
-from evidential_fusion import StereoInputError
-from evidential_fusion.checkpoint import CheckpointError
+from evidential_fusion_backbones.elfnet.reference_weights import MANIFEST_PATH
 
 OFFICIAL_KEYS = (
     "disp_pred", "occ_pred", "disp_pred_low_res", "occ_pred_low_res", "la", "alpha", "beta",
@@ -118,7 +118,7 @@ def test_bad_inputs_get_clear_errors(elfnet):
 def test_random_initialisation_gives_finite_outputs(autocast):
     """fp32 with the official configuration; bf16 autocast with ELFNet-lite (the same layer types and
     code paths: on a CPU without native bf16 the full model takes minutes there)."""
-    from backbones.elfnet.lite import build_elfnet_lite
+    from evidential_fusion_backbones.elfnet.lite import build_elfnet_lite
 
     torch.manual_seed(3)
     model = (build_elfnet_lite() if autocast else build_elfnet()).eval()

@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from backbones.elfnet import train_default
-from backbones.elfnet.lite import LITE_CONFIG
-from backbones.elfnet.pretrained import DEFAULT_DIR, DEFAULT_MODEL, load_model, read_model_file
 from evidential_fusion.tool import demo
+from evidential_fusion_backbones.elfnet import train_default
+from evidential_fusion_backbones.elfnet.lite import LITE_CONFIG
+from evidential_fusion_backbones.elfnet.pretrained import DEFAULT_DIR, DEFAULT_MODEL, load_model, read_model_file
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-from backbones.elfnet.psm import build_elfnet_psm
-from backbones.elfnet.train_psm import PSMRecipe, read_log, scenes_of_steps, train, training_batch
-from backbones.psmnet import build_psmnet
-from backbones.sttr.feature_branch import FeatureSTTRBranch
-from backbones.sttr.regression import Sampling
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.validation import StereoInputError
+from evidential_fusion_backbones.elfnet.psm import build_elfnet_psm
+from evidential_fusion_backbones.elfnet.train_psm import PSMRecipe, read_log, scenes_of_steps, train, training_batch
+from evidential_fusion_backbones.psmnet import build_psmnet
+from evidential_fusion_backbones.sttr.feature_branch import FeatureSTTRBranch
+from evidential_fusion_backbones.sttr.regression import Sampling
 
 TINY = {"psmnet": {"max_disp": 32}, "sttr": {"hidden_dim": 16, "num_heads": 2, "num_attn_layers": 1,
                                              "cal_num_blocks": 1, "uncertainty_dim": 8}}
@@ -122,7 +122,7 @@ def test_training_resumes_exactly_and_a_short_run_caches_only_the_scenes_it_draw
 
 @pytest.mark.parametrize("damage", ["random bytes", "a list", "a step that is text", "no optimiser"])
 def test_a_damaged_run_checkpoint_is_one_line_and_exit_2(tmp_path, capsys, damage):
-    from backbones.elfnet import train_psm
+    from evidential_fusion_backbones.elfnet import train_psm
 
     run = tmp_path / "run"
     run.mkdir()
@@ -143,7 +143,7 @@ def test_a_damaged_run_checkpoint_is_one_line_and_exit_2(tmp_path, capsys, damag
 
 
 def test_training_batches_are_a_function_of_the_step_and_stay_aligned():
-    from backbones.elfnet.train_psm import SceneCache
+    from evidential_fusion_backbones.elfnet.train_psm import SceneCache
 
     recipe = dataclasses.replace(RECIPE, scenes=3)
     fields = {"left": torch.arange(3 * 64 * 128, dtype=torch.float32).view(3, 1, 64, 128),
@@ -158,8 +158,12 @@ def test_training_batches_are_a_function_of_the_step_and_stay_aligned():
 
 
 def test_fusion_stage_trains_only_the_evidence_heads_and_its_pixels_match_the_full_maps(tmp_path):
-    from backbones.elfnet.psm_fusion_stage import FusionStageRecipe, cache_fusion_scenes, train_fusion_stage
     from evidential_fusion.data.synthetic import SyntheticSceneConfig, synthetic_item
+    from evidential_fusion_backbones.elfnet.psm_fusion_stage import (
+        FusionStageRecipe,
+        cache_fusion_scenes,
+        train_fusion_stage,
+    )
 
     torch.manual_seed(0)
     model = build_elfnet_psm(TINY, psmnet_weights=True).eval()
@@ -181,10 +185,10 @@ def test_fusion_stage_trains_only_the_evidence_heads_and_its_pixels_match_the_fu
 
 @pytest.mark.slow  # 5 s on the AMD kind: photo scenes and the stage
 def test_the_photo_recipe_runs_its_stage_on_fresh_training_photo_scenes_with_reset_attention_heads(tmp_path):
-    from backbones.elfnet.psm_fusion_stage import FusionStageRecipe
-    from backbones.elfnet.psm_report import PHOTO_FUSION_STAGE
-    from backbones.elfnet.train_psm import FUSION_STAGE_FILE, PHOTO_STAGE, run_fusion_stage, stage_of
     from evidential_fusion.checkpoint import load_safely
+    from evidential_fusion_backbones.elfnet.psm_fusion_stage import FusionStageRecipe
+    from evidential_fusion_backbones.elfnet.psm_report import PHOTO_FUSION_STAGE
+    from evidential_fusion_backbones.elfnet.train_psm import FUSION_STAGE_FILE, PHOTO_STAGE, run_fusion_stage, stage_of
 
     assert stage_of(PSMRecipe(scene_kind="photo")) is PHOTO_STAGE and stage_of(PSMRecipe()) is None
     assert PHOTO_FUSION_STAGE.split == "train" and PHOTO_FUSION_STAGE.seed not in (2104, 3001, 3002)
@@ -204,7 +208,7 @@ def test_the_photo_recipe_runs_its_stage_on_fresh_training_photo_scenes_with_res
 
 
 def test_the_recorded_run_is_the_whole_recipe():
-    from backbones.elfnet.train_psm import RECORD_DIR
+    from evidential_fusion_backbones.elfnet.train_psm import RECORD_DIR
 
     log = read_log(RECORD_DIR / "training_log.jsonl")
     assert [record["step"] for record in log] == list(range(1, PSMRecipe().steps + 1))
@@ -218,7 +222,7 @@ def test_the_recipe_reproduces_the_recorded_curve(tmp_path):
     """The first steps of the recipe from the same seed (only the scenes they draw are rendered and run
     through PSMNet): equal to float32 rounding (kernels differ slightly across CPUs); another seed or
     learning rate misses by far."""
-    from backbones.elfnet.train_psm import RECORD_DIR
+    from evidential_fusion_backbones.elfnet.train_psm import RECORD_DIR
 
     steps = 6
     threads = torch.get_num_threads()
@@ -236,7 +240,7 @@ def test_the_recipe_reproduces_the_recorded_curve(tmp_path):
 
 
 def test_recipes_draw_photo_scenes_when_asked():
-    from backbones.psmnet.train_head import HeadRecipe
+    from evidential_fusion_backbones.psmnet.train_head import HeadRecipe
 
     for recipe in (PSMRecipe(scene_kind="photo", height=64, width=96, max_disparity=12.0),
                    HeadRecipe(scene_kind="photo", height=64, width=96, max_disparity=12.0)):

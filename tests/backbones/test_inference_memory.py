@@ -8,14 +8,14 @@ import pytest
 import torch
 from torch import nn
 
-from backbones.common import banded, memory
-from backbones.common.banded import conv3x3_in_bands
-from backbones.common.layers import residual_unit, sum_into
-from backbones.common.memory import release_freed_heap
-from backbones.pcwnet.aggregation import Hourglass
-from backbones.pcwnet.refinement import RefinementNet
-from backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
-from backbones.sttr.tokenizer import DoubleConv, TransitionUp
+from evidential_fusion_backbones.common import banded, memory
+from evidential_fusion_backbones.common.banded import conv3x3_in_bands
+from evidential_fusion_backbones.common.layers import residual_unit, sum_into
+from evidential_fusion_backbones.common.memory import release_freed_heap
+from evidential_fusion_backbones.pcwnet.aggregation import Hourglass
+from evidential_fusion_backbones.pcwnet.refinement import RefinementNet
+from evidential_fusion_backbones.sttr.layers import SubpixelConvTranspose2d, subpixel_rows
+from evidential_fusion_backbones.sttr.tokenizer import DoubleConv, TransitionUp
 
 
 def test_the_example_runs() -> None:

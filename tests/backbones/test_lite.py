@@ -5,14 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-import backbones.pcwnet
-import backbones.sttr  # noqa: F401
-from backbones.elfnet.lite import LITE_CONFIG, TRUNK_PREFIXES, build_elfnet_lite, load_psmnet_trunk
-from backbones.elfnet.pretrained import export_model, is_model_file, load_model, read_model_file
-from backbones.pcwnet import PCWNetBranch
-from backbones.psmnet.model import EvidentialPSMNet
+import evidential_fusion_backbones.pcwnet
+import evidential_fusion_backbones.sttr  # noqa: F401
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.model_file import load_model_file, save_model
+from evidential_fusion_backbones.elfnet.lite import LITE_CONFIG, TRUNK_PREFIXES, build_elfnet_lite, load_psmnet_trunk
+from evidential_fusion_backbones.elfnet.pretrained import export_model, is_model_file, load_model, read_model_file
+from evidential_fusion_backbones.pcwnet import PCWNetBranch
+from evidential_fusion_backbones.psmnet.model import EvidentialPSMNet
 
 
 def random_psmnet_state(seed: int = 0) -> dict[str, torch.Tensor]:
@@ -129,12 +129,12 @@ def test_model_file_round_trip_in_fp16_and_clear_errors(tmp_path):
 
 @pytest.mark.slow  # 11 s on the AMD kind: CLI runs
 def test_elfnet_commands_load_model_files_and_lite_training_checkpoints(tmp_path):
-    from backbones.elfnet.cli import PROFILE
     from evidential_fusion.engine.config import TrainConfig
     from evidential_fusion.engine.optim import build_optimizer, build_scheduler
     from evidential_fusion.engine.state import Progress, build_training_state, capture_rng_state, save_training_state
     from evidential_fusion.tool import UsageError
     from evidential_fusion.tool import load_model as load_model_for_tool
+    from evidential_fusion_backbones.elfnet.cli import PROFILE
 
     torch.manual_seed(2)
     model = build_elfnet_lite().eval()

@@ -9,12 +9,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from backbones.common import native, regression
-from backbones.common.layers import mish, mish_
-from backbones.common.native import build
-from backbones.common.regression import FusedCostVolumeNIGHead
-from backbones.sttr.attention import RelativeMultiheadAttention
 from evidential_fusion.heads import CostVolumeNIGHead
+from evidential_fusion_backbones.common import native, regression
+from evidential_fusion_backbones.common.layers import mish, mish_
+from evidential_fusion_backbones.common.native import build
+from evidential_fusion_backbones.common.regression import FusedCostVolumeNIGHead
+from evidential_fusion_backbones.sttr.attention import RelativeMultiheadAttention
 
 
 def test_the_examples_run() -> None:
@@ -178,7 +178,7 @@ def test_a_failed_build_falls_back_silently_and_says_why_when_asked(tmp_path, mo
 
 @pytest.mark.slow  # 9 s on the AMD kind: three fresh processes and a build
 def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) -> None:
-    probe = "from backbones.common import native; print(native.available())"
+    probe = "from evidential_fusion_backbones.common import native; print(native.available())"
     env = {"EVIDENTIAL_FUSION_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
     off = subprocess.run([sys.executable, "-c", probe], env={**env, "EVIDENTIAL_FUSION_NATIVE": "0"},
                          capture_output=True, text=True, check=True)
@@ -197,7 +197,7 @@ def test_the_switch_turns_them_off_and_a_cache_serves_later_processes(tmp_path) 
 def test_a_damaged_cached_library_is_rebuilt_not_loaded(tmp_path, damage) -> None:
     """A cached library that does not match the checksum recorded at its build (cut short, a byte
     changed, or no record) is rebuilt; loading a truncated one would end the process with SIGBUS."""
-    probe = "from backbones.common import native; print(native.available())"
+    probe = "from evidential_fusion_backbones.common import native; print(native.available())"
     env = {"EVIDENTIAL_FUSION_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin"}
     subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
     (built,) = (tmp_path / "native").glob("kernels-*.so")

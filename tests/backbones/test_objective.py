@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from backbones.elfnet.objective import (
+from evidential_fusion.compose import BranchOutput, FusionOutput
+from evidential_fusion.nig import NIG
+from evidential_fusion_backbones.elfnet.objective import (
     OFFICIAL_WEIGHTS,
     PAPER_WEIGHTS,
     ELFNetLoss,
@@ -18,15 +20,13 @@ from backbones.elfnet.objective import (
     official_disparity_metrics,
     two_class_occlusion_iou,
 )
-from backbones.elfnet.stereo_losses import (
+from evidential_fusion_backbones.elfnet.stereo_losses import (
     low_res_smooth_l1,
     occlusion_binary_entropy,
     relative_response_loss,
     sample_grid,
     sampled_positions,
 )
-from evidential_fusion.compose import BranchOutput, FusionOutput
-from evidential_fusion.nig import NIG
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 CASES = ("A", "B")

@@ -12,12 +12,12 @@ import torch
 from parity import load_fixture, mismatch
 from torch import nn
 
-from backbones.elfnet.reference_weights import load_manifest, make_reference_state_dict
-from backbones.pcwnet import PCWNetBranch, build_pcwnet, checkpointing
-from backbones.pcwnet.cost_volume import matching_volume, refinement_correlation
-from backbones.pcwnet.model import fuse_stages
-from backbones.pcwnet.refinement import refinement_input, warp_to_left
 from evidential_fusion import NIG, BranchOutput, EvidentialLoss, StereoInputError, create_backbone
+from evidential_fusion_backbones.elfnet.reference_weights import load_manifest, make_reference_state_dict
+from evidential_fusion_backbones.pcwnet import PCWNetBranch, build_pcwnet, checkpointing
+from evidential_fusion_backbones.pcwnet.cost_volume import matching_volume, refinement_correlation
+from evidential_fusion_backbones.pcwnet.model import fuse_stages
+from evidential_fusion_backbones.pcwnet.refinement import refinement_input, warp_to_left
 
 NIG_NAMES = ("delta", "gamma", "alpha", "beta")
 OFFICIAL_FINAL = ("disp_pcw", "la_pcw", "alpha_pcw", "beta_pcw")

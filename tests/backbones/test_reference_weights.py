@@ -4,7 +4,7 @@ import json
 import zlib
 from pathlib import Path
 
-from backbones.elfnet.reference_weights import (
+from evidential_fusion_backbones.elfnet.reference_weights import (
     SEED0_CHAINED_CRC32,
     chained_crc32,
     load_manifest,

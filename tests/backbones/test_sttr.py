@@ -10,18 +10,18 @@ import torch.nn.functional as F
 from parity import assert_matches, load_fixture, reference_outputs
 from torch import nn
 
-import backbones.sttr.attention as sttr_attention
-import backbones.sttr.model as sttr_model
-import backbones.sttr.transformer as sttr_transformer
-from backbones.elfnet.reference_weights import load_manifest, reference_tensor
-from backbones.sttr import STTRBranch, build_sttr
-from backbones.sttr.attention import RelativeMultiheadAttention, relative_position_bias, skew_to_pairs
-from backbones.sttr.backbone import MIN_INPUT_SIZE
-from backbones.sttr.layers import PairBatchNorm2d, SubpixelConvTranspose2d, WeightNormConv2d
-from backbones.sttr.optimal_transport import optimal_transport
-from backbones.sttr.position_encoding import relative_sine_table
-from backbones.sttr.regression import low_res_disparity
+import evidential_fusion_backbones.sttr.attention as sttr_attention
+import evidential_fusion_backbones.sttr.model as sttr_model
+import evidential_fusion_backbones.sttr.transformer as sttr_transformer
 from evidential_fusion import BranchOutput, StereoInputError, create_backbone
+from evidential_fusion_backbones.elfnet.reference_weights import load_manifest, reference_tensor
+from evidential_fusion_backbones.sttr import STTRBranch, build_sttr
+from evidential_fusion_backbones.sttr.attention import RelativeMultiheadAttention, relative_position_bias, skew_to_pairs
+from evidential_fusion_backbones.sttr.backbone import MIN_INPUT_SIZE
+from evidential_fusion_backbones.sttr.layers import PairBatchNorm2d, SubpixelConvTranspose2d, WeightNormConv2d
+from evidential_fusion_backbones.sttr.optimal_transport import optimal_transport
+from evidential_fusion_backbones.sttr.position_encoding import relative_sine_table
+from evidential_fusion_backbones.sttr.regression import low_res_disparity
 
 STTR_KEYS = ("disp_pred", "occ_pred", "disp_pred_low_res", "occ_pred_low_res", "la", "alpha", "beta")
 GT_KEYS = ("gt_response", "gt_response_occ_left", "gt_response_occ_right")

@@ -22,11 +22,11 @@ import pytest
 import torch
 from torch import nn
 
-from backbones.timm_gwc import GwcEvidentialBranch, StereoFeatureEncoder, select_levels
-from backbones.timm_gwc.cost_volume import groupwise_correlation_volume
-from backbones.timm_gwc.encoder import IMAGENET_MEAN, IMAGENET_STD, TIMM_PINS
 from evidential_fusion import EvidentialLoss, create_backbone
 from evidential_fusion.data.optional import MissingOptionalDependencyError
+from evidential_fusion_backbones.timm_gwc import GwcEvidentialBranch, StereoFeatureEncoder, select_levels
+from evidential_fusion_backbones.timm_gwc.cost_volume import groupwise_correlation_volume
+from evidential_fusion_backbones.timm_gwc.encoder import IMAGENET_MEAN, IMAGENET_STD, TIMM_PINS
 
 REQUIRE_TIMM = os.environ.get("EVIDENTIAL_FUSION_REQUIRE_TIMM") == "1"
 HAVE_TIMM = importlib.util.find_spec("timm") is not None  # looks for timm without importing it
@@ -125,7 +125,8 @@ def test_missing_timm_gives_the_install_command(monkeypatch):
 
 
 def test_importing_the_package_does_not_import_timm():
-    code = "import sys, backbones.timm_gwc; assert 'timm' not in sys.modules and 'torchvision' not in sys.modules"
+    code = ("import sys, evidential_fusion_backbones.timm_gwc; "
+            "assert 'timm' not in sys.modules and 'torchvision' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from backbones.elfnet.model import build_elfnet
-from backbones.elfnet.pretrained import DEFAULT_MODEL, load_model
 from evidential_fusion import create_model, list_models
 from evidential_fusion.tool import demo
 from evidential_fusion.zoo import describe_weights
+from evidential_fusion_backbones.elfnet.model import build_elfnet
+from evidential_fusion_backbones.elfnet.pretrained import DEFAULT_MODEL, load_model
 
 
 def _same_state(a: torch.nn.Module, b: torch.nn.Module) -> None:
@@ -44,7 +44,7 @@ def test_the_lite_model_by_name_is_its_shipped_file_and_reproduces_its_demo_exac
 
 def test_reference_weights_and_psmnet_by_name():
     _same_state(create_model("elfnet.reference_seed0"), build_elfnet(reference_seed=0))
-    from backbones.psmnet import build_psmnet
+    from evidential_fusion_backbones.psmnet import build_psmnet
 
     _same_state(create_model("psmnet.kitti2015"), build_psmnet(pretrained=True))
 

@@ -50,7 +50,7 @@ def test_a_bad_spec_is_one_line_and_exit_2(pair, capsys, spec):
 
 
 def test_a_plain_network_as_module_function_builds_as_one_branch():
-    model = as_composition(resolve_model("backbones.pcwnet:build_pcwnet"))
+    model = as_composition(resolve_model("evidential_fusion_backbones.pcwnet:build_pcwnet"))
     assert model.branch_names == ("pcwnet",)
 
 

@@ -135,13 +135,13 @@ def templates(tmp_path_factory) -> dict[str, Any]:
     optimizer.step()
     state = build_training_state(model, optimizer, build_scheduler(optimizer, TrainConfig()), Progress(1, 0, 1),
                                  [capture_rng_state()], TrainConfig().to_dict())
-    from backbones.psmnet.checkpoint import save_evidence_head
-    from backbones.psmnet.evidence_head import EvidenceVolumeHead
+    from evidential_fusion_backbones.psmnet.checkpoint import save_evidence_head
+    from evidential_fusion_backbones.psmnet.evidence_head import EvidenceVolumeHead
 
     save_evidence_head(EvidenceVolumeHead(in_channels=4), folder / "head.pt", recipe={"epochs": 1})
     import dataclasses
 
-    from backbones.elfnet import train_psm
+    from evidential_fusion_backbones.elfnet import train_psm
 
     weights = dict(model.state_dict())
     yield {"model_file": load_safely(folder / "model.pt"), "training_state": state,
@@ -173,10 +173,10 @@ def loaders(templates) -> dict[str, Callable[[Path], Any]]:
             warnings.simplefilter("ignore")  # a changed config field warns (the resume is not exact): not the point
             return trainer.load_checkpoint(path)
 
-    from backbones.elfnet import train_psm
-    from backbones.elfnet.pretrained import read_model_file
-    from backbones.psmnet.checkpoint import load_evidence_head, load_head_calibration
-    from backbones.psmnet.evidence_head import EvidenceVolumeHead
+    from evidential_fusion_backbones.elfnet import train_psm
+    from evidential_fusion_backbones.elfnet.pretrained import read_model_file
+    from evidential_fusion_backbones.psmnet.checkpoint import load_evidence_head, load_head_calibration
+    from evidential_fusion_backbones.psmnet.evidence_head import EvidenceVolumeHead
 
     return {
         "load_safely": load_safely,

@@ -80,7 +80,8 @@ def run_cli(folder: Path, *argv: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("argv", [
     ["-m", "evidential_fusion.tool", "predict", "left.png", "right.png", "-o", "out", "--model", "run.pt"],
     ["-m", "evidential_fusion.tool", "predict", "left.png", "right.png", "-o", "out", "--checkpoint", "module.pt"],
-    ["-m", "backbones.elfnet.cli", "predict", "left.png", "right.png", "-o", "out", "--model", "module.pt"],
+    ["-m", "evidential_fusion_backbones.elfnet.cli", "predict", "left.png", "right.png", "-o", "out", "--model",
+     "module.pt"],
 ], ids=["evidential-fusion --model", "evidential-fusion --checkpoint", "elfnet --model"])
 def test_every_command_line_refuses_a_hostile_file_in_one_line(hostile, argv):
     done = run_cli(hostile, *argv)
@@ -105,7 +106,7 @@ def test_the_other_commands_refuse_it_too(hostile, capsys, argv):
 
 
 def test_elfnet_checkpoint_alone_refuses_it(hostile, capsys):
-    from backbones.elfnet.cli import main as elfnet
+    from evidential_fusion_backbones.elfnet.cli import main as elfnet
 
     assert elfnet(["predict", "left.png", "right.png", "-o", "out", "--checkpoint", "run.pt"]) == 2
     assert len(capsys.readouterr().err.splitlines()) == 1
@@ -155,10 +156,11 @@ def test_a_zoo_name_is_trusted_and_its_configuration_checked(tmp_path):
 
 
 def test_a_file_naming_an_installed_entry_point_loads_without_trust(tmp_path):
-    """``backbones.pcwnet:build_pcwnet`` is the value of the installed backbone entry point ``pcwnet``."""
+    """``evidential_fusion_backbones.pcwnet:build_pcwnet`` is the value of the installed backbone entry point
+    ``pcwnet``."""
     from evidential_fusion.zoo import build_from_spec
 
-    model = build_from_spec("backbones.pcwnet:build_pcwnet")
+    model = build_from_spec("evidential_fusion_backbones.pcwnet:build_pcwnet")
     path = save_model(model, tmp_path / "pcwnet.pt")
     again, _ = load_model_file(path)
     assert type(again).__name__ == "PCWNetBranch"

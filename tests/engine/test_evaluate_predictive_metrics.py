@@ -91,8 +91,8 @@ class _TinyBranch(nn.Module):
 
 
 def test_the_demo_command_computes_no_student_t_cdf_or_quantile(monkeypatch, tmp_path, capsys):
-    from backbones.elfnet import cli
     from evidential_fusion.tool import models
+    from evidential_fusion_backbones.elfnet import cli
 
     def refuse(*args, **kwargs):
         raise AssertionError("the demo's table shows no predictive metric; none should be computed")

@@ -4,9 +4,9 @@ with the official objective through the engine: loss and fused EPE go down on a 
 import pytest
 import torch
 
-from backbones.elfnet import ELFNetLoss, build_elfnet
 from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset, collate_stereo
 from evidential_fusion.engine import BatchObjective, load_recipe, train
+from evidential_fusion_backbones.elfnet import ELFNetLoss, build_elfnet
 
 
 @pytest.mark.slow  # 80 s on the AMD kind: a reduced ELFNet trained to overfit a scene
