@@ -202,3 +202,15 @@ def test_the_wheel_holds_evidential_fusion_backbones_and_no_top_level_backbones(
     files = [p for pattern in ("**/*.pt", "**/*.c") for p in FOLDER.glob(pattern)]
     assert len(files) >= 5
     assert {f"{NEW}/{p.relative_to(FOLDER).as_posix()}": _sha256(p.read_bytes()) for p in files} == shipped
+
+
+def test_a_recorded_command_reads_in_todays_module_names():
+    """The shipped model files record their commands under the old name (they are kept byte for byte)."""
+    from evidential_fusion_backbones.recorded_commands import current_command
+
+    head = "--psmnet-head backbones/psmnet/evidence_head_kitti2015_photo.pt --export"
+    assert current_command(f"python -m {OLD}.elfnet.train_psm {head}") == f"python -m {NEW}.elfnet.train_psm {head}"
+    assert (current_command(f"part of torchrun --nproc_per_node=2 -m {OLD}.elfnet.cli train")
+            == f"part of torchrun --nproc_per_node=2 -m {NEW}.elfnet.cli train")
+    for today in (f"python -m {NEW}.psmnet.calibrate --output {OLD}/psmnet/h.pt", "elfnet calibrate -o x.pt"):
+        assert current_command(today) == today
