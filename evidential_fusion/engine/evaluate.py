@@ -62,6 +62,7 @@ from evidential_fusion.metrics import (
     DisparityMetrics,
     IntervalCalibration,
     OcclusionMaskIoU,
+    Sparsification,
     UncertaintyMetrics,
     bad_pixel_rate,
     coverage_error,
@@ -69,7 +70,6 @@ from evidential_fusion.metrics import (
     end_point_error,
     occlusion_mask_iou,
     pearson_correlation,
-    sparsification,
 )
 from evidential_fusion.nig import NIG
 
@@ -109,6 +109,9 @@ class EvaluationConfig:
         predictive_metrics: score the Student-t predictive (NLL, coverage, calibration and coverage
             error, interval widths, reliability curves). Off, those keys are absent (tables show
             "—"); the demo turns it off, since its table shows none of them.
+        rank_correlations: also the Spearman correlations of each uncertainty with the error (two
+            sorts of every scored pixel per map). Off, the ``spearman`` keys are absent; the demo
+            turns it off too.
         ground_truth_to_model: pass the ground truth the model declares in ``ground_truth_inputs``
             (``disp``, ``occ_mask``, ``occ_mask_right``; all three when it declares none) to the model,
             as some official evaluations do (a branch's prediction may then depend on the truth).
@@ -123,6 +126,7 @@ class EvaluationConfig:
     occlusion_threshold: float = 0.5
     pooled_sparsification: bool = True
     predictive_metrics: bool = True
+    rank_correlations: bool = True
     ground_truth_to_model: bool = False
     batch_size: int = 1
 
@@ -237,7 +241,8 @@ class SourceMetrics:
         self.occlusion = OcclusionMaskIoU(config.occlusion_threshold)
         self.uncertainty = UncertaintyMetrics(UNCERTAINTIES, num_bins=config.num_bins,
                                               keep_pixels=config.pooled_sparsification,
-                                              coverage_levels=config.coverage_levels)
+                                              coverage_levels=config.coverage_levels,
+                                              rank_correlations=config.rank_correlations)
         self.pixel_correlation = CorrelationMatrix(len(CORRELATION_VARIABLES))
         self.intervals = IntervalCalibration(config.interval_levels)
         self.raw_intervals = IntervalCalibration(config.interval_levels)
@@ -274,27 +279,30 @@ class SourceMetrics:
                                      "with min_evidence > 0 guarantees it)")
             recalibration = prediction.recalibration
             if self.config.predictive_metrics:
-                sums = self._update_predictive(nig, target, scored, recalibration)
+                curves, sums = self._update_predictive(nig, target, scored, recalibration)
             else:  # the sparsification and correlations alone: no Student-t CDF, quantile or density
                 sums = {}
-                for kind, metric in self.uncertainty.sparsification.items():
-                    metric.update(error, maps[kind], scored)
+                curves = {kind: metric.update(error, maps[kind], scored)
+                          for kind, metric in self.uncertainty.sparsification.items()}
             for b, record in enumerate(records):
-                self._uncertainty_record(record, error[b], {k: v[b] for k, v in maps.items()}, scored[b])
+                self._uncertainty_record(record, error[b], {k: v[b] for k, v in maps.items()}, scored[b],
+                                         {kind: curves[kind][b] for kind in UNCERTAINTIES})
                 for prefix, batch_sums in sums.items():
                     self._calibration_record(record, prefix, batch_sums, b)
         return records
 
     def _update_predictive(self, nig: NIG, target: Tensor, scored: Tensor,
-                           recalibration: Any) -> dict[str, dict[str, Tensor]]:
+                           recalibration: Any) -> tuple[dict[str, list[Sparsification | None]],
+                                                        dict[str, dict[str, Tensor]]]:
         """The streaming uncertainty metrics with the predictive's, and the interval calibration (raw
-        too, under ``raw/``); returns the interval calibration's per-image sums by record prefix."""
-        self.uncertainty.update(nig, target, scored, recalibration)
+        too, under ``raw/``); returns each image's sparsification by uncertainty and the interval
+        calibration's per-image sums by record prefix."""
+        curves = self.uncertainty.update(nig, target, scored, recalibration)
         sums = {"": self.intervals.update(nig, target, scored, recalibration)}
         if recalibration is not None:
             self.has_raw = True
             sums["raw/"] = self.raw_intervals.update(nig, target, scored)
-        return sums
+        return curves, sums
 
     def _calibration_record(self, record: dict[str, float], prefix: str, sums: Mapping[str, Tensor], b: int) -> None:
         """Image ``b``'s NLL and coverage error (``prefix`` ``""`` or ``"raw/"``) from the per-image sums
@@ -318,16 +326,17 @@ class SourceMetrics:
         }
 
     def _uncertainty_record(self, record: dict[str, float], error: Tensor, maps: Mapping[str, Tensor],
-                            scored: Tensor) -> None:
+                            scored: Tensor, curves: Mapping[str, Sparsification | None]) -> None:
+        """Image values of AUSE/AURG (``curves``: the streaming metrics' own result for this image,
+        None where it has no scored pixel), Pearson r and mean uncertainty."""
         count = int(scored.sum())
         means = [float(error[scored].mean()) if count else math.nan]
         for kind in UNCERTAINTIES:
             values = maps[kind]
-            if count:
-                curves = sparsification(error, values, scored, num_bins=self.config.num_bins)
-                record[f"{kind}/ause"], record[f"{kind}/aurg"] = curves.ause, curves.aurg
-            else:
-                record[f"{kind}/ause"] = record[f"{kind}/aurg"] = math.nan
+            image = curves[kind]
+            scored_any = image is not None
+            record[f"{kind}/ause"] = image.ause if scored_any else math.nan
+            record[f"{kind}/aurg"] = image.aurg if scored_any else math.nan
             record[f"{kind}/pearson"] = pearson_correlation(values, error, scored)
             record[f"mean_{kind}"] = float(values[scored].mean()) if count else math.nan
             means.append(record[f"mean_{kind}"])
@@ -355,8 +364,9 @@ class SourceMetrics:
                     per_image[f"{kind}/{metric}"] = values[f"{kind}/{metric}_per_image"]
                 pooled[f"{kind}/pearson"] = values[f"{kind}/pearson_pooled"]
                 per_image[f"{kind}/pearson"] = values[f"{kind}/pearson_per_image"]
-                pooled[f"{kind}/spearman"] = values.get(f"{kind}/spearman_pooled", math.nan)
-                per_image[f"{kind}/spearman"] = values[f"{kind}/spearman_per_image"]
+                if self.config.rank_correlations:
+                    pooled[f"{kind}/spearman"] = values.get(f"{kind}/spearman_pooled", math.nan)
+                    per_image[f"{kind}/spearman"] = values[f"{kind}/spearman_per_image"]
                 image_level[f"{kind}/pearson"] = values[f"{kind}/pearson_image_level"]
                 curves[kind] = self._curves(values, kind)
             reliability = self._predictive_summary(values, pooled, per_image) if self.config.predictive_metrics else {}

@@ -309,12 +309,18 @@ class SparsificationMetrics:
     ``spearman_per_image``, ``pearson_image_level`` (across images, of each image's mean uncertainty
     vs mean error: the image-level analysis of Lou et al. 2023), ``num_images``; with
     ``keep_pixels=True`` (stores every scored pixel on the CPU) also ``ause_pooled``, ``aurg_pooled``,
-    ``curve_pooled``, ``oracle_pooled`` and ``spearman_pooled``.
+    ``curve_pooled``, ``oracle_pooled`` and ``spearman_pooled``. ``rank_correlations=False`` leaves out
+    the Spearman keys (and the two rank sorts per image they cost).
+
+    ``update`` returns each image's :class:`Sparsification` (None for an image with no scored pixel),
+    so that a caller that also wants per-image values need not sort the pixels again.
     """
 
-    def __init__(self, num_bins: int = DEFAULT_NUM_BINS, normalize: bool = False, keep_pixels: bool = False) -> None:
+    def __init__(self, num_bins: int = DEFAULT_NUM_BINS, normalize: bool = False, keep_pixels: bool = False,
+                 rank_correlations: bool = True) -> None:
         removal_fractions(num_bins)  # validates
         self.num_bins, self.normalize, self.keep_pixels = num_bins, normalize, keep_pixels
+        self.rank_correlations = rank_correlations
         self.reset()
 
     def reset(self) -> None:
@@ -325,22 +331,29 @@ class SparsificationMetrics:
         self._pooled = CorrelationMatrix(2)
         self._kept: list[tuple[Tensor, Tensor]] = []
 
-    def update(self, error: ArrayLike, uncertainty: ArrayLike, mask: ArrayLike | None = None) -> None:
+    def update(self, error: ArrayLike, uncertainty: ArrayLike,
+               mask: ArrayLike | None = None) -> list[Sparsification | None]:
         error_t = as_batch(error, "error")
         unc_t = as_batch(uncertainty, "uncertainty").to(error_t.device)
         check_same_shape(error=error_t, uncertainty=unc_t)
         keep = evaluation_mask(error_t, mask)
+        results: list[Sparsification | None] = []
         for b in range(error_t.shape[0]):
             err, unc = error_t[b][keep[b]].double(), unc_t[b][keep[b]].double()
             if err.numel() == 0:
+                results.append(None)
                 continue
-            self._per_image.append(sparsification(err, unc, num_bins=self.num_bins, normalize=self.normalize))
+            results.append(sparsification(err, unc, num_bins=self.num_bins, normalize=self.normalize))
+            self._per_image.append(results[-1])
             self._pearson.append(_pearson(unc, err))
-            self._spearman.append(_pearson(average_ranks(unc), average_ranks(err)) if err.numel() >= 2 else math.nan)
+            if self.rank_correlations:
+                ranked = err.numel() >= 2
+                self._spearman.append(_pearson(average_ranks(unc), average_ranks(err)) if ranked else math.nan)
             self._image_means.append((float(unc.mean()), float(err.mean())))
             self._pooled.update(torch.stack((unc, err), dim=1))
             if self.keep_pixels:
                 self._kept.append((err.float().cpu(), unc.float().cpu()))
+        return results
 
     def compute(self) -> dict[str, object]:
         out: dict[str, object] = {"fractions": removal_fractions(self.num_bins).tolist(),
@@ -354,7 +367,8 @@ class SparsificationMetrics:
             out["ause_per_image"] = out["aurg_per_image"] = math.nan
         out["pearson_pooled"] = float(self._pooled.compute()[0, 1])
         out["pearson_per_image"] = _nanmean(self._pearson)
-        out["spearman_per_image"] = _nanmean(self._spearman)
+        if self.rank_correlations:
+            out["spearman_per_image"] = _nanmean(self._spearman)
         means = torch.tensor(self._image_means, dtype=torch.float64).reshape(-1, 2)
         out["pearson_image_level"] = _pearson(means[:, 0], means[:, 1])
         if self.keep_pixels:
@@ -363,10 +377,13 @@ class SparsificationMetrics:
                 unc = torch.cat([u for _, u in self._kept]).double()
                 pooled = sparsification(err, unc, num_bins=self.num_bins, normalize=self.normalize)
                 out.update(ause_pooled=pooled.ause, aurg_pooled=pooled.aurg, curve_pooled=pooled.curve.tolist(),
-                           oracle_pooled=pooled.oracle.tolist(),
-                           spearman_pooled=_pearson(average_ranks(unc), average_ranks(err)))
+                           oracle_pooled=pooled.oracle.tolist())
+                if self.rank_correlations:
+                    out["spearman_pooled"] = _pearson(average_ranks(unc), average_ranks(err))
             else:
-                out.update(ause_pooled=math.nan, aurg_pooled=math.nan, spearman_pooled=math.nan)
+                out.update(ause_pooled=math.nan, aurg_pooled=math.nan)
+                if self.rank_correlations:
+                    out["spearman_pooled"] = math.nan
         return out
 
 
@@ -459,7 +476,7 @@ class UncertaintyMetrics:
     Args:
         uncertainties: NIG properties to rank pixels by (``"aleatoric"``, ``"epistemic"``,
             ``"variance"``); each gets a :class:`SparsificationMetrics` against ``|δ − y|``.
-        num_bins, normalize, keep_pixels: passed to :class:`SparsificationMetrics`.
+        num_bins, normalize, keep_pixels, rank_correlations: passed to :class:`SparsificationMetrics`.
         coverage_levels, calibration_levels: passed to :class:`PredictiveMetrics`.
 
     ``compute()`` returns one flat dict: ``"<uncertainty>/<key>"`` for the sparsification keys and
@@ -469,11 +486,13 @@ class UncertaintyMetrics:
     def __init__(self, uncertainties: Sequence[str] = ("aleatoric", "epistemic"), num_bins: int = DEFAULT_NUM_BINS,
                  normalize: bool = False, keep_pixels: bool = False,
                  coverage_levels: Sequence[float] = DEFAULT_COVERAGE_LEVELS,
-                 calibration_levels: Sequence[float] = DEFAULT_CALIBRATION_LEVELS) -> None:
+                 calibration_levels: Sequence[float] = DEFAULT_CALIBRATION_LEVELS,
+                 rank_correlations: bool = True) -> None:
         unknown = set(uncertainties) - set(UNCERTAINTY_NAMES)
         if unknown:
             raise ValueError(f"unknown uncertainties {sorted(unknown)}; choose from {UNCERTAINTY_NAMES}")
-        self.sparsification = {name: SparsificationMetrics(num_bins, normalize, keep_pixels) for name in uncertainties}
+        self.sparsification = {name: SparsificationMetrics(num_bins, normalize, keep_pixels, rank_correlations)
+                               for name in uncertainties}
         self.predictive = PredictiveMetrics(coverage_levels, calibration_levels)
 
     def reset(self) -> None:
@@ -482,15 +501,16 @@ class UncertaintyMetrics:
         self.predictive.reset()
 
     def update(self, nig: NIGLike, target: ArrayLike, mask: ArrayLike | None = None,
-               recalibration: Any = None) -> None:
+               recalibration: Any = None) -> dict[str, list[Sparsification | None]]:
         """Score a batch; ``recalibration`` (optional) recalibrates the predictive metrics only (the
-        sparsification and correlations depend on the NIG alone)."""
+        sparsification and correlations depend on the NIG alone). Returns each uncertainty's per-image
+        :class:`Sparsification` (as :meth:`SparsificationMetrics.update`)."""
         nig = _as_nig(nig)
         target_t = torch.as_tensor(target)
         error = (nig.delta - target_t.to(nig.delta.device).double()).abs()
-        for name, metric in self.sparsification.items():
-            metric.update(error, getattr(nig, name), mask)
+        curves = {name: metric.update(error, getattr(nig, name), mask) for name, metric in self.sparsification.items()}
         self.predictive.update(nig, target_t, mask, recalibration)
+        return curves
 
     def compute(self) -> dict[str, object]:
         out: dict[str, object] = {}

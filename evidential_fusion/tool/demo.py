@@ -119,9 +119,10 @@ class DemoRun:
 def evaluate_demo(model: EvidentialFusion, sample: StereoSample, device: torch.device,
                   sgbm_max_disparity: float = MAX_DISPARITY, predictive_metrics: bool = True) -> DemoRun:
     """Run ``model`` and OpenCV SGBM on ``sample`` and score every branch, the fusion and SGBM;
-    ``predictive_metrics=False`` leaves out NLL, coverage and interval widths (the ``demo`` command's
-    table shows none of them)."""
-    config = EvaluationConfig(max_disparity=MAX_DISPARITY, predictive_metrics=predictive_metrics)
+    ``predictive_metrics=False`` leaves out NLL, coverage, interval widths and the Spearman
+    correlations (the ``demo`` command's table shows none of them)."""
+    config = EvaluationConfig(max_disparity=MAX_DISPARITY, predictive_metrics=predictive_metrics,
+                              rank_correlations=predictive_metrics)
     evaluator = Evaluator(config, output_labels(model, sgbm=SGBM_LABEL))
     truth = evaluator.ground_truth([sample], ["Motorcycle"])
     inputs = [imagenet_preprocess(image[None]).to(device) for image in (sample.left, sample.right)]

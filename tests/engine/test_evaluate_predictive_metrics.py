@@ -106,3 +106,26 @@ def test_the_demo_command_computes_no_student_t_cdf_or_quantile(monkeypatch, tmp
     assert cli.main(["demo", "-o", str(tmp_path / "demo.png"), "--device", "cpu", "--no-memory-check"]) == 0
     out = capsys.readouterr().out
     assert "| fused" in out and "AUSE al." in out and "model forward" in out
+
+
+def test_without_rank_correlations_only_the_spearman_keys_go_and_image_records_match_the_metric_function():
+    from evidential_fusion.metrics import sparsification
+
+    truth, nig, _ = _case(3)
+    summaries = []
+    for ranks in (True, False):
+        evaluator = Evaluator(EvaluationConfig(max_disparity=None, rank_correlations=ranks))
+        evaluator.update(truth, {"fused": Prediction(nig.delta, nig)})
+        summaries.append(evaluator.compute())
+    full, lean = summaries
+    for reduction in ("pooled", "per_image_mean"):
+        on, off = full.summary["fused"][reduction], lean.summary["fused"][reduction]
+        assert {"aleatoric/spearman", "epistemic/spearman"} <= set(on)
+        assert set(on) - set(off) == {"aleatoric/spearman", "epistemic/spearman"}
+        assert all(value == on[key] or (math.isnan(value) and math.isnan(on[key])) for key, value in off.items())
+    error = (nig.delta.double() - truth.disparity.double()).abs()
+    for b, entry in enumerate(lean.per_image[:2]):  # the third image has no scored pixel
+        record = entry["outputs"]["fused"]
+        expected = sparsification(error[b], nig.epistemic[b].double(), truth.scored[b])
+        assert record["epistemic/ause"] == expected.ause and record["epistemic/aurg"] == expected.aurg
+    assert math.isnan(lean.per_image[2]["outputs"]["fused"]["aleatoric/ause"])

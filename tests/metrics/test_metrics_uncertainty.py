@@ -179,3 +179,24 @@ def test_uncertainty_metrics_combines_everything():
     assert "aleatoric/pearson_pooled" in out and "coverage_0.9_pooled" in out and "nll_per_image" in out
     with pytest.raises(ValueError, match="unknown uncertainties"):
         UncertaintyMetrics(uncertainties=("total",))
+
+
+def test_the_accumulator_returns_each_images_curves_and_can_leave_out_rank_correlations():
+    rng = np.random.default_rng(8)
+    error = torch.tensor(rng.gamma(2.0, size=(3, 8, 8)))
+    uncertainty = error + torch.tensor(rng.uniform(0, 2, (3, 8, 8)))
+    mask = torch.ones(3, 8, 8, dtype=torch.bool)
+    mask[1] = False  # an image with no scored pixel
+    full = SparsificationMetrics(keep_pixels=True)
+    lean = SparsificationMetrics(keep_pixels=True, rank_correlations=False)
+    curves = full.update(error, uncertainty, mask)
+    assert lean.update(error, uncertainty, mask)[0].ause == curves[0].ause
+    assert curves[1] is None and len(curves) == 3
+    for b in (0, 2):
+        expected = sparsification(error[b], uncertainty[b])
+        assert curves[b].ause == expected.ause and curves[b].aurg == expected.aurg
+        torch.testing.assert_close(curves[b].curve, expected.curve, rtol=0, atol=0)
+    with_ranks, without = full.compute(), lean.compute()
+    assert {"spearman_pooled", "spearman_per_image"} <= set(with_ranks)
+    assert not any("spearman" in key for key in without)
+    assert {key: value for key, value in with_ranks.items() if "spearman" not in key} == without
