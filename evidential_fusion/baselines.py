@@ -25,6 +25,20 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disparity: float = 1
     Pixels SGBM leaves invalid are filled along their row with the smaller of the nearest valid values
     to the left and right (the usual background fill), so every pixel gets a disparity.
     """
+    return fill_invalid_rows(sgbm_matches(left, right, max_disparity))
+
+
+def sgbm_matches(left: np.ndarray, right: np.ndarray, max_disparity: float = 192) -> np.ndarray:
+    """The matches of :func:`sgbm_disparity` before the fill: (H, W) float32, NaN where SGBM's own checks
+    (left-right consistency, uniqueness, speckle filter) rejected the match.
+
+    Example:
+        >>> rng = np.random.default_rng(1)
+        >>> right = rng.integers(0, 255, (64, 96, 3), dtype=np.uint8)
+        >>> matches = sgbm_matches(np.roll(right, 4, axis=1), right, max_disparity=16)
+        >>> bool(np.isnan(matches[:, :16]).any()), float(np.nanmedian(matches[:, 24:]))
+        (True, 4.0)
+    """
     block = 5
     widest = max(16, (left.shape[1] - 1) // 16 * 16)  # OpenCV needs numDisparities < image width
     count = min(widest, max(16, math.ceil(max_disparity / 16) * 16))
@@ -34,7 +48,7 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disparity: float = 1
                                     mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     gray = [cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY) for image in (left, right)]
     disparity = matcher.compute(gray[0], gray[1]).astype(np.float32) / 16.0
-    return fill_invalid_rows(np.where(disparity >= 0, disparity, np.nan).astype(np.float32))
+    return np.where(disparity >= 0, disparity, np.nan).astype(np.float32)
 
 
 def fill_invalid_rows(disparity: np.ndarray) -> np.ndarray:

@@ -24,6 +24,7 @@ from evidential_fusion.compose import EvidentialFusion
 from evidential_fusion.engine.trainer import GROUND_TRUTH_KEYS, BatchObjective
 from evidential_fusion_backbones.psmnet import build_psmnet
 from evidential_fusion_backbones.psmnet.model import PSMNetFeatures
+from evidential_fusion_backbones.sgbm import SGBMBranch
 from evidential_fusion_backbones.sttr.feature_branch import FeatureSTTRBranch
 
 #: The shipped configuration: PSMNet as published, and the attention branch's size.
@@ -31,7 +32,9 @@ PSM_CONFIG: dict[str, dict[str, Any]] = {
     "psmnet": {"max_disp": 192},
     "sttr": {"hidden_dim": 96, "num_heads": 8, "num_attn_layers": 4, "cal_num_blocks": 4},
 }
-LOCAL, GLOBAL = "psmnet", "sttr"
+LOCAL, GLOBAL, CLASSICAL = "psmnet", "sttr", "classical"
+#: ELFNet-PSM with OpenCV SGBM as a third, classical branch (``backbones/sgbm``).
+PSM_SGBM_CONFIG: dict[str, dict[str, Any]] = {**PSM_CONFIG, CLASSICAL: {"max_disparity": 64.0}}
 
 
 class ELFNetPSM(EvidentialFusion):
@@ -84,3 +87,39 @@ def build_elfnet_psm(
     attention = FeatureSTTRBranch(feature_channels=32, stride=4, pad_multiple=16, features=extractor,
                                   **dict(config.get(GLOBAL, {})))
     return ELFNetPSM({LOCAL: local, GLOBAL: attention}, shared={"features": PSMNetFeatures(extractor)})
+
+
+class ELFNetPSMSGBM(ELFNetPSM):
+    """``psmnet ⊕ sttr ⊕ classical``: ELFNet-PSM with OpenCV's semi-global matcher and its evidence head as a
+    third branch. Declares the two learnt branches' own fusion as a partial fusion, so that the demo can
+    show what the classical branch adds."""
+
+    output_labels: ClassVar[dict[str, str]] = {LOCAL: "local (psmnet)", GLOBAL: "global (sttr-lite)",
+                                               CLASSICAL: "classical (sgbm)", "fused": "fused (three branches)"}
+    #: ``{output name: (branches fused, label)}``: fusions of some of the branches that are worth scoring.
+    partial_fusions: ClassVar[dict[str, tuple[tuple[str, ...], str]]] = {
+        "fused_local_global": ((LOCAL, GLOBAL), "fused (psmnet ⊕ sttr)")}
+
+
+def build_elfnet_psm_sgbm(
+    config: Mapping[str, Mapping[str, Any]] | None = None,
+    psmnet_weights: bool | str | os.PathLike = False,
+    psmnet_head: bool | str | os.PathLike | None = None,
+) -> ELFNetPSMSGBM:
+    """ELFNet-PSM (:func:`build_elfnet_psm`) with an SGBM branch named ``classical`` (``config["classical"]``:
+    :class:`SGBMBranch` keyword arguments; default :data:`PSM_SGBM_CONFIG`).
+
+    Example:
+        >>> import torch
+        >>> model = build_elfnet_psm_sgbm({"psmnet": {"max_disp": 16}, "sttr": {"hidden_dim": 16, "num_heads": 2,
+        ...                                 "num_attn_layers": 1}, "classical": {"max_disparity": 16}})
+        >>> with torch.no_grad():
+        ...     out = model(torch.rand(1, 3, 40, 60), torch.rand(1, 3, 40, 60))
+        >>> out.disparity.shape, tuple(out.branches)
+        (torch.Size([1, 40, 60]), ('psmnet', 'sttr', 'classical'))
+    """
+    config = PSM_SGBM_CONFIG if config is None else config
+    two = build_elfnet_psm(config, psmnet_weights=psmnet_weights, psmnet_head=psmnet_head)
+    branches = {LOCAL: two.branch(LOCAL), GLOBAL: two.branch(GLOBAL),
+                CLASSICAL: SGBMBranch(**dict(config.get(CLASSICAL, {})))}
+    return ELFNetPSMSGBM(branches, shared={"features": two.shared["features"]})

@@ -37,7 +37,7 @@ from evidential_fusion.nig import NIG
 from evidential_fusion_backbones.psmnet.model import pad_top_right
 from evidential_fusion_backbones.psmnet.train_head import CachedScene, cache_scene, scene_nig
 
-from .psm import GLOBAL, LOCAL
+from .psm import CLASSICAL, GLOBAL, LOCAL
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,15 @@ class FusionStageRecipe:
     seed: int = 0
 
 
+@dataclass(frozen=True)
+class ClassicalStageRecipe(FusionStageRecipe):
+    """The stage of a composition with a classical (SGBM) branch, whose evidence head trains too (its
+    L_U with weight 1, the fused term over all three branches)."""
+
+    #: The weight of L_U(psmnet ⊕ sttr): the two learnt branches' own fusion stays a good one.
+    local_global_weight: float = 1.0
+
+
 @dataclass
 class FusionScene:
     """One scene for the stage: PSMNet's cached volumes and pixels; the attention branch's NIG there
@@ -67,6 +76,8 @@ class FusionScene:
     tokens: Tensor
     token_rows: Tensor
     token_cols: Tensor
+    #: With a classical branch: its disparity (P,) and cues (P, C) at the pixels; else None.
+    classical: tuple[Tensor, Tensor] | None = None
 
 
 @torch.no_grad()
@@ -89,29 +100,44 @@ def cache_fusion_scenes(model: EvidentialFusion, scene: Callable[[int, Callable 
         _, top, _ = pad_top_right(left)
         width, stride = left.shape[-1], model.branch(GLOBAL).stride
         token_rows, token_cols = (local.pixels // width + top) // stride, (local.pixels % width) // stride
-        scenes.append(FusionScene(local, at_pixels, attention.extras["tokens"], token_rows, token_cols))
+        classical = None
+        if CLASSICAL in model.branch_names:
+            disparity, cues = model.branch(CLASSICAL).match(left, right)
+            classical = (disparity.reshape(-1)[local.pixels], cues.flatten(2)[0, :, local.pixels].T.contiguous())
+        scenes.append(FusionScene(local, at_pixels, attention.extras["tokens"], token_rows, token_cols, classical))
         if (index + 1) % 20 == 0:
             log(f"fusion stage: cached {index + 1}/{recipe.scenes} scenes ({time.time() - started:.0f} s)")
     return scenes
 
 
-def _nigs_at_pixels(model: EvidentialFusion, scene: FusionScene, attention_heads: bool) -> tuple[NIG, NIG, NIG]:
-    """(psmnet, sttr, fused) NIGs at the scene's pixels, from the heads as they are now."""
+def _nigs_at_pixels(model: EvidentialFusion, scene: FusionScene, attention_heads: bool) -> dict[str, NIG]:
+    """Each branch's NIG at the scene's pixels, from the heads as they are now, and ``fused`` (all
+    branches); with a classical branch also ``fused_local_global`` (psmnet ⊕ sttr)."""
     local = scene_nig(model.branch(LOCAL), scene.local)
     if attention_heads:
         gamma, alpha, beta = model.branch(GLOBAL).evidence_at(scene.tokens, scene.token_rows, scene.token_cols)
         attention = NIG(scene.attention[0], gamma, alpha, beta, validate_values=False)
     else:
         attention = NIG(*scene.attention, validate_values=False)
-    return local, attention, model.fusion([local, attention])
+    if scene.classical is None:
+        return {LOCAL: local, GLOBAL: attention, "fused": model.fusion([local, attention])}
+    disparity, cues = scene.classical
+    gamma, alpha, beta = model.branch(CLASSICAL).evidence(cues.T[None, :, :, None])
+    classical = NIG(disparity.to(gamma.dtype), gamma.reshape(-1), alpha.reshape(-1), beta.reshape(-1),
+                    validate_values=False)
+    return {LOCAL: local, GLOBAL: attention, CLASSICAL: classical, "fused": model.fusion([local, attention, classical]),
+            "fused_local_global": model.fusion([local, attention])}
 
 
 def evidence_parameters(model: EvidentialFusion, recipe: FusionStageRecipe) -> list[torch.nn.Parameter]:
-    """What the stage trains: PSMNet's evidence head, and the attention branch's evidential heads."""
+    """What the stage trains: PSMNet's evidence head, the attention branch's evidential heads and, in a
+    composition with a classical branch, its evidence head."""
     modules = [model.branch(LOCAL).evidence_head]
     if recipe.attention_heads:
         attention = model.branch(GLOBAL)
         modules += [attention.uncertainty_head_1, attention.uncertainty_head_2, attention.uncertainty_head_3]
+    if CLASSICAL in model.branch_names:
+        modules.append(model.branch(CLASSICAL).evidence_head)
     return [p for module in modules for p in module.parameters()]
 
 
@@ -133,11 +159,14 @@ def train_fusion_stage(model: EvidentialFusion, scenes: list[FusionScene], recip
         losses, started = [], time.time()
         for index in order.permutation(len(scenes)):
             scene = scenes[index]
-            local, attention, fused = _nigs_at_pixels(model, scene, recipe.attention_heads)
+            nigs = _nigs_at_pixels(model, scene, recipe.attention_heads)
             target = scene.local.target
-            loss = loss_fn(local, target) + recipe.fused_weight * loss_fn(fused, target)
+            loss = loss_fn(nigs[LOCAL], target) + recipe.fused_weight * loss_fn(nigs["fused"], target)
             if recipe.attention_heads:
-                loss = loss + loss_fn(attention, target)
+                loss = loss + loss_fn(nigs[GLOBAL], target)
+            if CLASSICAL in nigs:
+                partial = recipe.local_global_weight if isinstance(recipe, ClassicalStageRecipe) else 0.0
+                loss = loss + loss_fn(nigs[CLASSICAL], target) + partial * loss_fn(nigs["fused_local_global"], target)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

@@ -50,6 +50,8 @@ def held_out_report(model: EvidentialFusion, scenes: SyntheticScenes = HELD_OUT)
         target = torch.from_numpy(sample.disparity)
         scored = torch.from_numpy(sample.valid) & (target > 0) & (target < scenes.disparity[1])
         nigs = {name: output.branches[name].nig for name in output.branches} | {"fused": output.fused}
+        for name, (parts, _) in getattr(model, "partial_fusions", {}).items():  # e.g. the learnt branches alone
+            nigs[name] = model.fusion([output.branches[part].nig for part in parts])
         for name, nig in nigs.items():
             record = pooled.setdefault(name, {"error": [], "aleatoric": [], "epistemic": [], "alpha": []})
             record["alpha"].append(nig.alpha[0][scored])

@@ -1,6 +1,7 @@
-"""ELFNet's entries in the model zoo: ``elfnet`` (the official configuration), ``elfnet_lite`` and
+"""ELFNet's entries in the model zoo: ``elfnet`` (the official configuration), ``elfnet_lite``,
 ``elfnet_psm`` (PSMNet ⊕ STTR-lite on PSMNet's features; weight set ``photo``, trained on photo-based
-scenes by ``backbones/elfnet/train_psm.py``).
+scenes by ``backbones/elfnet/train_psm.py``) and ``elfnet_psm_sgbm`` (the same with OpenCV SGBM as a
+third branch, trained by ``backbones/elfnet/train_psm_sgbm.py``).
 
     from evidential_fusion import create_model
     model = create_model("elfnet_psm.photo")                               # the shipped default
@@ -53,6 +54,17 @@ def build_elfnet_psm_model(psmnet: Mapping[str, Any] | None = None,
 
     return build_elfnet_psm({"psmnet": {**PSM_CONFIG["psmnet"], **dict(psmnet or {})},
                              "sttr": {**PSM_CONFIG["sttr"], **dict(sttr or {})}})
+
+
+def build_elfnet_psm_sgbm_model(psmnet: Mapping[str, Any] | None = None, sttr: Mapping[str, Any] | None = None,
+                                classical: Mapping[str, Any] | None = None) -> EvidentialFusion:
+    """ELFNet-PSM + SGBM (``backbones/elfnet/psm.py``) with random weights, each branch's configuration
+    overriding :data:`~.psm.PSM_SGBM_CONFIG`."""
+    from .psm import PSM_SGBM_CONFIG, build_elfnet_psm_sgbm
+
+    overrides = {"psmnet": psmnet, "sttr": sttr, "classical": classical}
+    return build_elfnet_psm_sgbm({name: {**PSM_SGBM_CONFIG[name], **dict(overrides[name] or {})}
+                                  for name in PSM_SGBM_CONFIG})
 
 
 def load_elfnet_file(model: EvidentialFusion, path: str) -> EvidentialFusion:
@@ -119,4 +131,6 @@ register_weights("elfnet_psm", WeightSet(
     licence=f"{PROJECT_LICENCE}; its frozen local branch is PSMNet's KITTI 2015 release (MIT)",
     trained_on="800 photo-based scenes of the training photographs (docs/photo_scenes.md), PSMNet frozen with "
     "its public KITTI 2015 weights; see backbones/elfnet/psm_photo/MODEL_CARD.md", load=_load_psm_photo))
+register_model("elfnet_psm_sgbm", build_elfnet_psm_sgbm_model,
+               description="ELFNet-PSM + SGBM: PSMNet ⊕ STTR-lite ⊕ OpenCV SGBM, each with an evidence head")
 set_default_model("elfnet_psm.photo")

@@ -169,6 +169,17 @@ def predictions_from_output(output: Any, fused_name: str = FUSED) -> dict[str, P
     return predictions
 
 
+def partial_fusion_predictions(model: Any, output: Any) -> dict[str, Prediction]:
+    """The fusions of some of the branches that a composition declares in ``partial_fusions``
+    (``{output name: (branch names, label)}``, e.g. the learnt branches without a classical one), from
+    the branches' raw NIGs of ``output`` with the model's own ⊕; none when it declares none."""
+    predictions = {}
+    for name, (parts, _) in dict(getattr(model, "partial_fusions", {})).items():
+        nig = model.fusion([output.branches[part].nig for part in parts])
+        predictions[name] = Prediction(nig.delta, nig)
+    return predictions
+
+
 @dataclass(frozen=True)
 class GroundTruth:
     """Ground truth of a batch, on the CPU: ``disparity`` (B, H, W) float32; ``scored`` (B, H, W) bool,
@@ -570,7 +581,7 @@ def evaluate(
         if torch_device.type == "cuda":
             torch.cuda.synchronize(torch_device)
         seconds = time.perf_counter() - started
-        evaluator.update(truth, predictions_from_output(output), seconds)
+        evaluator.update(truth, predictions_from_output(output) | partial_fusion_predictions(model, output), seconds)
         if extra_outputs:
             references = {
                 name: Prediction(torch.from_numpy(np.stack([np.asarray(fn(s), dtype=np.float32) for s in samples])))

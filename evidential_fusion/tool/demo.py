@@ -18,7 +18,14 @@ from ..baselines import sgbm_disparity
 from ..compose import EvidentialFusion
 from ..data.resize import centre_crop, rescale_sample
 from ..data.sample import StereoSample
-from ..engine.evaluate import TABLE_COLUMNS, EvaluationConfig, Evaluator, Prediction, predictions_from_output
+from ..engine.evaluate import (
+    TABLE_COLUMNS,
+    EvaluationConfig,
+    Evaluator,
+    Prediction,
+    partial_fusion_predictions,
+    predictions_from_output,
+)
 from ..engine.memory import check_inference_memory
 from ..engine.predict import (
     check_output_dir,
@@ -130,7 +137,7 @@ def evaluate_demo(model: EvidentialFusion, sample: StereoSample, device: torch.d
     with torch.inference_mode():
         output = model(*inputs)
     model_seconds = time.perf_counter() - model_started
-    evaluator.update(truth, predictions_from_output(output), model_seconds)
+    evaluator.update(truth, predictions_from_output(output) | partial_fusion_predictions(model, output), model_seconds)
     sgbm_started = time.perf_counter()
     sgbm = sgbm_disparity(sample.left, sample.right, sgbm_max_disparity)
     sgbm_seconds = time.perf_counter() - sgbm_started

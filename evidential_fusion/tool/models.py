@@ -183,4 +183,5 @@ def output_labels(model: nn.Module, **extra: str) -> dict[str, str]:
     plus ``extra`` ones (e.g. a classical baseline scored beside it)."""
     declared = dict(getattr(model, "output_labels", {}))
     names = [*getattr(model, "branch_names", ()), "fused"]
-    return {**{name: declared.get(name, name) for name in names}, **extra}
+    partial = {name: label for name, (_, label) in dict(getattr(model, "partial_fusions", {})).items()}
+    return {**{name: declared.get(name, name) for name in names}, **partial, **extra}

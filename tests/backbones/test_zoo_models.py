@@ -27,7 +27,8 @@ def test_weight_sets_are_listed_with_source_and_licence():
     assert rows["psmnet.kitti2015"]["kind"] == "download" and "sha256" in rows["psmnet.kitti2015"]["source"]
     assert rows["elfnet_lite.synthetic"]["kind"] == rows["elfnet_psm.photo"]["kind"] == "file"
     assert all(row["licence"] and row["trained_on"] and row["source"] for row in rows.values())
-    assert {"elfnet", "elfnet_lite", "psmnet", "pcwnet", "sttr"} <= set(list_models())
+    assert {"elfnet", "elfnet_lite", "elfnet_psm", "elfnet_psm_sgbm", "psmnet", "pcwnet", "sttr", "sgbm"} <= set(
+        list_models())
 
 
 @pytest.mark.slow  # 15 s on the AMD kind: the lite model's demo
