@@ -12,7 +12,7 @@ STAMP  := $(VENV)/.installed
 TIMM_VENV  ?= .venv-timm
 TIMM_STAMP := $(TIMM_VENV)/.installed
 
-.PHONY: demo test test-fast test-main test-timm weights default-model lite-model psm-model lint format bench clean
+.PHONY: demo test test-fast test-main test-timm weights default-model lite-model psm-model psm-sgbm-model lint format bench clean
 
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
@@ -67,6 +67,14 @@ lite-model: weights
 PSM_RUN ?= runs/psm
 psm-model: weights
 	$(PY) -m evidential_fusion_backbones.elfnet.train_psm --output-dir $(PSM_RUN) --export
+
+# Train ELFNet-PSM + SGBM (backbones/elfnet/train_psm_sgbm.py: the learnt branches of the shipped ELFNet-PSM,
+# then every evidence head with OpenCV SGBM's as a third branch; about 15 minutes on 2 CPU cores), a candidate
+# for the default that is not shipped (benchmarks/README.md says why); the model file lands in
+# $(PSM_SGBM_RUN)/export/ (the stage is kept in the run folder and reused).
+PSM_SGBM_RUN ?= runs/psm_sgbm
+psm-sgbm-model: weights
+	$(PY) -m evidential_fusion_backbones.elfnet.train_psm_sgbm --output-dir $(PSM_SGBM_RUN) --export $(PSM_SGBM_RUN)/export
 
 $(TIMM_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(TIMM_VENV)

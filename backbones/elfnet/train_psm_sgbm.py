@@ -1,6 +1,7 @@
-"""The default model: ELFNet-PSM with OpenCV SGBM as a third, classical branch, on photo-based scenes.
+"""ELFNet-PSM with OpenCV SGBM as a third, classical branch, on photo-based scenes: a candidate for the
+default that is not shipped (benchmarks/README.md, "A classical third branch", has its held-out scores).
 
-    python -m evidential_fusion_backbones.elfnet.train_psm_sgbm --output-dir RUN --export DEST   # make default-model
+    python -m evidential_fusion_backbones.elfnet.train_psm_sgbm --output-dir RUN --export DEST   # make psm-sgbm-model
 
 The learnt branches start from the shipped ELFNet-PSM (``elfnet_psm.photo``: PSMNet frozen with its
 public KITTI 2015 weights, STTR-lite trained on photo-based scenes by :mod:`.train_psm`). PSMNet's
@@ -45,12 +46,15 @@ STAGE_FILE = "fusion_stage.pt"
 COMMAND = "python -m evidential_fusion_backbones.elfnet.train_psm_sgbm --output-dir RUN --export DEST"
 
 
-def starting_model() -> ELFNetPSMSGBM:
-    """The three-branch model with the learnt branches of :data:`START` and PSMNet's head of :data:`PHOTO_HEAD`
-    (the SGBM head at its neutral initialisation)."""
+def starting_model(seed: int = STAGE.seed) -> ELFNetPSMSGBM:
+    """The three-branch model with the learnt branches of :data:`START` and PSMNet's head of :data:`PHOTO_HEAD`;
+    the SGBM head's hidden layers from ``seed``, its last layer at the neutral start."""
+    import torch
+
     from evidential_fusion import create_model
 
     two = create_model(START)
+    torch.manual_seed(seed)
     model = build_elfnet_psm_sgbm(PSM_SGBM_CONFIG)
     state = {key: value for key, value in two.state_dict().items() if not key.startswith("calibration.")}
     missing, unexpected = model.load_state_dict(state, strict=False)
@@ -68,7 +72,7 @@ def train(output_dir: str | Path, stage: ClassicalStageRecipe = STAGE,
     from .train_psm import evidence_head_state, load_evidence_heads
 
     output_dir = Path(output_dir)
-    model = starting_model()
+    model = starting_model(stage.seed)
     path = output_dir / STAGE_FILE
     if path.is_file():
         state = read_fusion_stage(path)
@@ -104,7 +108,7 @@ def export(output_dir: str | Path, destination: str | Path, log: Callable[[str],
     model, record = train(output_dir, log=log)
     metadata: dict[str, Any] = {
         "name": "ELFNet-PSM + SGBM (photo scenes)", "file": FILE_NAME, "scene_kind": "photo", "start": START,
-        "psmnet_head": "backbones/psmnet/" + PHOTO_HEAD.name, "command": COMMAND, "make_target": "make default-model",
+        "psmnet_head": "backbones/psmnet/" + PHOTO_HEAD.name, "command": COMMAND, "make_target": "make psm-sgbm-model",
         "fusion_stage": record, "machine": machine_description(), "commit": git_commit(),
         "exported": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }

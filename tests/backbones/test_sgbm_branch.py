@@ -157,3 +157,39 @@ def test_the_demo_scores_the_partial_fusion_the_composition_declares():
     labels = output_labels(model, sgbm="OpenCV SGBM")  # the demo's reference: a name of its own
     assert list(labels) == ["psmnet", "sttr", "classical", "fused", "fused_local_global", "sgbm"]
     assert labels["fused_local_global"] == "fused (psmnet ⊕ sttr)"
+
+
+def test_the_recipe_starts_from_the_two_branch_model_with_photo_heads():
+    from evidential_fusion import create_model
+    from evidential_fusion_backbones.elfnet import train_psm_sgbm
+    from evidential_fusion_backbones.psmnet.checkpoint import load_evidence_head
+
+    start, two = train_psm_sgbm.starting_model(), create_model(train_psm_sgbm.START)
+    state = start.state_dict()
+    for key, value in two.state_dict().items():
+        if key.startswith(("psmnet.psmnet.", "sttr.", "shared.")):
+            assert torch.equal(state[key], value), key
+    head = type(start.branch("psmnet").evidence_head)()
+    load_evidence_head(head, train_psm_sgbm.PHOTO_HEAD)
+    for key, value in head.state_dict().items():
+        assert torch.equal(state[f"psmnet.evidence_head.{key}"], value), key
+    assert float(start.branch("classical").evidence_head.layers[-1].weight.abs().max()) == 0
+
+
+@pytest.mark.slow  # 30 s: two short stages on photo scenes
+def test_the_stage_is_deterministic_and_kept_for_reuse(tmp_path):
+    import dataclasses
+
+    from evidential_fusion_backbones.elfnet import train_psm_sgbm
+
+    stage = dataclasses.replace(train_psm_sgbm.STAGE, scenes=1, pixels_per_scene=256, epochs=1)
+    heads = []
+    for run in ("a", "b"):
+        model, record = train_psm_sgbm.train(tmp_path / run, stage, log=lambda _: None)
+        heads.append({k: v for k, v in model.state_dict().items() if "head" in k})
+        assert record["recipe"] == dataclasses.asdict(stage)
+    assert heads[0].keys() == heads[1].keys() and all(torch.equal(heads[0][k], heads[1][k]) for k in heads[0])
+    assert any(not torch.equal(heads[0][k], v) for k, v in train_psm_sgbm.starting_model().state_dict().items()
+               if k.startswith("classical.evidence_head."))
+    reused, _ = train_psm_sgbm.train(tmp_path / "a", stage, log=lambda _: None)  # the kept stage, not a new one
+    assert all(torch.equal(reused.state_dict()[k], heads[0][k]) for k in heads[0])
