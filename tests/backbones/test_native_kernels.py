@@ -4,6 +4,7 @@ import doctest
 import hashlib
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -261,3 +262,83 @@ def test_a_build_removes_what_killed_builds_left(tmp_path) -> None:
     with pytest.raises(RuntimeError, match="failed"):
         build._compile("false", tmp_path / "kernels-1.so")  # a "compiler" that always fails
     assert not any(path.exists() for path in stale) and fresh.exists() and other.exists()
+
+
+_RACE_PROBE = """
+import pathlib, sys, time
+from evidential_fusion_backbones.common.native import build
+pathlib.Path(sys.argv[2]).touch()  # imported: ready to race
+while not pathlib.Path(sys.argv[1]).exists():
+    time.sleep(0.005)
+lib = build.library()
+print(lib._name if lib is not None else build.unavailable_reason())
+"""
+
+
+@pytest.mark.slow  # about 6 s: two fresh processes and one build
+@pytest.mark.skipif(not _compiler_works(), reason="no working C compiler here")
+def test_two_processes_that_start_at_once_compile_once_and_load_the_same_library(tmp_path) -> None:
+    """Both wait at a start line, then build into one empty cache at once; the wrapper compiler counts
+    the compiles (not ``--version``) and takes a second over each, so without the lock both would."""
+    import shutil
+    import time
+
+    count, wrapper = tmp_path / "compiles.txt", tmp_path / "cc-wrapper"
+    wrapper.write_text(f'#!/bin/sh\ncase "$1" in --version) ;; *) echo compile >> "{count}"; sleep 1 ;; esac\n'
+                       f'exec "{shutil.which(build._compiler())}" "$@"\n')
+    wrapper.chmod(0o755)
+    cache, go = tmp_path / "cache", tmp_path / "go"
+    env = {"EVIDENTIAL_FUSION_CACHE": str(cache), "PATH": "/usr/bin:/bin", "CC": str(wrapper)}
+    ready = [tmp_path / f"ready-{n}" for n in range(2)]
+    racers = [subprocess.Popen([sys.executable, "-c", _RACE_PROBE, str(go), str(flag)], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for flag in ready]
+    try:
+        deadline = time.monotonic() + 120
+        while not all(flag.exists() for flag in ready) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        go.touch()
+        results = [racer.communicate(timeout=300) for racer in racers]
+    finally:
+        for racer in racers:
+            racer.kill()
+    assert all(racer.returncode == 0 and err == "" for racer, (_, err) in zip(racers, results)), results
+    (first, _), (second, _) = results
+    (built,) = (cache / "native").glob("kernels-*.so")
+    assert first.strip() == second.strip() == str(built)
+    assert count.read_text().splitlines() == ["compile"]
+
+
+def test_an_unknown_cpu_shares_no_build(monkeypatch, tmp_path) -> None:
+    """Where /proc/cpuinfo cannot be read (or names no model and flags) the build goes to a folder of
+    this process's own, never the shared cache, where another CPU could load a -march=native build."""
+    monkeypatch.setenv("EVIDENTIAL_FUSION_CACHE", str(tmp_path))
+    compiler = build._compiler() or "cc"
+    monkeypatch.setattr(build, "_compiler_version", lambda _: "cc 1.0")
+    known = build._library_path(compiler)
+    assert known.parent == tmp_path / "native"
+
+    def unreadable() -> str:
+        raise PermissionError("/proc/cpuinfo")
+
+    for reader in (unreadable, lambda: "processor\t: 0\n"):
+        monkeypatch.setattr(build, "_read_cpuinfo", reader)
+        assert build._cpu_identity() is None
+        private = build._library_path(compiler)
+        assert private.parent == build.private_dir() and tmp_path not in private.parents
+        assert private.name != known.name and build.private_dir().is_dir()
+    assert build.private_dir() == build.private_dir()  # one folder per process
+
+
+@pytest.mark.skipif(not _compiler_works(), reason="no working C compiler here")
+def test_an_unknown_cpu_still_gets_the_kernels_from_its_own_build(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv("EVIDENTIAL_FUSION_CACHE", str(tmp_path))
+    monkeypatch.delenv(build.DISABLE_VARIABLE, raising=False)
+    monkeypatch.setattr(build, "_read_cpuinfo", lambda: "")
+    build.library.cache_clear()
+    try:
+        lib = build.library()
+        assert lib is not None, build.unavailable_reason()
+        assert Path(lib._name).parent == build.private_dir()
+        assert not list(tmp_path.rglob("*.so"))  # nothing in the shared cache
+    finally:
+        build.library.cache_clear()

@@ -3,7 +3,13 @@
 The library is built with the system C compiler (``$CC``, else ``cc`` or ``gcc``) for this CPU
 (``-march=native``) and cached under ``$EVIDENTIAL_FUSION_CACHE`` (default
 ``~/.cache/evidential_fusion``)/``native``, keyed by the source, the flags, the compiler and the CPU,
-so a changed kernel or another machine gets its own build. Each build records its sha256 beside it
+so a changed kernel or another machine gets its own build. Where the CPU cannot be identified
+(``/proc/cpuinfo`` unreadable or without the model and flags, e.g. outside Linux) nothing is shared:
+a ``-march=native`` build for one CPU must not be loaded on another from a shared cache, so each
+process builds into a folder of its own (a temporary one, removed at exit). Processes that start at
+once take a lock (``fcntl.flock`` on ``native/build.lock``) around check → compile → record, so only
+one of them compiles and the others load its build (where fcntl is missing, each may build; the
+atomic rename keeps that safe). Each build records its sha256 beside it
 (``kernels-KEY.so.sha256``); a cached library that does not match its record is rebuilt, not loaded.
 The first build takes about a second and
 prints nothing, so a command's own output (one line for a bad input) stays as it is. A build that cannot
@@ -14,6 +20,7 @@ compute the same functions (the official-parity tests run on both); :func:`unava
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import hashlib
 import os
@@ -22,11 +29,18 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 
 from evidential_fusion.cache import cache_dir as project_cache_dir
 from evidential_fusion.checkpoint import remove_stale_temporaries
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no build lock, each process may build (still atomic)
+    fcntl = None
 
 SOURCE = Path(__file__).with_name("kernels.c")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared")
@@ -47,14 +61,31 @@ def _compiler() -> str | None:
     return None
 
 
-def _cpu_identity() -> str:
-    """The CPU's model and feature flags (what -march=native compiles for)."""
+def _read_cpuinfo() -> str:
+    """The text of ``/proc/cpuinfo`` (OSError where there is none or it cannot be read)."""
+    return Path("/proc/cpuinfo").read_text()
+
+
+def _cpu_identity() -> str | None:
+    """The CPU's model and feature flags (what -march=native compiles for), or None where they cannot
+    be read (then no build is shared, see :func:`_library_path`)."""
     try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        lines = _read_cpuinfo().splitlines()
     except OSError:
-        return platform.processor() or platform.machine()
+        return None
     wanted = [line for line in lines if line.startswith(("model name", "flags", "Features"))]
-    return "\n".join(dict.fromkeys(wanted))  # the first CPU's lines (all cores repeat them)
+    return "\n".join(dict.fromkeys(wanted)) or None  # the first CPU's lines (all cores repeat them)
+
+
+@cache
+def private_dir() -> Path:
+    """A folder for this process alone (a new temporary one, removed at exit): where the CPU is
+    unknown, a build is not put where another machine's process could load it."""
+    folder = Path(tempfile.mkdtemp(prefix=f"evidential-fusion-native-{os.getpid()}-"))
+    owner = os.getpid()
+    # only the creating process removes it (a forked child exits through os._exit, but be sure)
+    atexit.register(lambda: os.getpid() == owner and shutil.rmtree(folder, ignore_errors=True))
+    return folder
 
 
 def _compiler_version(compiler: str) -> str:
@@ -63,12 +94,35 @@ def _compiler_version(compiler: str) -> str:
 
 
 def _library_path(compiler: str) -> Path:
+    """``kernels-KEY.so`` in the cache (KEY: source, flags, compiler, CPU), or in :func:`private_dir`
+    where the CPU cannot be identified."""
+    identity = _cpu_identity()
     key = hashlib.sha256()
     for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), _compiler_version(compiler).encode(),
-                 _cpu_identity().encode(), platform.machine().encode()):
+                 (identity or "unknown CPU").encode(), platform.machine().encode()):
         key.update(part)
         key.update(b"\0")
-    return cache_dir() / f"kernels-{key.hexdigest()[:16]}.so"
+    folder = cache_dir() if identity is not None else private_dir()
+    return folder / f"kernels-{key.hexdigest()[:16]}.so"
+
+
+LOCK_NAME = "build.lock"  # never removed: a process holding the lock of a deleted file would lock nothing
+
+
+@contextmanager
+def _build_lock(folder: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``folder/build.lock`` (waiting for a build in another process to
+    finish); without fcntl, no lock."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if fcntl is None:
+        yield
+        return
+    with open(folder / LOCK_NAME, "a") as stream:
+        fcntl.flock(stream.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(stream.fileno(), fcntl.LOCK_UN)
 
 
 _reason: str | None = None  # why the last call of library() found no library
@@ -176,7 +230,9 @@ def library() -> ctypes.CDLL | None:
     try:
         path = _library_path(compiler)
         if not is_intact(path):  # missing, cut short, changed, or built before checksums were recorded
-            _compile(compiler, path)
+            with _build_lock(path.parent):
+                if not is_intact(path):  # a process that held the lock before this one may have built it
+                    _compile(compiler, path)
         return _declare(ctypes.CDLL(str(path)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as error:
         _reason = f"the CPU kernels could not be built ({error}); the PyTorch kernels run"
