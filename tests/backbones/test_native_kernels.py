@@ -162,6 +162,7 @@ def test_native_row_attention_declines_what_it_does_not_cover() -> None:
 
 def test_a_failed_build_falls_back_silently_and_says_why_when_asked(tmp_path, monkeypatch, capsys) -> None:
     monkeypatch.setenv("EVIDENTIAL_FUSION_CACHE", str(tmp_path))
+    monkeypatch.delenv(build.DISABLE_VARIABLE, raising=False)  # EVIDENTIAL_FUSION_NATIVE=0 would answer first
     monkeypatch.setattr(build, "_compiler", lambda: "false")  # a "compiler" that always fails
     build.library.cache_clear()
     try:
