@@ -35,7 +35,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from .nig import NIG, broadcast_shape
+from .nig import NIG
+from .shapes import broadcast_shape
 
 
 def _as_weight(index: int, weight: float | Tensor, like: Tensor) -> Tensor:

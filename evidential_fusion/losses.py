@@ -14,7 +14,8 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from .nig import NIG, log_gamma_ratio
+from .nig import NIG
+from .special import log_gamma_ratio
 
 __all__ = ["EvidentialLoss", "evidence_regularizer", "log_gamma_ratio", "masked_reduce", "nig_nll"]
 

@@ -10,7 +10,7 @@ St(δ, β(1+γ)/(γα), 2α), evaluated in float64):
   fraction (× 100: percentage points). 0 for calibrated intervals at every level.
 * **Width** (sharpness) at p: the interval's length, 2·scale·t⁻¹_{2α}((1 + p)/2), in px, averaged
   over the scored pixels. :func:`interval_width` takes the Student-t quantile from scipy's ``stdtrit``
-  per pixel (:func:`~evidential_fusion.nig.standard_t_icdf`); :class:`IntervalCalibration`, which
+  per pixel (:func:`~evidential_fusion.special.standard_t_icdf`); :class:`IntervalCalibration`, which
   needs every bound of every level at every pixel, from a cached table in 1/ν interpolated per pixel
   (:mod:`evidential_fusion.metrics.t_quantile_table`, relative error below 1e-6).
 * **NLL**: mean −log p(y) of the Student-t predictive (nats).
@@ -36,7 +36,8 @@ from torch import Tensor
 from evidential_fusion.metrics.inputs import ArrayLike
 from evidential_fusion.metrics.t_quantile_table import tabulated_t_quantiles
 from evidential_fusion.metrics.uncertainty import NIGLike, _check_levels, _select
-from evidential_fusion.nig import NIG, standard_t_icdf
+from evidential_fusion.nig import NIG
+from evidential_fusion.special import standard_t_icdf
 
 DEFAULT_INTERVAL_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 

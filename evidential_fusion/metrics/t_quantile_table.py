@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from evidential_fusion.nig import standard_t_icdf
+from evidential_fusion.special import standard_t_icdf
 
 #: Knots of each table, uniform in s = 1/ν over [0, MAX_INVERSE_DOF].
 GRID_SIZE = 8192
@@ -52,7 +52,7 @@ def tabulated_t_quantiles(probabilities: Sequence[float], dof: Tensor) -> list[T
 
     Each distinct lower tail min(p, 1 − p) is evaluated once, the upper quantile being minus the
     lower one; p = 0 and p = 1 give −inf and +inf, p = ½ gives 0. Meant for statistics over many
-    pixels (mean interval widths); :func:`~evidential_fusion.nig.standard_t_icdf` is the exact one.
+    pixels (mean interval widths); :func:`~evidential_fusion.special.standard_t_icdf` is the exact one.
 
     Example:
         >>> import torch
