@@ -47,7 +47,7 @@ from evidential_fusion.engine.state import capture_rng_state, restore_rng_state
 from evidential_fusion_backbones.psmnet.train_head import photometric_augmentation
 
 from .objective import ELFNetLoss
-from .psm import GLOBAL, LOCAL, PSM_CONFIG, build_elfnet_psm
+from .psm import CLASSICAL, GLOBAL, LOCAL, PSM_CONFIG, build_elfnet_psm
 from .psm_fusion_stage import FusionStageRecipe, cache_fusion_scenes, fusion_stage_record, train_fusion_stage
 
 LOG_NAME = "log.jsonl"
@@ -428,11 +428,13 @@ def run_fusion_stage(output_dir: str | os.PathLike, model: EvidentialFusion, rec
     return record
 
 
-EVIDENCE_PREFIXES = (f"{LOCAL}.evidence_head.", *(f"{GLOBAL}.uncertainty_head_{i}." for i in (1, 2, 3)))
+EVIDENCE_PREFIXES = (f"{LOCAL}.evidence_head.", *(f"{GLOBAL}.uncertainty_head_{i}." for i in (1, 2, 3)),
+                     f"{CLASSICAL}.evidence_head.")
 
 
 def evidence_head_state(model: EvidentialFusion) -> dict[str, Tensor]:
-    """The weights of both branches' evidence heads (what the fusion stage trains)."""
+    """The weights of every branch's evidence head (what the fusion stage trains; a classical branch's
+    too, in a composition that has one)."""
     return {k: v for k, v in model.state_dict().items() if k.startswith(EVIDENCE_PREFIXES)}
 
 

@@ -77,9 +77,6 @@ def train(output_dir: str | Path, stage: ClassicalStageRecipe = STAGE,
     if path.is_file():
         state = read_fusion_stage(path)
         load_evidence_heads(model, state["heads"])
-        model.branch(CLASSICAL).evidence_head.load_state_dict(
-            {key.removeprefix(f"{CLASSICAL}.evidence_head."): value for key, value in state["heads"].items()
-             if key.startswith(f"{CLASSICAL}.evidence_head.")})
         log(f"reusing the stage in {path}")
         return model, state["record"]
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -90,9 +87,7 @@ def train(output_dir: str | Path, stage: ClassicalStageRecipe = STAGE,
     cache_seconds = time.time() - started
     record = fusion_stage_record(stage, train_fusion_stage(model, scenes, stage, log), cache_seconds)
     record["scenes"] = scenes_config.describe()
-    heads = evidence_head_state(model) | {f"{CLASSICAL}.evidence_head.{key}": value for key, value
-                                          in model.branch(CLASSICAL).evidence_head.state_dict().items()}
-    save_atomic({"heads": heads, "record": record}, path)
+    save_atomic({"heads": evidence_head_state(model), "record": record}, path)
     return model, record
 
 
