@@ -17,14 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
+from evidential_fusion.engine.provenance import git_commit, machine_description
 
 from .lite import LITE_CONFIG
 from .pretrained import DEFAULT_DIR, export_model, model_state_of_training_checkpoint
@@ -53,28 +51,6 @@ def read_log(path: str | os.PathLike) -> list[dict[str, Any]]:
     """The records of a ``log.jsonl``."""
     with open(path, encoding="utf-8") as handle:
         return [json.loads(line) for line in handle if line.strip()]
-
-
-def machine_description() -> dict[str, Any]:
-    """CPU model, core count, Python and PyTorch versions, threads."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            names = [line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")]
-        cpu = names[0] if names else cpu
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "torch": torch.__version__, "python": platform.python_version(), "system": platform.system()}
-
-
-def git_commit() -> str | None:
-    try:
-        found = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                               cwd=Path(__file__).resolve().parent)
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return found.stdout.strip() or None
 
 
 def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike = DEFAULT_DIR) -> Path:

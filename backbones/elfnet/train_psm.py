@@ -458,11 +458,11 @@ def export_run(run_dir: str | os.PathLike, destination: str | os.PathLike | None
     weights, the post-hoc calibration fitted on held-out synthetic scenes, the held-out report and how
     it was all made), its training log and MODEL_CARD.md. Run it with ``--model FILE``."""
     from evidential_fusion.engine.calibrate import fit_on_synthetic_scenes
+    from evidential_fusion.engine.provenance import git_commit, machine_description
     from evidential_fusion.model_file import load_model_file, write_model_file
     from evidential_fusion_backbones.psmnet.weights import WEIGHTS_SHA256
 
     from .psm_report import held_out_report
-    from .train_default import git_commit, machine_description
 
     run_dir = Path(run_dir)
     destination = run_dir / "export" if destination is None else Path(destination)

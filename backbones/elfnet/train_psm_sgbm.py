@@ -1,5 +1,5 @@
 """ELFNet-PSM with OpenCV SGBM as a third, classical branch, on photo-based scenes: a candidate for the
-default that is not shipped (benchmarks/README.md, "A classical third branch", has its held-out scores).
+default that is not shipped (benchmarks/HISTORY.md, "A classical third branch", has its held-out scores).
 
     python -m evidential_fusion_backbones.elfnet.train_psm_sgbm --output-dir RUN --export DEST   # make psm-sgbm-model
 
@@ -95,10 +95,10 @@ def export(output_dir: str | Path, destination: str | Path, log: Callable[[str],
     """The model file (float16 weights, the calibration fitted on photo scenes of the training photographs,
     the held-out report) and MODEL_CARD.md in ``destination``."""
     from evidential_fusion.engine.calibrate import fit_on_synthetic_scenes
+    from evidential_fusion.engine.provenance import git_commit, machine_description
     from evidential_fusion.model_file import load_model_file, write_model_file
 
     from .psm_report import PHOTO_CALIBRATION, PHOTO_HELD_OUT, held_out_report
-    from .train_default import git_commit, machine_description
 
     model, record = train(output_dir, log=log)
     metadata: dict[str, Any] = {
