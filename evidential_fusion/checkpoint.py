@@ -97,7 +97,7 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     remove_stale_temporaries(path.parent)
     handle, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.chmod(tmp_name, 0o666 & ~_current_umask())  # mkstemp's 0600 → the usual permissions
+        os.chmod(tmp_name, 0o666 & ~current_umask())  # mkstemp's 0600 → the usual permissions
         with os.fdopen(handle, "wb") as stream:
             torch.save(obj, stream)
             stream.flush()
@@ -109,8 +109,10 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     return path
 
 
-def _current_umask() -> int:
-    mask = os.umask(0)
+def current_umask() -> int:
+    """The process's file-creation mask, read without changing it (``os.umask`` only reads by setting):
+    atomic writes give their temporaries ``0o666 & ~mask``, what ``open()`` would, not mkstemp's 0600."""
+    mask = os.umask(0o022)  # meanwhile the common 022, not 0: a file another thread creates now is not world-writable
     os.umask(mask)
     return mask
 
