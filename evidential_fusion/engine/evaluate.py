@@ -75,14 +75,8 @@ from evidential_fusion.nig import NIG
 
 from .evaluation_layout import CORRELATION_VARIABLES, UNCERTAINTIES
 from .memory import check_inference_memory
-from .predict import (
-    ImagePreprocess,
-    Log,
-    imagenet_preprocess,
-    resolve_device,
-    small_input_note,
-    write_files_atomically,
-)
+from .output_files import write_files_atomically
+from .predict import ImagePreprocess, Log, imagenet_preprocess, resolve_device, small_input_note
 from .progress import ProgressDisplay
 
 

@@ -23,7 +23,8 @@ import numpy as np
 from evidential_fusion.data.optional import MissingOptionalDependencyError, import_optional
 
 from .evaluation_layout import CORRELATION_VARIABLES, UNCERTAINTIES
-from .predict import Log, encode_png, write_files_atomically
+from .output_files import encode_png, write_files_atomically
+from .predict import Log
 
 if TYPE_CHECKING:  # the evaluator imports this module when it writes plots
     from .evaluate import EvaluationResult

@@ -38,17 +38,16 @@ then renamed into place together, so an interruption never leaves a partial file
 
 Batches: pairs of the same size are stacked into batches of up to ``batch_size``. Images smaller than
 the model's ``min_input_size`` are padded (edge replication, right/bottom) and the outputs cropped back.
+
+This module runs the model; the input checks are :mod:`.prediction_inputs`, the outputs' names, legend
+and bytes :mod:`.prediction_outputs`, the atomic writes :mod:`.output_files` (their names are
+re-exported here).
 """
 
 from __future__ import annotations
 
-import errno
-import glob
-import io
-import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -61,36 +60,49 @@ from torch import Tensor, nn
 
 from evidential_fusion.calibration import FUSED as FUSED_OUTPUT
 from evidential_fusion.calibration import interval_maps
-from evidential_fusion.checkpoint import remove_stale_temporaries
 from evidential_fusion.compose import check_finite
 from evidential_fusion.data.errors import DataFormatError
-from evidential_fusion.data.image_io import image_header, read_rgb, reduction_for
-from evidential_fusion.data.kitti_png import KITTI_DISPARITY_SCALE, encode_kitti_disparity
+from evidential_fusion.data.image_io import read_rgb, reduction_for
 from evidential_fusion.data.normalize import normalize_images
-from evidential_fusion.data.pfm import encode_pfm
 from evidential_fusion.validation import pad_spatial
-from evidential_fusion.viz import ColourScale, disparity_scale, standard_deviation, uncertainty_scale
 
 from .memory import check_inference_memory
+from .output_files import (  # noqa: F401  (public names re-exported)
+    OutputWriteError,
+    encode_npy,
+    encode_png,
+    write_files_atomically,
+)
+from .prediction_inputs import (  # noqa: F401  (public names re-exported)
+    IMAGE_EXTENSIONS,
+    PredictionInputError,
+    StereoPairFiles,
+    check_output_dir,
+    check_pairs,
+    destination_problems,
+    find_pairs,
+    input_folders,
+    input_overwrite_problems,
+    match_pairs,
+    missing_input_problem,
+    one_line,
+)
+from .prediction_outputs import (  # noqa: F401  (public names re-exported)
+    UNCERTAINTY_KINDS,
+    PairPrediction,
+    confidence_mask,
+    encode_prediction,
+    output_names,
+    prediction_legend,
+    size_legend,
+)
 from .progress import ProgressDisplay
 
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
-UNCERTAINTY_KINDS = ("aleatoric", "epistemic", "variance")
 OUTPUT_SIZES = ("input", "processed")  # maps at the input images' size, or at the size the model ran at
 PROCESSED_OUTPUT_OPTION = "--output-size processed"  # what the memory guard suggests where only it fits
-_GLOB_CHARACTERS = set("*?[")
-_MAX_KITTI_DISPARITY = np.iinfo(np.uint16).max / KITTI_DISPARITY_SCALE
 
 ImagePreprocess = Callable[[np.ndarray], Tensor]
 Log = Callable[[str], None]
-
-
-class PredictionInputError(ValueError):
-    """Unusable prediction inputs; ``problems`` holds one self-contained line per bad input."""
-
-    def __init__(self, problems: Sequence[str]) -> None:
-        self.problems = list(problems)
-        super().__init__("\n".join(self.problems))
 
 
 # ----------------------------------------------------------------------------- preprocessing
@@ -121,484 +133,6 @@ def resolve_device(spec: str | torch.device | None) -> torch.device:
     if device.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
         raise ValueError(f"device {str(spec)!r} asked for, but MPS is not available here")
     return device
-
-
-# ----------------------------------------------------------------------------- finding pairs
-@dataclass(frozen=True)
-class StereoPairFiles:
-    """One stereo pair on disk; ``name`` prefixes its output files."""
-
-    name: str
-    left: Path
-    right: Path
-
-
-def _is_pattern(text: str) -> bool:
-    return any(c in _GLOB_CHARACTERS for c in text)
-
-
-def _image_files(folder: Path) -> dict[str, Path]:
-    return {p.name: p for p in sorted(folder.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS}
-
-
-def find_pairs(left: str | os.PathLike, right: str | os.PathLike) -> list[StereoPairFiles]:
-    """The stereo pairs that ``left``/``right`` name: two files, two folders or two glob patterns.
-
-    Raises:
-        PredictionInputError: nothing matches, the two sides disagree (kinds, counts, names), a file
-            is missing, or two pairs would write to the same output names.
-    """
-    pairs, problems = match_pairs(left, right)
-    if problems:
-        raise PredictionInputError(problems)
-    return pairs
-
-
-def match_pairs(left: str | os.PathLike, right: str | os.PathLike) -> tuple[list[StereoPairFiles], list[str]]:
-    """The pairs that can be formed and one line per problem (see :func:`find_pairs`); folder files
-    without a partner are problems, the other pairs are still returned so that they can be checked."""
-    left_text, right_text = str(left), str(right)
-    problems: list[str] = []
-    pairs: list[StereoPairFiles] = []
-    if _is_pattern(left_text) or _is_pattern(right_text):
-        lefts = sorted(Path(p) for p in glob.glob(left_text) if Path(p).is_file())
-        rights = sorted(Path(p) for p in glob.glob(right_text) if Path(p).is_file())
-        for side, pattern, found in (("left", left_text, lefts), ("right", right_text, rights)):
-            if not found:
-                problems.append(f"{side} pattern {pattern!r} matches no file")
-        if lefts and rights and len(lefts) != len(rights):
-            problems.append(f"left pattern matches {len(lefts)} files but right pattern matches {len(rights)}; "
-                            "pairs are formed in sorted order, so the counts must agree")
-        if not problems:
-            pairs = [StereoPairFiles(lp.stem, lp, rp) for lp, rp in zip(lefts, rights)]
-    else:
-        left_path, right_path = Path(left_text), Path(right_text)
-        if left_path.is_dir() != right_path.is_dir() and left_path.exists() and right_path.exists():
-            problems.append(f"left {left_text!r} and right {right_text!r} must both be files or both be folders")
-        elif left_path.is_dir() and right_path.is_dir():
-            lefts, rights = _image_files(left_path), _image_files(right_path)
-            if not lefts:
-                problems.append(f"left folder {left_text!r} holds no image file ({', '.join(IMAGE_EXTENSIONS)})")
-            problems += [f"left image {lefts[n]} has no right image of the same name in {right_text!r}"
-                         for n in lefts if n not in rights]
-            problems += [f"right image {rights[n]} has no left image of the same name in {left_text!r}"
-                         for n in rights if n not in lefts]
-            pairs = [StereoPairFiles(Path(n).stem, lefts[n], rights[n]) for n in lefts if n in rights]
-        else:
-            for side, path in (("left", left_path), ("right", right_path)):
-                if not path.exists():
-                    problems.append(missing_input_problem(side, path))
-            if not problems:
-                pairs = [StereoPairFiles(left_path.stem, left_path, right_path)]
-    seen: dict[str, StereoPairFiles] = {}
-    for pair in pairs:
-        if pair.name in seen:
-            problems.append(f"pairs {seen[pair.name].left} and {pair.left} would both write outputs named "
-                            f"{pair.name!r}; give the left images distinct names")
-        seen.setdefault(pair.name, pair)
-    return pairs, problems
-
-
-def missing_input_problem(side: str, path: Path) -> str:
-    """The line for an input image that does not resolve to a file: not found, or a symbolic-link loop.
-
-    Example:
-        >>> import tempfile
-        >>> with tempfile.TemporaryDirectory() as root:
-        ...     loop = Path(root, "loop.png")
-        ...     loop.symlink_to(loop.name)
-        ...     "symbolic-link loop" in missing_input_problem("left", loop)
-        True
-    """
-    try:
-        os.stat(path)
-    except OSError as err:
-        if err.errno == errno.ELOOP:
-            return (f"{side} image {path} is a symbolic-link loop (its links lead back to themselves); "
-                    "point the link at an image file")
-    return f"{side} image not found: {path}"
-
-
-# ----------------------------------------------------------------------------- validation
-def _one_line(error: BaseException) -> str:
-    return " ".join(str(error).split())
-
-
-def check_pairs(pairs: Sequence[StereoPairFiles]) -> dict[str, tuple[int, int]]:
-    """Read every image's header (no pixel decoding) and check that the two images of each pair have
-    one size and one colour mode.
-
-    Returns:
-        name → (H, W) of each pair.
-
-    Raises:
-        PredictionInputError: one line per unreadable image and per mismatched pair.
-    """
-    problems: list[str] = []
-    sizes: dict[str, tuple[int, int]] = {}
-    for pair in pairs:
-        headers = []
-        for path in (pair.left, pair.right):
-            try:
-                headers.append(image_header(path))
-            except (OSError, DataFormatError) as err:
-                problems.append(_one_line(err))
-        if len(headers) == 2:
-            (lh, lw, left_colour), (rh, rw, right_colour) = headers
-            if (lh, lw) != (rh, rw):
-                problems.append(f"pair {pair.name!r}: left {pair.left} is {lh}x{lw} (HxW) but right {pair.right} "
-                                f"is {rh}x{rw}; the images of a rectified pair must have the same size")
-            elif left_colour != right_colour:
-                grey, colour = (pair.left, pair.right) if right_colour else (pair.right, pair.left)
-                problems.append(f"pair {pair.name!r}: {grey} is greyscale but {colour} is colour; give both "
-                                "images in the same mode (convert both to grey or both to RGB)")
-            else:
-                sizes[pair.name] = (lh, lw)
-    if problems:
-        raise PredictionInputError(problems)
-    return sizes
-
-
-def check_output_dir(path: str | os.PathLike) -> Path:
-    """Check that ``path`` is a writable folder or can be created as one (it is not created here).
-
-    Raises:
-        PredictionInputError: ``path`` is empty, it or one of its parents is a file, or the folder is not
-            writable.
-    """
-    if not str(path).strip():  # Path("") is ".": an empty -o would write into the working folder unasked
-        raise PredictionInputError(["the output folder is empty (''); name one, e.g. -o out"])
-    path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise PredictionInputError([f"output folder {path} exists and is not a folder"])
-    existing = path
-    while not existing.exists():
-        if existing.parent == existing:
-            break
-        existing = existing.parent
-    if not existing.is_dir():
-        raise PredictionInputError([f"output folder {path} cannot be created: {existing} is a file, not a folder"])
-    try:
-        with tempfile.NamedTemporaryFile(dir=existing, prefix=".write-probe-", delete=True):
-            pass
-    except OSError as err:
-        raise PredictionInputError([f"output folder {path} is not writable ({err.strerror or err})"]) from None
-    return path
-
-
-# ----------------------------------------------------------------------------- encoding and writing
-def encode_png(image: np.ndarray) -> bytes:
-    """PNG bytes of a uint8 RGB (H, W, 3) picture or a uint8/uint16 (H, W) single-channel image."""
-    array = np.ascontiguousarray(image)
-    if array.ndim == 3:
-        array = cv2.cvtColor(array, cv2.COLOR_RGB2BGR)
-    ok, encoded = cv2.imencode(".png", array)
-    if not ok:
-        raise OSError(f"OpenCV could not encode a PNG of shape {array.shape} and dtype {array.dtype}")
-    return encoded.tobytes()
-
-
-def encode_npy(array: np.ndarray) -> bytes:
-    buffer = io.BytesIO()
-    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
-    return buffer.getvalue()
-
-
-def _current_umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def destination_problems(paths: Sequence[Path]) -> list[str]:
-    """One line per path that cannot receive a file: a folder of that name, or a parent that is a file."""
-    problems = []
-    for path in paths:
-        if path.is_dir():
-            problems.append(f"cannot write {path}: a folder of that name exists; move it or choose another "
-                            "output folder")
-            continue
-        parent = path.parent
-        while not parent.exists() and parent.parent != parent:
-            parent = parent.parent
-        if not parent.is_dir():
-            problems.append(f"cannot write {path}: {parent} is a file, not a folder")
-    return problems
-
-
-def _identity(path: Path) -> tuple[int, int] | Path:
-    """What makes two paths one file: device and inode where it exists (links, ``..``, hard links),
-    else the resolved path."""
-    try:
-        found = path.stat()
-    except OSError:
-        return path.resolve()
-    return found.st_dev, found.st_ino
-
-
-def input_folders(left: str | os.PathLike, right: str | os.PathLike, pairs: Sequence[StereoPairFiles]) -> list[Path]:
-    """The folders whose images are inputs: the two folders given, or those holding the files two
-    glob patterns matched (two named files name no folder of inputs)."""
-    left_text, right_text = str(left), str(right)
-    if _is_pattern(left_text) or _is_pattern(right_text):
-        return list(dict.fromkeys(path.parent for pair in pairs for path in (pair.left, pair.right)))
-    return [Path(text) for text in (left_text, right_text) if Path(text).is_dir()]
-
-
-def input_overwrite_problems(pairs: Sequence[StereoPairFiles], folders: Sequence[Path], output_dir: Path,
-                             targets: Sequence[Path]) -> list[str]:
-    """One line per way the outputs would destroy an input: the output folder is an input folder
-    (outputs would mix with the images and be read as inputs next time), or an output would replace
-    an input file (the same file by name, link or hard link).
-
-    Example:
-        >>> import tempfile
-        >>> with tempfile.TemporaryDirectory() as root:
-        ...     pair = StereoPairFiles("a", Path(root, "a.png"), Path(root, "b.png"))
-        ...     for path in (pair.left, pair.right):
-        ...         _ = path.write_bytes(b"image")
-        ...     problems = input_overwrite_problems([pair], [], Path(root), [Path(root, "b.png")])
-        >>> "would replace the input image" in problems[0]
-        True
-    """
-    problems = []
-    out = _identity(output_dir)
-    for folder in dict.fromkeys(folders):
-        if _identity(folder) == out:
-            problems.append(f"output folder {output_dir} is the input folder {folder}: the outputs would mix with "
-                            "the input images (and could replace them); choose another output folder")
-            return problems
-    inputs = {_identity(path): path for pair in pairs for path in (pair.left, pair.right)}
-    for target in targets:
-        replaced = inputs.get(_identity(target))
-        if replaced is not None:
-            problems.append(f"output {target} would replace the input image {replaced}; choose another output folder")
-    return problems
-
-
-class OutputWriteError(OSError):
-    """A write of an output file failed (disk full, quota, read-only, no permission): ``filename`` is
-    the destination, ``errno`` and ``strerror`` the system's reason; the temporaries are gone."""
-
-
-def write_files_atomically(files: Mapping[Path, bytes]) -> list[Path]:
-    """Write every ``path → content`` all or nothing: each destination is checked first, the folders are
-    created, every file goes to a temporary file beside its destination, then all are renamed into place.
-
-    Raises:
-        PredictionInputError: a destination is a folder or lies under a file; nothing was written.
-        OutputWriteError: a write failed (an OSError naming the destination); every temporary file is
-            removed and no destination was touched.
-    """
-    targets = [Path(p) for p in files]
-    problems = destination_problems(targets)
-    if problems:
-        raise PredictionInputError(problems)
-    for parent in dict.fromkeys(p.parent for p in targets):
-        parent.mkdir(parents=True, exist_ok=True)
-        remove_stale_temporaries(parent)  # what writes killed earlier left there
-    staged: list[tuple[str, Path]] = []
-    mode = 0o666 & ~_current_umask()  # what open() would give; mkstemp alone makes files private (0600)
-    path = targets[0] if targets else Path()
-    try:
-        for path, content in zip(targets, files.values()):
-            handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-            staged.append((temporary, path))
-            os.chmod(temporary, mode)
-            with os.fdopen(handle, "wb") as stream:
-                stream.write(content)
-                stream.flush()
-                os.fsync(stream.fileno())
-        for temporary, path in staged:
-            os.replace(temporary, path)
-    except BaseException as err:
-        for temporary, _ in staged:
-            Path(temporary).unlink(missing_ok=True)
-        if isinstance(err, OSError) and not isinstance(err, OutputWriteError) and err.errno is not None:
-            raise OutputWriteError(err.errno, err.strerror, str(path)) from err  # name the file, not its temporary
-        raise
-    return [path for _, path in staged]
-
-
-@dataclass(frozen=True)
-class PairPrediction:
-    """The fused prediction of one pair, float32 NumPy (H, W) each; ``keep`` is False where filtered."""
-
-    disparity: np.ndarray
-    aleatoric: np.ndarray
-    epistemic: np.ndarray
-    keep: np.ndarray
-    interval: tuple[np.ndarray, np.ndarray] | None = None  # (low, high) of the central predictive interval
-
-    @property
-    def variance(self) -> np.ndarray:
-        return self.aleatoric + self.epistemic
-
-
-def confidence_mask(aleatoric: np.ndarray, epistemic: np.ndarray, max_uncertainty: float | None,
-                    kind: str = "variance") -> np.ndarray:
-    """(H, W) bool: True where the chosen uncertainty is ≤ ``max_uncertainty`` (all True if None)."""
-    if kind not in UNCERTAINTY_KINDS:
-        raise ValueError(f"uncertainty kind must be one of {UNCERTAINTY_KINDS}, got {kind!r}")
-    if max_uncertainty is None:
-        return np.ones(aleatoric.shape, dtype=bool)
-    value = {"aleatoric": aleatoric, "epistemic": epistemic, "variance": aleatoric + epistemic}[kind]
-    return np.isfinite(value) & (value <= max_uncertainty)
-
-
-def output_names(name: str, interval: float | None = None) -> dict[str, str]:
-    """Output kind → file name for the pair ``name`` (with ``interval``, e.g. 0.9, its bounds too)."""
-    bounds = {} if interval is None else {
-        f"interval_{side}_{kind}": f"{name}_interval{100 * interval:g}_{side}.{kind}"
-        for side in ("low", "high") for kind in ("pfm", "npy")}
-    return bounds | {
-        "disparity_pfm": f"{name}_disp.pfm",
-        "disparity_png16": f"{name}_disp.png",
-        "disparity_color": f"{name}_disp_color.png",
-        "aleatoric_pfm": f"{name}_aleatoric.pfm",
-        "aleatoric_npy": f"{name}_aleatoric.npy",
-        "aleatoric_color": f"{name}_aleatoric_color.png",
-        "epistemic_pfm": f"{name}_epistemic.pfm",
-        "epistemic_npy": f"{name}_epistemic.npy",
-        "epistemic_color": f"{name}_epistemic_color.png",
-        "legend": f"{name}_legend.json",
-    }
-
-
-_PFM = "PFM 'Pf' (one channel), float32 little-endian, (H, W); rows stored bottom first as PFM requires"
-_NPY = "NumPy .npy, float32, (H, W), top row first"
-
-
-def _colour_png(scale: ColourScale, invalid: str | None = None) -> dict[str, object]:
-    """The legend entry of an 8-bit RGB colour picture drawn on ``scale``."""
-    entry: dict[str, object] = {**scale.as_dict(), "encoding": "8-bit RGB PNG; value v has the colour of code "
-                                "round(255 * (v - vmin) / (vmax - vmin)), clipped to 0..255, in the colour map"}
-    if invalid is not None:
-        entry |= {"invalid": invalid, "invalid_rgb": [0, 0, 0]}
-    return entry
-
-
-def size_legend(shape: tuple[int, int], input_size: tuple[int, int] | None = None,
-                scale: float = 1.0) -> dict[str, object]:
-    """The legend's ``size`` entry: the (h, w) ``shape`` of the maps, the input's (H, W) (default: the
-    maps'), the scale the model ran at, and the factors from a map's pixels to the input's.
-
-    Example:
-        >>> size = size_legend((100, 150), (20000, 30000), 0.005)
-        >>> size["maps_at"], size["x_to_input"], size["y_to_input"]
-        ('processed', 200.0, 200.0)
-        >>> size_legend((24, 40))["maps_at"]
-        'input'
-    """
-    height, width = int(shape[0]), int(shape[1])
-    input_h, input_w = (height, width) if input_size is None else (int(input_size[0]), int(input_size[1]))
-    return {"maps_at": "input" if (height, width) == (input_h, input_w) else "processed",
-            "height": height, "width": width, "input_height": input_h, "input_width": input_w,
-            "scale": float(scale), "x_to_input": input_w / width, "y_to_input": input_h / height}
-
-
-def _size_note(size: Mapping[str, object]) -> str:
-    """The legend's note on the maps' resolution and units (see :func:`size_legend`)."""
-    if size["maps_at"] == "input":
-        return "all maps at the input images' resolution; disparities and bounds in px, variances in px^2"
-    return (f"all maps at the processed resolution {size['height']}x{size['width']} (the input's "
-            f"{size['input_height']}x{size['input_width']} at scale {size['scale']:g}, the size the model ran at); "
-            "disparities and bounds in px of that resolution (times size.x_to_input for px of the input), "
-            "variances in its px^2 (times size.x_to_input squared); map pixel (i, j) covers the input's rows "
-            "i*y_to_input to (i+1)*y_to_input and columns j*x_to_input to (j+1)*x_to_input")
-
-
-def prediction_legend(name: str, shape: tuple[int, int], disparity: ColourScale,
-                      uncertainties: Mapping[str, ColourScale], max_uncertainty: float | None = None,
-                      uncertainty_kind: str = "variance", filtered: int = 0,
-                      interval: float | None = None, input_size: tuple[int, int] | None = None,
-                      scale: float = 1.0) -> dict[str, object]:
-    """The ``NAME_legend.json`` content of one pair: per output file its quantity, unit, encoding and
-    invalid marker, the colour scales (``disparity``, and ``uncertainties`` = kind → scale of the
-    standard deviation) that its pictures were drawn on, and the maps' (h, w) ``shape`` beside the
-    input's ``input_size`` (H, W; default the maps') and the ``scale`` (:func:`size_legend`).
-
-    Example:
-        >>> from evidential_fusion.viz import ColourScale
-        >>> std = ColourScale(0.0, 2.0, "inferno", "px", "aleatoric standard deviation")
-        >>> legend = prediction_legend("im0", (2, 3), ColourScale(0.0, 30.0, "magma", "px", "disparity"),
-        ...                            {"aleatoric": std, "epistemic": std})
-        >>> legend["files"]["im0_disp.png"]["scale"], legend["files"]["im0_aleatoric_color.png"]["vmax"]
-        (256.0, 2.0)
-    """
-    names = output_names(name, interval)
-    invalid = "NaN where filtered by the confidence filter or not finite"
-    files: dict[str, dict[str, object]] = {
-        names["disparity_pfm"]: {"quantity": "fused disparity", "unit": "px", "encoding": _PFM, "invalid": invalid},
-        names["disparity_png16"]: {
-            "quantity": "fused disparity", "unit": "px", "scale": KITTI_DISPARITY_SCALE,
-            "encoding": f"16-bit grey PNG (KITTI): value = round({KITTI_DISPARITY_SCALE:g} * d), "
-                        f"d = value / {KITTI_DISPARITY_SCALE:g}; d clipped to 0..{_MAX_KITTI_DISPARITY:.3f} px, a kept "
-                        "d below 1/256 px stored as 1",
-            "invalid": "value 0 (filtered or not finite)"},
-        names["disparity_color"]: _colour_png(disparity, "filtered or not finite") | {"quantity": "fused disparity"},
-    }
-    variances = {"aleatoric": "beta / (alpha - 1)", "epistemic": "beta / (gamma * (alpha - 1))"}
-    for kind, formula in variances.items():
-        quantity = f"{kind} variance {formula} of the fused NIG (not filtered)"
-        files[names[f"{kind}_pfm"]] = {"quantity": quantity, "unit": "px^2", "encoding": _PFM}
-        files[names[f"{kind}_npy"]] = {"quantity": quantity, "unit": "px^2", "encoding": _NPY}
-        entry = _colour_png(uncertainties[kind])
-        entry["quantity"] = f"{kind} standard deviation sqrt({formula}) (not filtered)"
-        files[names[f"{kind}_color"]] = entry
-    if interval is not None:
-        for side in ("low", "high"):
-            quantity = (f"{'lower' if side == 'low' else 'upper'} bound of the central {interval:g} predictive "
-                        "interval of the fused disparity (recalibrated when the model carries a calibration; not "
-                        "filtered)")
-            files[names[f"interval_{side}_pfm"]] = {"quantity": quantity, "unit": "px", "encoding": _PFM}
-            files[names[f"interval_{side}_npy"]] = {"quantity": quantity, "unit": "px", "encoding": _NPY}
-    confidence = None if max_uncertainty is None else {
-        "uncertainty": uncertainty_kind, "max_variance": float(max_uncertainty), "unit": "px^2",
-        "filtered_pixels": int(filtered)}
-    size = size_legend(shape, input_size, scale)
-    return {"pair": name, "height": int(shape[0]), "width": int(shape[1]), "note": _size_note(size),
-            "size": size, "confidence_filter": confidence, "files": files}
-
-
-def encode_prediction(prediction: PairPrediction, name: str, max_disparity: float | None = None,
-                      interval: float | None = None, max_uncertainty: float | None = None,
-                      uncertainty_kind: str = "variance", input_size: tuple[int, int] | None = None,
-                      scale: float = 1.0) -> dict[str, bytes]:
-    """File name → bytes of every output of one pair (see the module docstring), the legend
-    ``NAME_legend.json`` included (``max_uncertainty``/``uncertainty_kind``: the filter it states;
-    ``input_size``/``scale``: the input's (H, W) and the scale, for maps at the processed size)."""
-    disparity = prediction.disparity.astype(np.float32)
-    keep = prediction.keep & np.isfinite(disparity)
-    filtered = np.where(keep, disparity, np.float32(np.nan)).astype(np.float32)
-    clipped = np.clip(np.where(keep, disparity, 0.0), 0.0, _MAX_KITTI_DISPARITY)
-    names = output_names(name)
-    # the top is each map's largest kept value unless given, exactly (no rounding), as before the legend
-    disparity_colours = disparity_scale(disparity, keep, max_disparity, round_up=False)
-    contents = {
-        names["disparity_pfm"]: encode_pfm(filtered),
-        names["disparity_png16"]: encode_png(encode_kitti_disparity(clipped, keep)),
-        names["disparity_color"]: encode_png(disparity_colours.colorize(disparity, keep)),
-    }
-    scales = {}
-    for kind in ("aleatoric", "epistemic"):
-        values = getattr(prediction, kind).astype(np.float32)
-        contents[names[f"{kind}_pfm"]] = encode_pfm(values)
-        contents[names[f"{kind}_npy"]] = encode_npy(values)
-        std = standard_deviation(values)
-        scales[kind] = uncertainty_scale(std, quantity=f"{kind} standard deviation")
-        contents[names[f"{kind}_color"]] = encode_png(scales[kind].colorize(std))
-    if interval is not None and prediction.interval is not None:
-        bounds = output_names(name, interval)
-        for side, values in zip(("low", "high"), prediction.interval):
-            values = values.astype(np.float32)
-            contents[bounds[f"interval_{side}_pfm"]] = encode_pfm(values)
-            contents[bounds[f"interval_{side}_npy"]] = encode_npy(values)
-    legend = prediction_legend(name, disparity.shape, disparity_colours, scales, max_uncertainty, uncertainty_kind,
-                               int((~keep).sum()), interval if prediction.interval is not None else None,
-                               input_size, scale)
-    contents[names["legend"]] = (json.dumps(legend, indent=2, allow_nan=False) + "\n").encode()
-    return contents
 
 
 # ----------------------------------------------------------------------------- running the model
@@ -783,7 +317,7 @@ def _undecodable(pairs: Sequence[StereoPairFiles], sizes: Mapping[str, tuple[int
         try:
             read_rgb(path, factor)
         except (OSError, DataFormatError) as err:
-            problems.append(_one_line(err))
+            problems.append(one_line(err))
     return problems
 
 

@@ -16,7 +16,8 @@ from ..data.optional import MissingOptionalDependencyError
 from ..data.resize import CropSizeError
 from ..engine.evaluate import NoGroundTruthError
 from ..engine.memory import MemoryBudgetError
-from ..engine.predict import OutputWriteError, PredictionInputError
+from ..engine.output_files import OutputWriteError
+from ..engine.prediction_inputs import PredictionInputError
 from ..registry import BackboneRegistryError
 from ..validation import StereoInputError
 from . import calibrate, demo, evaluate, models_command, predict, train

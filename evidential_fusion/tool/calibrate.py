@@ -17,7 +17,7 @@ from ..engine.calibrate import (
     fit_on_synthetic_scenes,
     scenes_from_arguments,
 )
-from ..engine.predict import check_output_dir, destination_problems
+from ..engine.prediction_inputs import check_output_dir, destination_problems
 from ..model_file import model_file_destination_problem, save_model
 from . import models
 from .arguments import UsageError, add_model_options, describe_options

@@ -27,15 +27,9 @@ from ..engine.evaluate import (
     predictions_from_output,
 )
 from ..engine.memory import check_inference_memory
-from ..engine.predict import (
-    check_output_dir,
-    destination_problems,
-    encode_png,
-    imagenet_preprocess,
-    resolve_device,
-    small_input_note,
-    write_files_atomically,
-)
+from ..engine.output_files import encode_png, write_files_atomically
+from ..engine.predict import imagenet_preprocess, resolve_device, small_input_note
+from ..engine.prediction_inputs import check_output_dir, destination_problems
 from . import models
 from .arguments import UsageError, add_model_options, parse_size, positive_float
 from .evaluate import MAX_DISPARITY, SGBM_LABEL

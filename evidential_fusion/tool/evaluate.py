@@ -7,7 +7,8 @@ from typing import Any
 
 from ..baselines import sgbm_disparity
 from ..engine.evaluate import EvaluationConfig, evaluate
-from ..engine.predict import check_output_dir, imagenet_preprocess, resolve_device
+from ..engine.predict import imagenet_preprocess, resolve_device
+from ..engine.prediction_inputs import check_output_dir
 from . import models
 from .arguments import UsageError, add_dataset_options, add_model_options, parse_size, positive_float, positive_int
 from .datasets import PreparedDataset, dataset_name, open_dataset

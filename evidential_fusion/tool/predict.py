@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ..engine.predict import OUTPUT_SIZES, UNCERTAINTY_KINDS, imagenet_preprocess, predict_files
+from ..engine.predict import OUTPUT_SIZES, imagenet_preprocess, predict_files
+from ..engine.prediction_outputs import UNCERTAINTY_KINDS
 from . import models
 from .arguments import add_model_options, non_empty_path, positive_float, positive_int
 from .models import ToolProfile

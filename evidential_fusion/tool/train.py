@@ -13,7 +13,8 @@ import torch
 from torch import nn
 
 from ..compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing
-from ..engine.predict import check_output_dir, resolve_device
+from ..engine.predict import resolve_device
+from ..engine.prediction_inputs import check_output_dir
 from ..engine.trainer import TrainingDivergedError, remove_run
 from . import models
 from .arguments import UsageError, add_dataset_options, add_model_options, non_negative_int, positive_int

@@ -18,7 +18,7 @@ from evidential_fusion.baselines import fill_invalid_rows, sgbm_disparity
 from evidential_fusion.compose import set_gradient_checkpointing
 from evidential_fusion.data import load_sample, read_pfm, write_rgb
 from evidential_fusion.data.resize import centre_crop, rescale_sample
-from evidential_fusion.engine.predict import output_names
+from evidential_fusion.engine.prediction_outputs import output_names
 from evidential_fusion.tool import models as tool_models
 from evidential_fusion_backbones.elfnet import cli
 from evidential_fusion_backbones.elfnet.lite import build_elfnet_lite

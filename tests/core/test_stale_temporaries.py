@@ -10,7 +10,7 @@ import time
 import torch
 
 from evidential_fusion.checkpoint import STALE_TEMPORARY_AGE_S, save_atomic
-from evidential_fusion.engine.predict import write_files_atomically
+from evidential_fusion.engine.output_files import write_files_atomically
 
 
 def _age(path, seconds: float) -> None:
