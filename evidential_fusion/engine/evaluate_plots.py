@@ -1,4 +1,4 @@
-"""Plots of an :class:`~.evaluate.EvaluationResult`: sparsification curves, the correlation heat map of
+"""Plots of an :class:`~.evaluation_report.EvaluationResult`: sparsification curves, the correlation heat map of
 (EPE, aleatoric, epistemic) like Figure 3c/d of Lou et al. 2023, and the reliability diagram of the
 central predictive intervals (nominal vs observed coverage, before and after calibration).
 
@@ -15,7 +15,7 @@ import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -25,9 +25,6 @@ from evidential_fusion.data.optional import MissingOptionalDependencyError, impo
 from .evaluation_layout import CORRELATION_VARIABLES, UNCERTAINTIES
 from .output_files import encode_png, write_files_atomically
 from .predict import Log
-
-if TYPE_CHECKING:  # the evaluator imports this module when it writes plots
-    from .evaluate import EvaluationResult
 
 PLOT_BACKENDS = ("auto", "matplotlib", "opencv")
 
@@ -52,7 +49,18 @@ def _plot_backend(backend: str, log: Log | None) -> str:
     return "matplotlib"
 
 
-def write_plots(result: EvaluationResult, output_dir: str | os.PathLike, backend: str = "auto",
+class PlottedResult(Protocol):
+    """What :func:`write_plots` reads of an :class:`~.evaluation_report.EvaluationResult`, which writes
+    its plots with it (so this module names no report type and imports nothing of the evaluator)."""
+
+    dataset: str
+    outputs: list[str]
+    labels: dict[str, str]
+    summary: dict[str, dict[str, Any]]
+    correlations: dict[str, dict[str, Any]]
+
+
+def write_plots(result: PlottedResult, output_dir: str | os.PathLike, backend: str = "auto",
                 log: Log | None = print) -> dict[str, Path]:
     """Sparsification curves (one PNG per uncertainty, every output with its oracle) and one
     correlation heat map per output with uncertainty; returns kind → path."""

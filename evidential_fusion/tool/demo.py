@@ -19,13 +19,13 @@ from ..compose import EvidentialFusion
 from ..data.resize import centre_crop, rescale_sample
 from ..data.sample import StereoSample
 from ..engine.evaluate import (
-    TABLE_COLUMNS,
     EvaluationConfig,
     Evaluator,
     Prediction,
     partial_fusion_predictions,
     predictions_from_output,
 )
+from ..engine.evaluation_report import TABLE_COLUMNS
 from ..engine.memory import check_inference_memory
 from ..engine.output_files import encode_png, write_files_atomically
 from ..engine.predict import imagenet_preprocess, resolve_device, small_input_note
