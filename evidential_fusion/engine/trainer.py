@@ -45,10 +45,12 @@ import torch
 from torch import Tensor, nn
 from torch.utils.data import Dataset
 
+# the module itself, so that its functions can be replaced (a test replaces barrier); named in full, as
+# `from . import distributed` would take it from this package, whose __init__ imports this module
+import evidential_fusion.engine.distributed as dist_utils
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.compose import NonFiniteOutputError
 
-from . import distributed as dist_utils
 from .config import TrainConfig
 from .logging import JsonlLog, TensorBoardLog, truncate_jsonl
 from .optim import build_optimizer, build_scheduler, clip_gradients, group_learning_rates

@@ -9,6 +9,15 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+# the command modules (each has add_command and run), named in full: `from . import` would take them
+# from this package, whose __init__ imports this module
+import evidential_fusion.tool.calibrate as calibrate
+import evidential_fusion.tool.demo as demo
+import evidential_fusion.tool.evaluate as evaluate
+import evidential_fusion.tool.models_command as models_command
+import evidential_fusion.tool.predict as predict
+import evidential_fusion.tool.train as train
+
 from ..checkpoint import CheckpointError
 from ..compose import BranchOutputError, NonFiniteOutputError
 from ..data.errors import DataFormatError
@@ -20,7 +29,6 @@ from ..engine.output_files import OutputWriteError
 from ..engine.prediction_inputs import PredictionInputError
 from ..registry import BackboneRegistryError
 from ..validation import StereoInputError
-from . import calibrate, demo, evaluate, models_command, predict, train
 from .arguments import OneLineArgumentParser, UsageError
 from .models import Command, ToolProfile, trusting_builder
 
