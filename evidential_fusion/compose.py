@@ -175,6 +175,10 @@ class EvidentialFusion(nn.Module):
         (torch.Size([2, 16, 24]), torch.Size([2, 16, 24]))
     """
 
+    #: The name of its one branch when it is the one-branch fusion of a single network
+    #: (:func:`as_composition`), so that saving and loading it wrap that network again; else ``None``.
+    model_branch: str | None = None
+
     def __init__(self, branches: Mapping[str, BranchSpec], fusion: MoNIG | None = None,
                  check_outputs: bool = True, *, calibration: OutputCalibration | None = None,
                  shared: Mapping[str, nn.Module] | None = None) -> None:
@@ -252,6 +256,51 @@ def _crop_output(output: BranchOutput, padded: tuple[int, int], size: tuple[int,
         return crop_spatial(value, size) if _has_size(value, padded) else value
 
     return BranchOutput(crop(output.nig), {key: crop(value) for key, value in output.extras.items()})
+
+
+def branch_name(model: nn.Module) -> str:
+    """The name a single network gets as the branch of a one-branch fusion (its outputs' label): its
+    zoo name, or its builder's function name (``my_pkg.nets:build_stereo`` → ``stereo``), else ``net``.
+
+    Example:
+        >>> model = nn.Identity()
+        >>> model.model_name = "my_pkg.nets:build_stereo"
+        >>> branch_name(model), branch_name(nn.Identity())
+        ('stereo', 'net')
+    """
+    name = getattr(model, "model_name", None) or "net"
+    if ":" in name:
+        name = name.partition(":")[2].removeprefix("build_")
+    return name if is_branch_name(name) else "net"
+
+
+def as_composition(model: nn.Module, name: str | None = None, *,
+                   calibration: OutputCalibration | None = None) -> EvidentialFusion:
+    """``model`` itself when it is a composition; a single branch runs as the one-branch fusion
+    ``EvidentialFusion({name: model})`` (``name``: default :func:`branch_name`), with ``calibration``.
+
+    The wrapper records what rebuilds it: the branch's ``model_name``, ``model_tag`` and
+    ``model_config`` (what :func:`~evidential_fusion.zoo.create_model` set) and ``model_branch``, the
+    name the branch has in it; a model file or training checkpoint of the wrapper stores them, so that
+    loading it builds the branch and wraps it again under that name.
+
+    Example:
+        >>> branch = nn.Identity()
+        >>> branch.model_name, branch.model_config = "my_pkg:build_tiny", {"width": 2}
+        >>> model = as_composition(branch)
+        >>> model.branch_names, model.model_name, model.model_config, model.model_branch
+        (('tiny',), 'my_pkg:build_tiny', {'width': 2}, 'tiny')
+    """
+    if isinstance(model, EvidentialFusion):
+        return model
+    name = name or branch_name(model)
+    wrapper = EvidentialFusion({name: model}, calibration=calibration)
+    wrapper.model_branch = name
+    if getattr(model, "model_name", None) is not None:
+        wrapper.model_name = model.model_name
+        wrapper.model_tag = getattr(model, "model_tag", None)
+        wrapper.model_config = dict(getattr(model, "model_config", {}))
+    return wrapper
 
 
 CHECKPOINTING_CHOICES = ("default", "all", "none")

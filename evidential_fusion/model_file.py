@@ -4,7 +4,12 @@ A model file is a ``torch.save`` of plain data, read back with ``weights_only=Tr
 
     {"format": "evidential_fusion.model", "version": 1,
      "model": name in the zoo or "package.module:function", "config": its keyword configuration,
+     "as_branch": None, or the branch name when the weights are those of the model's one-branch fusion,
      "state_dict": {key: tensor}, "metadata": {...}}
+
+A training checkpoint of :mod:`evidential_fusion.engine` records the same ``model``, ``config`` and
+``as_branch`` (its ``model_spec`` entry), so :func:`load_model_file` and :func:`resolve_model` rebuild
+the model it trained from it too, with the same trust rule.
 
 :func:`save_model` writes one atomically (floating tensors in ``dtype``, float16 by default: half the
 size, and the rounding is the file's, the same for everyone who loads it); :func:`load_model_file`
@@ -46,15 +51,19 @@ from .checkpoint import (
     load_safely,
     save_atomic,
 )
+from .compose import as_composition
 from .weights_file import (  # noqa: F401  (public names re-exported)
     MODEL_FILE_FORMAT,
     MODEL_FILE_VERSION,
     check_model_file_payload,
+    check_model_spec,
     float_state,
     is_castable_weight,
     is_model_file_payload,
+    is_training_state_payload,
     load_state_into,
     load_weights_file,
+    model_spec_of,
 )
 from .zoo import ModelZooError, build_from_config, build_from_spec, is_callable_spec, is_trusted_spec
 
@@ -79,14 +88,17 @@ def save_model(model: nn.Module, path: str | os.PathLike, *, name: str | None = 
     if name is None:
         raise ValueError("save_model needs the zoo name of the model: build it with create_model or pass name=")
     config = dict(getattr(model, "model_config", {}) if config is None else config)
-    return write_model_file(path, name, config, model.state_dict(), metadata, dtype)
+    return write_model_file(path, name, config, model.state_dict(), metadata, dtype,
+                            as_branch=getattr(model, "model_branch", None))
 
 
 def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, Any], state: Mapping[str, Tensor],
-                     metadata: Mapping[str, Any] | None = None, dtype: torch.dtype = torch.float16) -> Path:
+                     metadata: Mapping[str, Any] | None = None, dtype: torch.dtype = torch.float16, *,
+                     as_branch: str | None = None) -> Path:
     """Write a model file from its parts (atomically): the zoo ``name`` (or ``package.module:function``)
     and keyword ``config`` that rebuild the model, its ``state`` dict (floating weights in ``dtype``) and
-    JSON ``metadata``. An existing file at ``path`` is replaced only when it is a model file.
+    JSON ``metadata``; ``as_branch``: ``state`` is that of the model's one-branch fusion, the model
+    being the branch of that name. An existing file at ``path`` is replaced only when it is a model file.
 
     Raises:
         CheckpointError: ``path`` is a folder, or a file that is not a model file (nothing written).
@@ -99,6 +111,8 @@ def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, An
     payload = {"format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": name,
                "config": _json_safe(dict(config), "configuration"), "state_dict": stored,
                "metadata": _json_safe(dict(metadata or {}), "metadata")}
+    if as_branch is not None:
+        payload["as_branch"] = as_branch
     return save_atomic(payload, path)
 
 
@@ -145,10 +159,12 @@ class UntrustedBuilderError(CheckpointError):
     """A model file names an import path the user has not trusted; nothing of it was imported."""
 
 
-def check_builder_trusted(spec: str, path: str | os.PathLike, trust_builder: str | None = None) -> None:
+def check_builder_trusted(spec: str, path: str | os.PathLike, trust_builder: str | None = None, *,
+                          what: str = "model file") -> None:
     """Refuse, before anything is imported, a model file whose ``model`` entry is an import path other
     than an installed entry point, unless ``trust_builder`` is that same ``package.module:function``
-    (the user naming the code to run, as ``weights_only`` refuses code in the tensors).
+    (the user naming the code to run, as ``weights_only`` refuses code in the tensors). ``what``: the
+    kind of file, in the message (a model file, a training checkpoint).
 
     Raises:
         UntrustedBuilderError: one line saying how to load the file deliberately.
@@ -166,7 +182,7 @@ def check_builder_trusted(spec: str, path: str | os.PathLike, trust_builder: str
         raise ValueError(f"trust_builder must be package.module:function, got {trust_builder!r}")
     if is_trusted_spec(spec) or spec == trust_builder:
         return
-    where = f"model file {str(path)!r} names the builder {spec!r}"
+    where = f"{what} {str(path)!r} names the builder {spec!r}"
     if trust_builder is not None:
         raise UntrustedBuilderError(f"{where}, not the trusted {trust_builder!r}; nothing was imported. Trust the "
                                     f"builder this file names (--trust-builder {spec}) only if you know that code")
@@ -178,13 +194,17 @@ def check_builder_trusted(spec: str, path: str | os.PathLike, trust_builder: str
 
 def load_model_file(path: str | os.PathLike, payload: Any = None, *,
                     trust_builder: str | None = None) -> tuple[nn.Module, dict[str, Any]]:
-    """Rebuild the model a model file describes (eval mode, float32). Returns (model, metadata).
+    """Rebuild the model a model file, or a training checkpoint of the engine, describes (eval mode,
+    float32). Returns (model, metadata); a training checkpoint's metadata is its step and epoch.
 
     ``payload``: the file's content when the caller has read it already (files are read once).
     ``trust_builder``: the ``package.module:function`` the file names, when that is not a zoo name or
     an installed entry point: the caller's statement that this code may run (see
     :func:`check_builder_trusted`). The file's configuration must fit the builder's signature."""
-    payload = check_model_file_payload(load_safely(path) if payload is None else payload, path)
+    payload = load_safely(path) if payload is None else payload
+    if is_training_state_payload(payload):
+        return _model_from_training_state(payload, path, trust_builder)
+    payload = check_model_file_payload(payload, path)
     return model_from_payload(payload, path, trust_builder), dict(payload.get("metadata", {}))
 
 
@@ -193,20 +213,49 @@ def model_from_payload(payload: Mapping[str, Any], path: str | os.PathLike,
     """The model of a checked model-file payload (see :func:`check_model_file_payload`), eval mode:
     its builder checked as trusted before any import, its configuration against the builder's
     signature before the builder runs."""
-    check_builder_trusted(payload["model"], path, trust_builder)
+    spec = {"model": payload["model"], "config": payload["config"], "as_branch": payload.get("as_branch")}
+    return _rebuilt(spec, payload["state_dict"], path, "model file", trust_builder)
+
+
+def _rebuilt(spec: Mapping[str, Any], state: Mapping[str, Tensor], path: str | os.PathLike, what: str,
+             trust_builder: str | None) -> nn.Module:
+    """The model ``spec`` (see :func:`~evidential_fusion.weights_file.model_spec_of`) records, built
+    once its builder is trusted, wrapped as its one-branch fusion when ``as_branch`` says so, with
+    ``state`` loaded strictly (eval mode)."""
+    check_builder_trusted(spec["model"], path, trust_builder, what=what)
     try:
-        model = build_from_config(payload["model"], payload["config"])
+        model = build_from_config(spec["model"], spec["config"])
     except ModelZooError as err:
-        raise CheckpointError(f"model file {str(path)!r}: {err}") from None
-    load_state_into(model, payload["state_dict"], f"model file {path}")
+        raise CheckpointError(f"{what} {str(path)!r}: {err}") from None
+    if spec.get("as_branch") is not None:
+        model = as_composition(model, spec["as_branch"])
+    load_state_into(model, state, f"{what} {path}")
     return model.eval()
+
+
+def _model_from_training_state(payload: Any, path: str | os.PathLike,
+                               trust_builder: str | None) -> tuple[nn.Module, dict[str, Any]]:
+    """The model a training checkpoint trained, rebuilt from its ``model_spec`` with its weights."""
+    from .engine.state import check_training_state
+
+    payload = check_training_state(payload, path)
+    spec = payload.get("model_spec")
+    if spec is None:
+        raise CheckpointError(f"training checkpoint {str(path)!r} records no model to rebuild (the model it trained "
+                              "had no zoo name or builder); give the model as well: --model NAME --checkpoint "
+                              f"{path}")
+    spec = check_model_spec(spec, f"training checkpoint {str(path)!r}")
+    model = _rebuilt(spec, payload["model"], path, "training checkpoint", trust_builder)
+    progress = payload["progress"]
+    return model, {"training_step": progress["step"], "training_epoch": progress["epoch"]}
 
 
 def resolve_model(spec: str, *, trust_builder: str | None = None, **config: Any) -> nn.Module:
     """The model a command-line ``--model`` names: ``NAME`` or ``NAME.TAG`` of the zoo (a tag loads
-    its weights), a model file (this module's format), or ``package.module:function``
-    (typed by the user, so trusted). A model file naming any other import path than an installed entry
-    point loads only when ``trust_builder`` names that same builder.
+    its weights), a model file (this module's format) or a training checkpoint of ``train`` (the model
+    it records, with the trained weights), or ``package.module:function`` (typed by the user, so
+    trusted). A file naming any other import path than an installed entry point loads only when
+    ``trust_builder`` names that same builder.
 
     Raises:
         ModelZooError: an unknown name or tag, a file that is not a model file, an import that fails.
@@ -214,8 +263,9 @@ def resolve_model(spec: str, *, trust_builder: str | None = None, **config: Any)
     """
     if Path(spec).is_file():
         payload = load_safely(spec)
-        if not is_model_file_payload(payload):
-            raise ModelZooError(f"{spec} is not a model file of evidential-fusion; pass --model NAME and the file "
-                                "as --checkpoint (a model's own checkpoint formats), or save one with save_model")
+        if not (is_model_file_payload(payload) or is_training_state_payload(payload)):
+            raise ModelZooError(f"{spec} is not a model file or training checkpoint of evidential-fusion; pass "
+                                "--model NAME and the file as --checkpoint (a model's own checkpoint formats), or "
+                                "save one with save_model")
         return load_model_file(spec, payload, trust_builder=trust_builder)[0]
     return build_from_spec(spec, **config)

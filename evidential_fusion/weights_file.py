@@ -6,6 +6,7 @@ nothing itself.
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping
 from typing import Any
@@ -17,11 +18,23 @@ from .checkpoint import CheckpointError, check_state_dict, extract_state_dict, l
 
 MODEL_FILE_FORMAT = "evidential_fusion.model"
 MODEL_FILE_VERSION = 1
+#: The format of a training checkpoint (:mod:`evidential_fusion.engine.state` writes and checks them).
+TRAINING_STATE_FORMAT = "evidential_fusion.training_state"
 
 
 def is_model_file_payload(payload: Any) -> bool:
     """Whether a loaded payload is a model file of this format (any version)."""
     return isinstance(payload, Mapping) and _equals(payload.get("format"), MODEL_FILE_FORMAT)
+
+
+def is_training_state_payload(payload: Any) -> bool:
+    """Whether a loaded payload is a training checkpoint of the engine (any version).
+
+    Example:
+        >>> is_training_state_payload({"format": TRAINING_STATE_FORMAT}), is_training_state_payload({"w": 0})
+        (True, False)
+    """
+    return isinstance(payload, Mapping) and _equals(payload.get("format"), TRAINING_STATE_FORMAT)
 
 
 def _equals(value: Any, expected: str | int) -> bool:
@@ -44,11 +57,61 @@ def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str,
     if not all(isinstance(key, str) for key in payload["config"]):
         raise CheckpointError(f"model file {str(path)!r} has a 'config' whose keys are not all names; the file is "
                               "corrupt or not of this format")
+    check_model_spec({"model": payload["model"], "config": payload["config"], "as_branch": payload.get("as_branch")},
+                     f"model file {str(path)!r}")
     if not isinstance(payload.get("metadata", {}), Mapping):
         raise CheckpointError(f"model file {str(path)!r} has a 'metadata' entry that is not a dict; the file is "
                               "corrupt or not of this format")
     check_state_dict(payload["state_dict"], f"model file {str(path)!r}")
     return dict(payload)
+
+
+def model_spec_of(model: nn.Module) -> dict[str, Any] | None:
+    """What rebuilds ``model``, as the model file and the training checkpoint record it:
+    ``{"model": zoo name or "package.module:function", "config": keyword configuration,
+    "as_branch": the branch name when the weights are those of its one-branch fusion, else None}``,
+    from the attributes :func:`~evidential_fusion.zoo.create_model` and
+    :func:`~evidential_fusion.compose.as_composition` set. ``None`` for a model without a name, or
+    whose configuration is not JSON data (numbers, strings, lists, dicts): nothing could rebuild it.
+
+    Example:
+        >>> from torch import nn
+        >>> model = nn.Linear(2, 1)
+        >>> model.model_name, model.model_config = "torch.nn:Linear", {"in_features": 2, "out_features": 1}
+        >>> model_spec_of(model)
+        {'model': 'torch.nn:Linear', 'config': {'in_features': 2, 'out_features': 1}, 'as_branch': None}
+        >>> model_spec_of(nn.Linear(2, 1)) is None
+        True
+    """
+    name = getattr(model, "model_name", None)
+    if not isinstance(name, str):
+        return None
+    try:
+        config = json.loads(json.dumps(dict(getattr(model, "model_config", None) or {})))
+    except (TypeError, ValueError):
+        return None
+    return {"model": name, "config": config, "as_branch": getattr(model, "model_branch", None)}
+
+
+def check_model_spec(spec: Any, what: str) -> dict[str, Any]:
+    """``spec`` (a file's record of :func:`model_spec_of`) if it has that form, else one
+    :class:`CheckpointError` saying that ``what`` (the file, in words) is corrupt.
+
+    Example:
+        >>> check_model_spec({"model": "mynet", "config": {}, "as_branch": "mynet"}, "f.pt")["as_branch"]
+        'mynet'
+        >>> check_model_spec({"model": "mynet", "config": [], "as_branch": None}, "f.pt")
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.checkpoint.CheckpointError: f.pt has a model record ... not of this format
+    """
+    if not (isinstance(spec, Mapping) and isinstance(spec.get("model"), str) and isinstance(spec.get("config"), dict)
+            and all(isinstance(key, str) for key in spec["config"])
+            and (spec.get("as_branch") is None or (isinstance(spec["as_branch"], str)
+                                                   and spec["as_branch"].isidentifier()))):
+        raise CheckpointError(f"{what} has a model record that is not a name, a configuration of names and an "
+                              "optional branch name; the file is corrupt or not of this format")
+    return {"model": spec["model"], "config": dict(spec["config"]), "as_branch": spec.get("as_branch")}
 
 
 def _shown(value: Any) -> str:

@@ -13,6 +13,10 @@ A training checkpoint is a dict of tensors and plain values only, so it loads wi
     rng            one entry per process: Python, NumPy, PyTorch CPU (and CUDA) RNG states as tensors
     world_size     number of processes that wrote it
     config         TrainConfig.to_dict() of the run
+    model_spec     what rebuilds the model, as a model file records it: {"model": zoo name or
+                   "package.module:function", "config": its keyword configuration, "as_branch": the
+                   branch name of a one-branch fusion or None} (model_spec_of); None when the model has
+                   no name. With it the checkpoint is a model too: ``--model run/checkpoints/step_N.pt``.
 
 Files are written with :func:`evidential_fusion.checkpoint.save_atomic` (temporary file + rename), so
 an interrupted save leaves the previous checkpoint intact.
@@ -39,8 +43,9 @@ from evidential_fusion.checkpoint import (
     load_safely,
     save_atomic,
 )
+from evidential_fusion.weights_file import TRAINING_STATE_FORMAT, check_model_spec, model_spec_of
 
-STATE_FORMAT = "evidential_fusion.training_state"
+STATE_FORMAT = TRAINING_STATE_FORMAT
 STATE_VERSION = 1
 _REQUIRED = ("model", "optimizer", "scheduler", "progress", "rng")
 #: What an optimiser's or scheduler's ``load_state_dict`` raises on a state of another shape or type.
@@ -133,6 +138,7 @@ def build_training_state(
         "rng": list(rng_states),
         "world_size": len(rng_states),
         "config": config or {},
+        "model_spec": model_spec_of(model),
     }
 
 
@@ -198,6 +204,11 @@ def _structure_problem(payload: dict[str, Any]) -> str | None:
         return "its rng entry is not a list of RNG states (Python, NumPy, PyTorch)"
     if not isinstance(payload.get("config", {}), dict):
         return "its config entry is not a dict"
+    if payload.get("model_spec") is not None:
+        try:
+            check_model_spec(payload["model_spec"], "it")
+        except CheckpointError:
+            return "its model_spec entry is not a model name, a configuration and an optional branch name"
     return None
 
 

@@ -24,7 +24,8 @@ from typing import Any
 from torch import nn
 
 from ..calibration import set_calibration_enabled
-from ..compose import EvidentialFusion, is_branch_name
+from ..compose import EvidentialFusion
+from ..compose import as_composition as one_branch_composition
 from ..engine.predict import Log
 from ..model_file import resolve_model
 from ..zoo import (
@@ -154,28 +155,9 @@ def _model_from_spec(spec: str, checkpoint: str | None, trust: str | None) -> nn
 
 
 def as_composition(model: nn.Module) -> EvidentialFusion:
-    """``model`` itself when it is a composition; a single branch runs as a one-branch fusion, named
-    after its zoo name or its builder (``my_pkg.nets:build_stereo`` → ``stereo``), else ``net``."""
-    if isinstance(model, EvidentialFusion):
-        return model
-    return EvidentialFusion({branch_name(model): model},
-                            calibration=getattr(model, "composition_calibration", None))
-
-
-def branch_name(model: nn.Module) -> str:
-    """The name a single network gets as the branch of a one-branch fusion (its outputs' label).
-
-    Example:
-        >>> from torch import nn
-        >>> model = nn.Identity()
-        >>> model.model_name = "my_pkg.nets:build_stereo"
-        >>> branch_name(model), branch_name(nn.Identity())
-        ('stereo', 'net')
-    """
-    name = getattr(model, "model_name", None) or "net"
-    if is_callable_spec(name):
-        name = name.partition(":")[2].removeprefix("build_")
-    return name if is_branch_name(name) else "net"
+    """``model`` itself when it is a composition, else its one-branch fusion (see
+    :func:`evidential_fusion.compose.as_composition`) with the calibration a weight set gave it."""
+    return one_branch_composition(model, calibration=getattr(model, "composition_calibration", None))
 
 
 def output_labels(model: nn.Module, **extra: str) -> dict[str, str]:

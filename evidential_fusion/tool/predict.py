@@ -10,7 +10,8 @@ from . import models
 from .arguments import add_model_options, non_empty_path, positive_float, positive_int
 from .models import ToolProfile
 
-MODEL_HELP = "the model: a zoo name (NAME or NAME.TAG, see list_models), a model file, or package.module:function"
+MODEL_HELP = ("the model: a zoo name (NAME or NAME.TAG, see list_models), a model file, a training checkpoint of "
+              "`train` (run/checkpoints/step_N.pt), or package.module:function")
 
 
 def add_command(commands: Any, profile: ToolProfile) -> None:
