@@ -40,7 +40,7 @@ def signed_errors(model: torch.nn.Module, samples: Iterable[StereoSample]) -> tu
     pooled, per_pair = [], []
     for sample in samples:
         left, right = imagenet_preprocess(sample.left[None]), imagenet_preprocess(sample.right[None])
-        prediction = model(left, right).nig.delta[0].double().numpy()
+        prediction = model(left, right).fused.delta[0].double().numpy()
         scored = sample.valid & (sample.disparity > 0)
         error = prediction[scored] - sample.disparity[scored]
         pooled.append(error)

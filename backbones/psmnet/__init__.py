@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from evidential_fusion.compose import EvidentialFusion
+from evidential_fusion.compose import EvidentialFusion, as_composition
 from evidential_fusion.registry import register_backbone
 
 from .checkpoint import (
@@ -50,7 +50,23 @@ def build_psmnet(
         **config: :class:`EvidentialPSMNet` arguments (``max_disp``, ``head_channels``, ``min_evidence``,
             ``freeze_psmnet``).
     """
-    branch = EvidentialPSMNet(**config)
+    return load_psmnet_weights(EvidentialPSMNet(**config), pretrained, head, cache_dir, download)
+
+
+def load_psmnet_weights(branch: EvidentialPSMNet, pretrained: bool | PathLike = True,
+                        head: bool | PathLike | None = None, cache_dir: PathLike | None = None,
+                        download: bool = True) -> EvidentialPSMNet:
+    """Load into ``branch`` the weights :func:`build_psmnet` loads for the same arguments (the one place
+    they are loaded: the backbone and the zoo's ``psmnet.kitti2015`` both call it); returns ``branch``.
+
+    Example:
+        >>> import torch
+        >>> branch = EvidentialPSMNet(max_disp=16)
+        >>> before = {k: v.clone() for k, v in branch.state_dict().items()}
+        >>> again = load_psmnet_weights(branch, pretrained=False, head=False)
+        >>> again is branch and all(torch.equal(before[k], v) for k, v in branch.state_dict().items())
+        True
+    """
     if pretrained is True:
         load_official_weights(branch.psmnet, fetch_kitti2015_weights(cache_dir, download=download))
     elif pretrained:
@@ -75,11 +91,10 @@ def psmnet_composition(pretrained: bool | PathLike = True, head: bool | PathLike
         >>> model.branch_names, model.calibration is None
         (('psmnet',), True)
     """
-    model = EvidentialFusion({PSMNET_OUTPUT: build_psmnet(pretrained=pretrained, head=head, **kwargs)})
     head_file = BUNDLED_HEAD_PATH if (head is True or (head is None and pretrained is True)) else head
-    if calibrated and head_file not in (None, False):
-        model.calibration = load_head_calibration(head_file)[0]
-    return model.eval()
+    calibration = load_head_calibration(head_file)[0] if calibrated and head_file not in (None, False) else None
+    branch = build_psmnet(pretrained=pretrained, head=head, **kwargs)
+    return as_composition(branch, PSMNET_OUTPUT, calibration=calibration).eval()
 
 
 __all__ = [
@@ -91,6 +106,7 @@ __all__ = [
     "load_evidence_head",
     "load_head_calibration",
     "load_official_weights",
+    "load_psmnet_weights",
     "psmnet_composition",
     "soft_argmin_disparity",
 ]

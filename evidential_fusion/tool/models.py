@@ -24,8 +24,7 @@ from typing import Any
 from torch import nn
 
 from ..calibration import set_calibration_enabled
-from ..compose import EvidentialFusion
-from ..compose import as_composition as one_branch_composition
+from ..compose import EvidentialFusion, as_composition
 from ..engine.predict import Log
 from ..model_file import resolve_model
 from ..zoo import (
@@ -152,12 +151,6 @@ def _model_from_spec(spec: str, checkpoint: str | None, trust: str | None) -> nn
 
         return load_weights_file(resolve_model(spec), checkpoint)
     return create_model(spec, checkpoint_path=checkpoint)  # a tag's configuration applies, its weights do not
-
-
-def as_composition(model: nn.Module) -> EvidentialFusion:
-    """``model`` itself when it is a composition, else its one-branch fusion (see
-    :func:`evidential_fusion.compose.as_composition`) with the calibration a weight set gave it."""
-    return one_branch_composition(model, calibration=getattr(model, "composition_calibration", None))
 
 
 def output_labels(model: nn.Module, **extra: str) -> dict[str, str]:

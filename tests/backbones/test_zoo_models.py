@@ -43,11 +43,32 @@ def test_the_lite_model_by_name_is_its_shipped_file_and_reproduces_its_demo_exac
         assert runs[0].result.summary[name]["pooled"] == runs[1].result.summary[name]["pooled"], name
 
 
-def test_reference_weights_and_psmnet_by_name():
+def test_reference_weights_by_name():
     _same_state(create_model("elfnet.reference_seed0"), build_elfnet(reference_seed=0))
-    from evidential_fusion_backbones.psmnet import build_psmnet
 
-    _same_state(create_model("psmnet.kitti2015"), build_psmnet(pretrained=True))
+
+def test_psmnet_by_name_is_the_pretrained_backbone_with_its_head_files_calibration(tmp_path):
+    """One psmnet (issue 25 item 2): the zoo's weight set is the backbone's pretrained branch as a one-branch
+    composition, its calibration the composition's declared one, and it survives a model file."""
+    from evidential_fusion import EvidentialFusion, create_backbone
+    from evidential_fusion.model_file import load_model_file, save_model
+    from evidential_fusion_backbones.psmnet import load_head_calibration, psmnet_composition
+
+    by_name = create_model("psmnet.kitti2015")
+    assert isinstance(by_name, EvidentialFusion) and by_name.branch_names == ("psmnet",)
+    _same_state(by_name.psmnet, create_backbone("psmnet", pretrained=True))
+    _same_state(by_name, psmnet_composition())
+    assert by_name.calibration is not None and "calibration.fused.knots" in by_name.state_dict()
+    _same_state(by_name.calibration, load_head_calibration()[0])
+    assert not [key for key in vars(by_name.psmnet) if "calibration" in key]  # nothing hidden beside the branch
+    torch.manual_seed(0)
+    fresh = create_model("psmnet", max_disp=32)
+    torch.manual_seed(0)
+    _same_state(fresh, create_backbone("psmnet", max_disp=32))  # one builder for both names
+
+    again, _ = load_model_file(save_model(by_name, tmp_path / "psmnet.pt", dtype=torch.float32))
+    assert again.branch_names == ("psmnet",) and again.calibration is not None
+    _same_state(again, by_name)
 
 
 def test_the_models_command_lists_every_weight_set_with_source_and_licence(capsys):
