@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from torch import Tensor, nn
@@ -144,16 +144,29 @@ def load_state_into(model: nn.Module, state: Mapping[str, Tensor], what: str) ->
     load_matching_state_dict(model, float_state(state), what=what)
 
 
-def load_weights_file(model: nn.Module, path: str | os.PathLike, *, branch: str | None = None) -> nn.Module:
+def load_weights_file(model: nn.Module, path: str | os.PathLike, *, branch: str | None = None,
+                      checkpoint_filter: Callable[[dict[str, Tensor], nn.Module], dict[str, Tensor]] | None = None
+                      ) -> nn.Module:
     """Load a model file's weights, or a plain state dict (``{"state_dict": ...}``, a training
     checkpoint's ``"model"`` or the tensors themselves, ``module.`` prefixes removed), into ``model``
     strictly. ``branch``: ``model`` is that branch of a one-branch composition too, so a state whose
-    every key starts with ``branch.`` (what training it as such writes) loads with that prefix removed."""
+    every key starts with ``branch.`` (what training it as such writes) loads with that prefix removed.
+    ``checkpoint_filter(state, model) -> state``: maps a plain state dict of a foreign layout (an
+    official release's) onto ``model``'s keys first; it may raise :class:`CheckpointError` saying why
+    the state is not of this model, which is reported with the file's name."""
     payload = load_safely(path)
     if is_model_file_payload(payload):
         state = check_model_file_payload(payload, path)["state_dict"]
+    elif is_training_state_payload(payload):
+        state = check_state_dict(payload.get("model"), f"training checkpoint {str(path)!r}")
     else:
-        state = {key.removeprefix("module."): value for key, value in extract_state_dict(payload).items()}
+        state = extract_state_dict(payload)
+        if checkpoint_filter is not None:
+            try:
+                state = checkpoint_filter(dict(state), model)
+            except CheckpointError as err:
+                raise CheckpointError(f"checkpoint {str(path)!r}: {err}") from None
+        state = {key.removeprefix("module."): value for key, value in state.items()}
     if branch is not None:
         state = _without_branch_prefix(state, model, f"{branch}.")
     load_state_into(model, state, f"checkpoint {path}")

@@ -38,7 +38,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from torch import nn
+from torch import Tensor, nn
 
 from .registry import create_backbone, get_backbone_builder, installed_builder_specs, list_backbones
 
@@ -46,6 +46,8 @@ MODEL_ENTRY_POINT_GROUP = "evidential_fusion.models"
 WEIGHT_KINDS = ("file", "download", "generated", "path")
 
 Builder = Callable[..., nn.Module]
+#: ``filter(state, model) -> state``: a foreign checkpoint layout's state dict mapped onto ``model``'s keys.
+CheckpointFilter = Callable[[dict[str, Tensor], nn.Module], dict[str, Tensor]]
 
 
 class ModelZooError(KeyError):
@@ -102,7 +104,7 @@ class ModelEntry:
     description: str = ""
     weights: dict[str, WeightSet] = field(default_factory=dict)
     default_tag: str | None = None
-    load_file: Callable[[nn.Module, str], Any] | None = None
+    checkpoint_filter: CheckpointFilter | None = None
 
 
 _models: dict[str, ModelEntry] = {}
@@ -110,11 +112,26 @@ _default_model: list[str] = []  # at most one name: what the tool runs without -
 
 
 def register_model(name: str | None = None, builder: Builder | None = None, *, description: str = "",
-                   load_file: Callable[[nn.Module, str], Any] | None = None, force: bool = False) -> Any:
+                   checkpoint_filter: CheckpointFilter | None = None, force: bool = False) -> Any:
     """Register ``builder(**config) -> nn.Module`` under ``name`` (as a decorator or a call); without a
-    name the function's name minus ``build_`` is used. ``load_file(model, path)`` loads a checkpoint
-    file into a built model (default: :func:`evidential_fusion.model_file.load_weights_file`). A name
-    registered twice is an error unless ``force=True``."""
+    name the function's name minus ``build_`` is used. ``checkpoint_filter(state, model) -> state``
+    maps the state dict of a foreign checkpoint layout (e.g. an official release's) onto the built
+    model's keys, like timm's ``checkpoint_filter_fn``: ``create_model(name, checkpoint_path=...)``
+    applies it to a plain state dict before the strict load (model files and training checkpoints are
+    in the model's own layout already). A name registered twice is an error unless ``force=True``.
+
+    Example:
+        >>> import torch
+        >>> renamed = lambda state, model: {key.replace("w", "weight"): v for key, v in state.items()}
+        >>> _ = register_model("doc_renamed", lambda: torch.nn.Linear(2, 1, bias=False), checkpoint_filter=renamed)
+        >>> import tempfile, os
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     torch.save({"w": torch.ones(1, 2)}, os.path.join(folder, "foreign.pt"))
+        ...     model = create_model("doc_renamed", checkpoint_path=os.path.join(folder, "foreign.pt"))
+        >>> model.weight.tolist()
+        [[1.0, 1.0]]
+        >>> unregister_model("doc_renamed")
+    """
     def add(fn: Builder) -> Builder:
         key = name or fn.__name__.removeprefix("build_")
         if not key or "." in key:
@@ -123,7 +140,7 @@ def register_model(name: str | None = None, builder: Builder | None = None, *, d
             raise ModelZooError(f"a model named {key!r} is already registered; pick another name or pass force=True")
         previous = _models.get(key)
         _models[key] = ModelEntry(key, fn, description, dict(previous.weights) if previous else {},
-                                  previous.default_tag if previous else None, load_file)
+                                  previous.default_tag if previous else None, checkpoint_filter)
         return fn
 
     return add(builder) if builder is not None else add
@@ -143,7 +160,8 @@ def register_weights(model: str, weights: WeightSet, default: bool = False) -> W
         ...                      licence="MIT", trained_on="nothing", load=lambda m: torch.nn.init.zeros_(m.weight)))
         >>> _ = torch.manual_seed(0); by_name = create_model("doc_branch", width=3)
         >>> _ = torch.manual_seed(0); as_backbone = create_backbone("doc_branch", width=3)
-        >>> torch.equal(by_name.weight, as_backbone.weight), float(create_model("doc_branch.zeros").weight.detach().sum())
+        >>> zeros = create_model("doc_branch.zeros")
+        >>> torch.equal(by_name.weight, as_backbone.weight), float(zeros.weight.detach().sum())
         (True, 0.0)
         >>> unregister_model("doc_branch"); unregister_backbone("doc_branch")
     """
@@ -211,8 +229,9 @@ def create_model(name: str, pretrained: bool | None = None, checkpoint_path: str
     Args:
         name: ``"name"`` or ``"name.tag"``; a tag implies ``pretrained=True`` with that weight set.
         pretrained: load the default weight set (``None``: only when a tag is given).
-        checkpoint_path: instead, a file to load with the model's ``load_file`` (registered with it;
-            by default a model file of :mod:`evidential_fusion.model_file` or a plain state dict).
+        checkpoint_path: instead, a file of weights for it: a model file of
+            :mod:`evidential_fusion.model_file`, a training checkpoint, or a plain state dict (in a
+            foreign layout mapped by the model's registered ``checkpoint_filter``).
         **config: keyword configuration of the builder, over the weight set's own configuration.
 
     The model gets ``model_name``, ``model_tag`` and ``model_config`` attributes (what
@@ -254,12 +273,9 @@ def _create_model(name: str, pretrained: bool | None, checkpoint_path: str | Non
         loaded = chosen.load(model)
         model = loaded if isinstance(loaded, nn.Module) else model  # a file may carry more than the weights
     if checkpoint_path is not None:
-        if entry.load_file is not None:
-            entry.load_file(model, str(checkpoint_path))
-        else:
-            from .weights_file import load_weights_file
+        from .weights_file import load_weights_file
 
-            load_weights_file(model, checkpoint_path, branch=base)  # as a backbone's, above
+        load_weights_file(model, checkpoint_path, branch=base, checkpoint_filter=entry.checkpoint_filter)
     return _remember(model, base, chosen.tag if chosen else None, merged)
 
 

@@ -51,6 +51,38 @@ def official_state_to_model(state: Mapping[str, Tensor], model: nn.Module) -> di
     return _rename_weight_norm(strip_prefix(state, "module."), model.state_dict())
 
 
+def checkpoint_filter_fn(state: Mapping[str, Tensor], model: nn.Module) -> dict[str, Tensor]:
+    """An official ELFNet state dict mapped onto ``model``'s keys (``module.`` prefixes removed, weight-norm
+    keys of either API renamed): the filter ``create_model("elfnet", checkpoint_path=...)`` applies to
+    an official ``.tar``/``.pth`` (registered with the zoo's ``elfnet``), like timm's ``checkpoint_filter_fn``.
+
+    Raises:
+        CheckpointError: it shares fewer than half of ``model``'s keys, so it is no ELFNet checkpoint.
+
+    Example:
+        >>> import torch
+        >>> model = torch.nn.Sequential(torch.nn.Linear(2, 1))
+        >>> sorted(checkpoint_filter_fn({"module.0.weight": torch.ones(1, 2), "module.0.bias": torch.ones(1)}, model))
+        ['0.bias', '0.weight']
+    """
+    return _official_state(state, model, "it")
+
+
+def _official_state(state: Mapping[str, Tensor], model: nn.Module, what: str) -> dict[str, Tensor]:
+    """:func:`checkpoint_filter_fn` with ``what`` (the file, in words) in its error."""
+    mapped = official_state_to_model(state, model)
+    expected = model.state_dict()
+    report = compare_keys(mapped, expected)
+    if report.matched < _MIN_SHARED_FRACTION * len(expected):
+        sample = ", ".join(list(mapped)[:4])
+        raise CheckpointError(
+            f"{what} is not a checkpoint of this model ({type(model).__name__}): only {report.matched} of "
+            f"{len(expected)} keys match (its keys look like: {sample}). Check that it is an ELFNet "
+            "checkpoint for this configuration"
+        )
+    return mapped
+
+
 def load_official_checkpoint(
     model: nn.Module, source: str | os.PathLike | Mapping[str, Tensor], name: str | os.PathLike | None = None
 ) -> KeyReport:
@@ -65,17 +97,7 @@ def load_official_checkpoint(
         name = source
     what = f"checkpoint {str(name)!r}" if name is not None else "state dict"
     payload = load_safely(source) if isinstance(source, str | os.PathLike) else source
-    state = official_state_to_model(extract_state_dict(payload), model)
-    expected = model.state_dict()
-    report = compare_keys(state, expected)
-    if report.matched < _MIN_SHARED_FRACTION * len(expected):
-        sample = ", ".join(list(state)[:4])
-        raise CheckpointError(
-            f"{what} is not a checkpoint of this model ({type(model).__name__}): only {report.matched} of "
-            f"{len(expected)} keys match (its keys look like: {sample}). Check that it is an ELFNet "
-            "checkpoint for this configuration"
-        )
-    return load_matching_state_dict(model, state, what)
+    return load_matching_state_dict(model, _official_state(extract_state_dict(payload), model, what), what)
 
 
 def official_state_dict(model: nn.Module, weight_norm: str = "old") -> dict[str, Tensor]:

@@ -8,9 +8,10 @@
 
 What differs from ``evidential-fusion``: the default model is the shipped ELFNet-PSM
 (``elfnet_psm.photo``, the zoo's default too); ``train`` trains the official ELFNet by default and
-takes ``--model lite`` for ``elfnet_lite.psmnet_trunk``; a ``--checkpoint`` given without ``--model`` is any file ELFNet
-loads (an official ``.tar``/``.pth``, a model file, a checkpoint of ``elfnet train``), in whichever
-configuration it fits; ``calibrate`` re-fits an ELFNet model file in place of its own calibration.
+takes ``--model lite`` for ``elfnet_lite.psmnet_trunk``; a ``--checkpoint`` given without ``--model`` may be
+an official ``.tar``/``.pth`` (loaded into the official configuration), besides a model file or a
+checkpoint of ``train`` (which record their model); ``calibrate`` re-fits an ELFNet model file in place of
+its own calibration.
 """
 
 from __future__ import annotations
@@ -27,9 +28,12 @@ DEFAULT_MODEL = "elfnet_psm.photo"
 
 
 def _load_checkpoint(path: str) -> Any:
-    from .pretrained import load_any
+    """A ``--checkpoint`` alone that is not a model file or training checkpoint (the tool loads those
+    itself): an official ELFNet ``.tar``/``.pth`` or a plain state dict, in the official configuration
+    (the zoo's ``elfnet`` and its checkpoint filter)."""
+    from evidential_fusion.zoo import create_model
 
-    return load_any(path)
+    return create_model("elfnet", checkpoint_path=path)
 
 
 def _add_calibrate(commands: Any) -> None:

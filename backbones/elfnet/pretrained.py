@@ -5,8 +5,7 @@ An ELFNet model file is a model file of the core (:mod:`evidential_fusion.model_
 branch configuration ``{"pcwnet": {...}, "sttr": {...}}``; floating weights are stored in float16. A
 model with a post-hoc calibration (``model.calibration``, :mod:`evidential_fusion.calibration`) keeps
 its ``calibration.*`` tensors at their own precision (float64), and loading attaches it again, so the
-commands apply it (``metadata["calibration"]`` records how it was fitted). Files of the format this
-project wrote before (``evidential_fusion.elfnet_model``) are still read.
+commands apply it (``metadata["calibration"]`` records how it was fitted).
 
 :func:`export_model` writes one from a model or a state dict, :func:`load_model` builds the ELFNet it
 describes and loads it in float32. :data:`DEFAULT_MODEL` is the ELFNet-lite trained by this project
@@ -24,19 +23,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from evidential_fusion.checkpoint import CheckpointError, compare_keys, load_safely
+from evidential_fusion.checkpoint import CheckpointError, load_safely
 from evidential_fusion.compose import EvidentialFusion
 from evidential_fusion.model_file import (
-    MODEL_FILE_FORMAT,
-    MODEL_FILE_VERSION,
     check_model_file_payload,
     model_from_payload,
     write_model_file,
 )
 
-from .model import build_elfnet
-
-LEGACY_FORMAT = "evidential_fusion.elfnet_model"  # the format of files written before the core's
 ELFNET_MODELS = ("elfnet", "elfnet_lite")
 DEFAULT_DIR = Path(__file__).with_name("default")
 DEFAULT_MODEL = DEFAULT_DIR / "elfnet_lite_synthetic.pt"
@@ -80,15 +74,7 @@ def read_model_file(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def _checked_model_payload(payload: Any, path: str | os.PathLike) -> dict[str, Any]:
-    """The core payload of an ELFNet model file, a file of the earlier format converted to it."""
-    if isinstance(payload, dict) and payload.get("format") == LEGACY_FORMAT:
-        if payload.get("version") != 1:
-            raise CheckpointError(f"{str(path)!r} is ELFNet model-file version {payload.get('version')!r}; "
-                                  "this version reads 1")
-        config = payload.get("config")
-        if not isinstance(config, dict):
-            raise CheckpointError(f"model file {str(path)!r} has no 'config'; the file is incomplete")
-        payload = {**payload, "format": MODEL_FILE_FORMAT, "version": MODEL_FILE_VERSION, "model": zoo_name(config)}
+    """The checked payload of a model file of the core whose model is ELFNet's."""
     payload = check_model_file_payload(payload, path)
     if payload["model"] not in ELFNET_MODELS:
         raise CheckpointError(f"{str(path)!r} is a model file of {payload['model']!r}, not of ELFNet; run it with "
@@ -103,17 +89,6 @@ def is_model_file(path: str | os.PathLike) -> bool:
     except CheckpointError:
         return False
     return True
-
-
-def build_from_config(config: Mapping[str, Mapping[str, Any]]) -> EvidentialFusion:
-    """ELFNet with the branch configuration ``config`` (random weights)."""
-    unknown = set(config) - {"pcwnet", "sttr"}
-    if unknown:
-        raise CheckpointError(f"model configuration names unknown branches {sorted(unknown)}")
-    from .lite import LITE_CONFIG
-
-    recipe = "elfnet_lite" if _json_safe(dict(config)) == _json_safe(LITE_CONFIG) else "elfnet"
-    return build_elfnet(pcwnet=dict(config.get("pcwnet", {})), sttr=dict(config.get("sttr", {})), recipe=recipe)
 
 
 def load_model(path: str | os.PathLike = DEFAULT_MODEL) -> tuple[EvidentialFusion, dict[str, Any]]:
@@ -132,64 +107,3 @@ def model_state_of_training_checkpoint(path: str | os.PathLike) -> dict[str, Ten
     from evidential_fusion.engine.state import load_training_state
 
     return dict(load_training_state(path)["model"])
-
-
-def model_of_training_state(state: Mapping[str, Tensor], path: str | os.PathLike) -> EvidentialFusion:
-    """The ELFNet of a training checkpoint's model state, in whichever known configuration (the
-    official one or ELFNet-lite) its tensor shapes fit."""
-    from .lite import LITE_CONFIG
-
-    for config in ({"pcwnet": {}, "sttr": {}}, LITE_CONFIG):
-        model = build_from_config(config)
-        report = compare_keys(state, model.state_dict())
-        if not (report.missing or report.unexpected or report.mismatched):
-            model.load_state_dict(state)
-            return model.eval()
-    raise CheckpointError(f"{path}: a training checkpoint of neither the official ELFNet nor the ELFNet-lite "
-                          "configuration; export it with its configuration (pretrained.export_model) instead")
-
-
-def load_any(path: str | os.PathLike, into: EvidentialFusion | None = None) -> EvidentialFusion:
-    """ELFNet from any file the commands accept, read once: a model file of this project, an ``elfnet
-    train`` checkpoint, or an official ELFNet ``.tar``/``.pth`` or plain ``{"state_dict": ...}`` (eval
-    mode). ``into``: the model a plain state dict is loaded into (the configuration the user named;
-    default: the official one); model files and training checkpoints carry their own configuration."""
-    from evidential_fusion.engine.state import STATE_FORMAT, check_training_state
-
-    payload = load_safely(path)
-    if isinstance(payload, dict) and payload.get("format") in (LEGACY_FORMAT, MODEL_FILE_FORMAT):
-        return _model_from_payload(_checked_model_payload(payload, path), path)[0]
-    if isinstance(payload, dict) and payload.get("format") == STATE_FORMAT:
-        return model_of_training_state(check_training_state(payload, path)["model"], path)
-    model = build_elfnet() if into is None else into
-    _load_plain_state(model, payload, path)
-    return model.eval()
-
-
-def _load_plain_state(model: EvidentialFusion, payload: Any, path: str | os.PathLike) -> None:
-    """An official-layout or plain state dict into ``model``; when it does not fit but fits the other
-    known configuration, the one line says which ``--model`` loads it."""
-    from evidential_fusion.checkpoint import extract_state_dict
-
-    from .checkpoint import load_official_checkpoint, official_state_to_model
-
-    try:
-        load_official_checkpoint(model, payload, name=path)
-    except CheckpointError as err:
-        fitting = _configuration_fitting(official_state_to_model(extract_state_dict(payload), model))
-        if fitting is None:
-            raise
-        raise CheckpointError(f"checkpoint {str(path)!r} holds the weights of {fitting}, not of the configuration "
-                              f"named: load it with --model {fitting} --checkpoint {path} (create_model({fitting!r}, "
-                              f"checkpoint_path=...)); {err}") from None
-
-
-def _configuration_fitting(state: Mapping[str, Tensor]) -> str | None:
-    """The zoo name (``elfnet`` or ``elfnet_lite``) whose configuration ``state``'s keys and shapes fit."""
-    from .lite import LITE_CONFIG
-
-    for name, config in (("elfnet", {"pcwnet": {}, "sttr": {}}), ("elfnet_lite", LITE_CONFIG)):
-        report = compare_keys(state, build_from_config(config).state_dict())
-        if report.ok:
-            return name
-    return None

@@ -24,9 +24,10 @@ from typing import Any
 from torch import nn
 
 from ..calibration import set_calibration_enabled
+from ..checkpoint import load_safely
 from ..compose import EvidentialFusion, as_composition
 from ..engine.predict import Log
-from ..model_file import resolve_model
+from ..model_file import is_model_file_payload, is_training_state_payload, load_model_file, resolve_model
 from ..zoo import (
     ModelZooError,
     WeightsNotAvailableError,
@@ -52,8 +53,9 @@ class ToolProfile:
         default_model: ``--model`` when none is given (``None``: the zoo's :func:`default_model`).
         train_model: ``train``'s default ``--model`` (``None``: ``train`` needs one).
         model_aliases: short names accepted by ``--model`` (e.g. ``{"lite": "mynet_lite.trunk"}``).
-        load_checkpoint: reads a ``--checkpoint`` given without ``--model`` (it knows which model the
-            file is for); ``None``: only model files are accepted alone.
+        load_checkpoint: reads a ``--checkpoint`` given without ``--model`` that is not a model file or
+            training checkpoint (those record their model), e.g. an official release's file; ``None``:
+            only model files and training checkpoints are accepted alone.
         commands: commands added, or replacing the tool's own, by name.
         examples: the examples of ``--help`` (``None``: the tool's, with ``prog``).
     """
@@ -131,13 +133,15 @@ def describe_model(spec: str, checkpoint: str | None) -> str:
 
 
 def _checkpoint_alone(profile: ToolProfile, checkpoint: str, trust: str | None) -> nn.Module:
+    """``--checkpoint FILE`` without ``--model``: a model file or training checkpoint rebuilds the model
+    it records; any other file only through the profile's ``load_checkpoint``."""
+    payload = load_safely(checkpoint)
+    if is_model_file_payload(payload) or is_training_state_payload(payload):
+        return load_model_file(checkpoint, payload, trust_builder=trust)[0]
     if profile.load_checkpoint is not None:
         return profile.load_checkpoint(checkpoint)
-    try:
-        return resolve_model(checkpoint, trust_builder=trust)
-    except ModelZooError:
-        raise UsageError(f"{checkpoint} is not a model file; give --model NAME as well, the model whose weights "
-                         "it holds") from None
+    raise UsageError(f"{checkpoint} is not a model file or training checkpoint; give --model NAME as well, the "
+                     "model whose weights it holds")
 
 
 def _model_from_spec(spec: str, checkpoint: str | None, trust: str | None) -> nn.Module:

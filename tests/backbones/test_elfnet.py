@@ -88,6 +88,27 @@ def test_official_layout_round_trip_matches_the_manifest(elfnet, tmp_path):
         assert torch.equal(a, b), key
 
 
+def test_an_official_tar_loads_on_the_one_path_through_its_checkpoint_filter(elfnet, tmp_path):
+    """``create_model("elfnet", checkpoint_path=...)`` maps the official layout with the filter the zoo
+    registers (issue 25 item 2): ``module.`` prefixes and the old weight-norm names, no loader of its own."""
+    from evidential_fusion import create_model
+    from evidential_fusion_backbones.elfnet.checkpoint import checkpoint_filter_fn
+
+    path = save_official_checkpoint(elfnet, tmp_path / "elfnet.tar", epoch=3)
+    official = official_state_dict(elfnet)
+    assert any(key.endswith("weight_g") for key in official) and all(key.startswith("module.") for key in official)
+    mapped = checkpoint_filter_fn(official, build_elfnet())
+    assert mapped.keys() == elfnet.state_dict().keys()
+    loaded = create_model("elfnet", checkpoint_path=str(path))
+    assert loaded.model_name == "elfnet"
+    for key, value in elfnet.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value), key
+    torch.save({"state_dict": {"module.conv.weight": torch.zeros(3, 3)}}, tmp_path / "other.tar")
+    with pytest.raises(CheckpointError, match=r"other\.tar': it is not a checkpoint of this model") as refused:
+        create_model("elfnet", checkpoint_path=str(tmp_path / "other.tar"))
+    assert "\n" not in str(refused.value)
+
+
 def test_wrong_and_unsafe_checkpoints_are_refused(elfnet, tmp_path):
     with pytest.raises(CheckpointError, match="not a checkpoint of this model"):
         load_official_checkpoint(elfnet, {"state_dict": {"module.conv.weight": torch.zeros(3, 3)}})

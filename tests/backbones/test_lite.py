@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
 import evidential_fusion_backbones.pcwnet
 import evidential_fusion_backbones.sttr  # noqa: F401
+from evidential_fusion import create_model
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.model_file import load_model_file, save_model
 from evidential_fusion_backbones.elfnet.lite import LITE_CONFIG, TRUNK_PREFIXES, build_elfnet_lite, load_psmnet_trunk
@@ -108,13 +111,13 @@ def test_model_file_round_trip_in_fp16_and_clear_errors(tmp_path):
     again, _ = load_model_file(path)
     assert again.model_name == "elfnet_lite" and again.training_recipe == "elfnet_lite"
     assert all(torch.equal(again.state_dict()[k], v) for k, v in loaded.state_dict().items())
-    # a file of the format written before the core's is still read, to the same tensors
+    # the format written before the core's is gone (issue 25 item 2: one file format): refused in one line
     legacy = {"format": "evidential_fusion.elfnet_model", "version": 1, "config": LITE_CONFIG,
               "state_dict": stored, "metadata": {"seed": 1}}
     torch.save(legacy, tmp_path / "legacy.pt")
-    from_legacy, metadata = load_model(tmp_path / "legacy.pt")
-    assert metadata == {"seed": 1} and all(torch.equal(from_legacy.state_dict()[k], v)
-                                           for k, v in loaded.state_dict().items())
+    with pytest.raises(CheckpointError, match="is not a model file") as refused:
+        load_model(tmp_path / "legacy.pt")
+    assert "\n" not in str(refused.value)
     other = tmp_path / "other.pt"
     torch.save({"state_dict": {}}, other)
     assert not is_model_file(other)
@@ -142,13 +145,22 @@ def test_elfnet_commands_load_model_files_and_lite_training_checkpoints(tmp_path
     from_file = load_model_for_tool(PROFILE, None, str(model_file), log=None)
     assert from_file.branch("pcwnet").max_disp == 48
 
-    config = TrainConfig()
-    optimizer = build_optimizer(model, config)
-    scheduler = build_scheduler(optimizer, config)
-    payload = build_training_state(model, optimizer, scheduler, Progress(), [capture_rng_state()])
-    training = save_training_state(payload, tmp_path / "step.pt")
+    def training_checkpoint(model: torch.nn.Module, path: Path) -> Path:
+        config = TrainConfig()
+        optimizer = build_optimizer(model, config)
+        scheduler = build_scheduler(optimizer, config)
+        return save_training_state(build_training_state(model, optimizer, scheduler, Progress(),
+                                                        [capture_rng_state()]), path)
+
+    torch.manual_seed(3)
+    named = create_model("elfnet_lite")  # records its name: the checkpoint rebuilds it, no shape guessing
+    training = training_checkpoint(named, tmp_path / "step.pt")
     from_training = load_model_for_tool(PROFILE, None, str(training), log=None)
-    for key, value in model.state_dict().items():
+    assert from_training.model_name == "elfnet_lite"
+    for key, value in named.state_dict().items():
         assert torch.equal(from_training.state_dict()[key], value), key
+    nameless = training_checkpoint(model, tmp_path / "nameless.pt")  # built without the zoo: says to name it
+    with pytest.raises(CheckpointError, match="records no model to rebuild"):
+        load_model_for_tool(PROFILE, None, str(nameless), log=None)
     with pytest.raises(UsageError, match="carries its weights"):
         load_model_for_tool(PROFILE, str(model_file), str(training), log=None)
