@@ -29,24 +29,13 @@ CHECKPOINT = "run/checkpoints/step_00000002.pt"
 OUTSIDE_MODULE = '''
 import pathlib
 
-import torch
-
-from evidential_fusion import BranchOutput, EvidentialFusion, NIGHead
+from evidential_fusion import EvidentialFusion
 
 pathlib.Path("IMPORTED").touch()
 
 
-class Tiny(torch.nn.Module):
-    def __init__(self, width: int = 4) -> None:
-        super().__init__()
-        self.head = NIGHead(6, hidden_channels=width, num_layers=1)
-
-    def forward(self, left, right, **unused):
-        return BranchOutput(self.head(torch.cat([left, right], 1)))
-
-
-def build(width: int = 3) -> EvidentialFusion:
-    return EvidentialFusion({"a": Tiny(width), "b": Tiny(width)})
+def build(hidden_channels: int = 8) -> EvidentialFusion:
+    return EvidentialFusion({"a": "sgbm", "b": {"backbone": "sgbm", "hidden_channels": hidden_channels}})
 '''
 OUTSIDE = "trained_outside:build"
 
