@@ -26,12 +26,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from evidential_fusion.compose import EvidentialFusion
 from evidential_fusion.data.sample import StereoSample
+from evidential_fusion.engine.optim_loop import EpochMeans, OptimiserLoop, shuffled_epochs
 from evidential_fusion.losses import EvidentialLoss
 from evidential_fusion.nig import NIG
 from evidential_fusion_backbones.psmnet.model import pad_top_right
@@ -141,40 +141,40 @@ def evidence_parameters(model: EvidentialFusion, recipe: FusionStageRecipe) -> l
     return [p for module in modules for p in module.parameters()]
 
 
+def fusion_stage_loss(model: EvidentialFusion, scene: FusionScene, recipe: FusionStageRecipe,
+                      loss_fn: EvidentialLoss) -> Tensor:
+    """The stage's loss on one scene (0-dim): L_U(psmnet) + fused_weight·L_U(fused), plus L_U(sttr) when the
+    attention heads train, plus, with a classical branch, L_U(classical) and (a :class:`ClassicalStageRecipe`'s
+    ``local_global_weight``) · L_U(psmnet ⊕ sttr)."""
+    nigs = _nigs_at_pixels(model, scene, recipe.attention_heads)
+    target = scene.local.target
+    loss = loss_fn(nigs[LOCAL], target) + recipe.fused_weight * loss_fn(nigs["fused"], target)
+    if recipe.attention_heads:
+        loss = loss + loss_fn(nigs[GLOBAL], target)
+    if CLASSICAL in nigs:
+        partial = recipe.local_global_weight if isinstance(recipe, ClassicalStageRecipe) else 0.0
+        loss = loss + loss_fn(nigs[CLASSICAL], target) + partial * loss_fn(nigs["fused_local_global"], target)
+    return loss
+
+
 def train_fusion_stage(model: EvidentialFusion, scenes: list[FusionScene], recipe: FusionStageRecipe,
                        log: Callable[[str], None] = print) -> list[dict[str, float]]:
-    """Train ``model``'s PSMNet evidence head in place on ``scenes``; returns one record per epoch."""
+    """Train ``model``'s evidence heads (:func:`evidence_parameters`) in place on ``scenes``, one scene per
+    step (Adam, cosine schedule over the run, each epoch in a permutation of ``recipe.seed``); returns one
+    record per epoch (:class:`~evidential_fusion.engine.optim_loop.EpochMeans`)."""
     torch.manual_seed(recipe.seed)
     if recipe.reset_attention_heads:
         attention = model.branch(GLOBAL)
         for head in (attention.uncertainty_head_1, attention.uncertainty_head_2, attention.uncertainty_head_3):
             head[-1].reset_parameters()
     loss_fn = EvidentialLoss(tau=recipe.tau)
-    parameters = evidence_parameters(model, recipe)
-    optimizer = torch.optim.Adam(parameters, lr=recipe.learning_rate)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=recipe.epochs * len(scenes))
-    order = np.random.default_rng(recipe.seed)
-    history = []
-    for epoch in range(recipe.epochs):
-        losses, started = [], time.time()
-        for index in order.permutation(len(scenes)):
-            scene = scenes[index]
-            nigs = _nigs_at_pixels(model, scene, recipe.attention_heads)
-            target = scene.local.target
-            loss = loss_fn(nigs[LOCAL], target) + recipe.fused_weight * loss_fn(nigs["fused"], target)
-            if recipe.attention_heads:
-                loss = loss + loss_fn(nigs[GLOBAL], target)
-            if CLASSICAL in nigs:
-                partial = recipe.local_global_weight if isinstance(recipe, ClassicalStageRecipe) else 0.0
-                loss = loss + loss_fn(nigs[CLASSICAL], target) + partial * loss_fn(nigs["fused_local_global"], target)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            schedule.step()
-            losses.append(float(loss.detach()))
-        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "time_s": round(time.time() - started, 1)})
-        log(f"fusion stage: epoch {epoch + 1}/{recipe.epochs}, loss {history[-1]['loss']:.4f}")
-    return history
+    optimizer = torch.optim.Adam(evidence_parameters(model, recipe), lr=recipe.learning_rate)
+    steps = recipe.epochs * len(scenes)
+    loop = OptimiserLoop(optimizer, lambda scene: fusion_stage_loss(model, scene, recipe, loss_fn),
+                         scheduler=torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps))
+    means = EpochMeans(len(scenes), recipe.epochs, "fusion stage: epoch {epoch}/{epochs}, loss {loss:.4f}", log)
+    loop.run(shuffled_epochs(scenes, recipe.epochs, recipe.seed), stop=steps, on_step=means)
+    return means.history
 
 
 def fusion_stage_record(recipe: FusionStageRecipe, history: list[dict[str, float]], cache_seconds: float) -> dict:

@@ -54,6 +54,7 @@ from evidential_fusion.compose import NonFiniteOutputError
 from .config import TrainConfig
 from .logging import JsonlLog, TensorBoardLog, truncate_jsonl
 from .optim import build_optimizer, build_scheduler, clip_gradients, group_learning_rates
+from .optim_loop import split_objective_output
 from .progress import ProgressDisplay
 from .sampling import BatchPlan, Collate, SampleTransform, derive_seed, epoch_loader
 from .state import (
@@ -69,7 +70,6 @@ from .state import (
 #: The ground-truth entries of a batch of :class:`~evidential_fusion.data.StereoSample` s: disparity,
 #: left-view occlusion and right-view occlusion masks.
 GROUND_TRUTH_KEYS = ("disp", "occ_mask", "occ_mask_right")
-LOSS_KEYS = ("aggregated", "loss")
 CHECKPOINT_DIR = "checkpoints"
 LOG_FILE = "log.jsonl"
 _GLOBAL_RNG_STREAM = 3
@@ -152,30 +152,6 @@ def move_to_device(value: Any, device: torch.device, non_blocking: bool = False)
     if isinstance(value, list | tuple):
         return type(value)(move_to_device(v, device, non_blocking) for v in value)
     return value
-
-
-def split_objective_output(value: Any) -> tuple[Tensor, dict[str, Tensor]]:
-    """``(loss, metrics)`` from an objective's return value (a 0-dim tensor or a mapping)."""
-    if isinstance(value, Tensor):
-        if value.numel() != 1:
-            raise ValueError(f"the objective returned a tensor of shape {tuple(value.shape)}; it must be a scalar")
-        return value.reshape(()), {}
-    if isinstance(value, Mapping):
-        key = next((k for k in LOSS_KEYS if k in value), None)
-        if key is None:
-            raise KeyError(
-                f"the objective's result needs the loss under one of {list(LOSS_KEYS)}; it has {list(value)}"
-            )
-        metrics = {}
-        for name, item in value.items():
-            if name == key:
-                continue
-            if isinstance(item, Tensor) and item.numel() == 1:
-                metrics[str(name)] = item.detach().reshape(())
-            elif isinstance(item, int | float) and not isinstance(item, bool):
-                metrics[str(name)] = torch.tensor(float(item))
-        return value[key].reshape(()), metrics
-    raise TypeError(f"the objective must return a scalar tensor or a mapping, got {type(value).__name__}")
 
 
 def checkpoint_path(output_dir: str | Path, step: int) -> Path:
