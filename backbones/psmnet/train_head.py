@@ -9,7 +9,8 @@ Recipe (:class:`HeadRecipe`; the shipped head ``evidence_head_kitti2015.pt`` was
    random pixels with valid ground truth (0 < d < max_disp), PSMNet's δ and matching weights q
    (:mod:`.pixel_regression`);
 3. train only the head with Adam on the core's :class:`~evidential_fusion.losses.EvidentialLoss`
-   (NLL + τ·|y−δ|·(2γ+α)) at those pixels, one scene per step; the last ``validation_scenes`` scenes
+   (NLL + τ·|y−δ|·(2γ+α)) at those pixels, one scene per step (the engine's
+   :class:`~evidential_fusion.engine.optim_loop.OptimiserLoop`); the last ``validation_scenes`` scenes
    are held out and scored (NLL, Pearson r of the predicted standard deviation with |y−δ|).
 
 Command line::
@@ -33,7 +34,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 
@@ -42,6 +42,7 @@ from evidential_fusion.data.photo_scenes import PhotoSceneConfig
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.data.synthetic import SyntheticSceneConfig
 from evidential_fusion.data.transforms import BrightnessContrast, ColourShift, Compose, GaussianNoise, OneOf
+from evidential_fusion.engine.optim_loop import EpochMeans, OptimiserLoop, shuffled_epochs
 from evidential_fusion.losses import EvidentialLoss, nig_nll
 from evidential_fusion.metrics import pearson_correlation
 
@@ -160,9 +161,12 @@ def evaluate_head(branch: EvidentialPSMNet, scenes: Sequence[CachedScene]) -> di
 
 def train_evidence_head(
     branch: EvidentialPSMNet, recipe: HeadRecipe = HeadRecipe(), log: Callable[[str], None] = print,
-    cache: list[CachedScene] | None = None,
+    cache: list[CachedScene] | None = None, max_steps: int | None = None,
 ) -> dict:
-    """Train ``branch.evidence_head`` in place (PSMNet must be frozen); return a JSON-able report."""
+    """Train ``branch.evidence_head`` in place (PSMNet must be frozen); return a JSON-able report.
+
+    ``max_steps``: stop after that step, the first steps of the same run (its schedule stays the whole
+    recipe's); ``train_loss_per_epoch`` then holds the epochs it completed."""
     if not branch.freeze_psmnet:
         raise ValueError("post-hoc training expects EvidentialPSMNet(freeze_psmnet=True)")
     if recipe.validation_scenes >= recipe.num_scenes:
@@ -174,22 +178,14 @@ def train_evidence_head(
     train, held_out = cache[: -recipe.validation_scenes or None], cache[len(cache) - recipe.validation_scenes:]
     loss_fn = EvidentialLoss(tau=recipe.tau)
     optimizer = torch.optim.Adam(branch.evidence_head.parameters(), lr=recipe.learning_rate)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=recipe.epochs * len(train))
-    order = np.random.default_rng(recipe.seed)
+    steps = recipe.epochs * len(train)
+    loop = OptimiserLoop(optimizer, lambda scene: loss_fn(scene_nig(branch, scene), scene.target),
+                         scheduler=torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps))
+    means = EpochMeans(len(train), recipe.epochs, "epoch {epoch}/{epochs}: train loss {loss:.4f}", log)
     branch.train()
-    history = []
-    for epoch in range(recipe.epochs):
-        losses = []
-        for index in order.permutation(len(train)):
-            scene = train[index]
-            loss = loss_fn(scene_nig(branch, scene), scene.target)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            schedule.step()
-            losses.append(float(loss.detach()))
-        history.append(float(np.mean(losses)))
-        log(f"epoch {epoch + 1}/{recipe.epochs}: train loss {history[-1]:.4f}")
+    stop = steps if max_steps is None else min(steps, max_steps)
+    loop.run(shuffled_epochs(train, recipe.epochs, recipe.seed), stop=stop, on_step=means)
+    history = [record["loss"] for record in means.history]
     branch.eval()
     report = {
         "recipe": dataclasses.asdict(recipe),

@@ -180,6 +180,28 @@ def test_frozen_training_updates_only_the_head():
     assert all(torch.equal(before[k], after[k]) for k in before)  # BatchNorm statistics untouched
 
 
+def test_the_head_recipe_trains_only_the_head_and_its_first_steps_are_those_of_the_whole_run(kitti_weights):
+    """Post-hoc head training (the engine's optimiser loop on cached scenes): PSMNet untouched, one record per
+    epoch, and a run cut at ``max_steps`` takes the whole run's first steps (its schedule stays the recipe's)."""
+    from evidential_fusion_backbones.psmnet.train_head import HeadRecipe, build_cache, train_evidence_head
+
+    recipe = HeadRecipe(num_scenes=3, validation_scenes=1, height=64, width=96, pixels_per_scene=128, epochs=3)
+    torch.manual_seed(0)
+    branch = build_psmnet(pretrained=kitti_weights, head=False, max_disp=64)
+    cache = build_cache(branch, recipe, log=lambda _: None)
+    start = copy.deepcopy(branch.evidence_head.state_dict())
+    psmnet = {k: v.clone() for k, v in branch.psmnet.state_dict().items()}
+    whole = train_evidence_head(branch, recipe, log=lambda _: None, cache=cache)
+    trained = copy.deepcopy(branch.evidence_head.state_dict())
+    assert len(whole["train_loss_per_epoch"]) == 3 and set(whole["held_out"]) == {"nll", "epe", "pearson_std_error"}
+    assert all(torch.equal(v, branch.psmnet.state_dict()[k]) for k, v in psmnet.items())
+    assert any(not torch.equal(v, trained[k]) for k, v in start.items())
+    branch.evidence_head.load_state_dict(start)
+    cut = train_evidence_head(branch, recipe, log=lambda _: None, cache=cache, max_steps=5)  # 2.5 epochs of 2 steps
+    assert cut["train_loss_per_epoch"] == whole["train_loss_per_epoch"][:2]
+    assert any(not torch.equal(v, branch.evidence_head.state_dict()[k]) for k, v in trained.items())
+
+
 def test_pixel_sampled_regression_equals_the_core_head():
     torch.manual_seed(4)
     volume = torch.randn(2, 4, 12, 5, 7) * 3
