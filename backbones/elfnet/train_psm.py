@@ -43,6 +43,8 @@ from evidential_fusion.data.generated import generated_item
 from evidential_fusion.data.photo_scenes import PhotoSceneConfig
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.data.synthetic import SyntheticSceneConfig
+from evidential_fusion.engine.logging import JsonlLog, truncate_jsonl
+from evidential_fusion.engine.optim_loop import OptimiserLoop, StepOutcome
 from evidential_fusion.engine.state import capture_rng_state, restore_rng_state
 from evidential_fusion_backbones.psmnet.train_head import photometric_augmentation
 
@@ -327,31 +329,24 @@ def train(output_dir: str | os.PathLike, recipe: PSMRecipe = PSMRecipe(), max_st
           config: Mapping[str, Mapping[str, Any]] = PSM_CONFIG) -> EvidentialFusion:
     """Run (or resume) the recipe in ``output_dir``; returns the model at the last step run.
 
-    ``psmnet_weights`` and ``config`` are those of :func:`~.psm.build_elfnet_psm` (the shipped model:
-    the public weights and :data:`~.psm.PSM_CONFIG`)."""
+    The steps are the engine's :class:`~evidential_fusion.engine.optim_loop.OptimiserLoop` (AdamW on the
+    attention branch, the recipe's warm-up and cosine rate, gradient clipping) on the batches of
+    :func:`training_batch`; each step appends its record to ``log.jsonl``, and every
+    ``checkpoint_every`` steps and at the last one :func:`save_checkpoint` writes ``checkpoint.pt``
+    (atomic), which :func:`resume` reads back. ``psmnet_weights`` and ``config`` are those of
+    :func:`~.psm.build_elfnet_psm` (the shipped model: the public weights and :data:`~.psm.PSM_CONFIG`)."""
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(recipe.seed)
     model = build_elfnet_psm(config, psmnet_weights=psmnet_weights, psmnet_head=recipe.head())
     model.eval()
-    parameters = trainable_parameters(model)
-    optimizer = torch.optim.AdamW(parameters, lr=recipe.learning_rate, weight_decay=recipe.weight_decay)
+    optimizer = torch.optim.AdamW(trainable_parameters(model), lr=recipe.learning_rate,
+                                  weight_decay=recipe.weight_decay)
     objective = ELFNetLoss.preset(recipe.loss_preset, local_branch=LOCAL, global_branch=GLOBAL)
     checkpoint = output_dir / "checkpoint.pt"
     log_path = output_dir / LOG_NAME
-    step = 0
-    if checkpoint.is_file():
-        state = read_checkpoint(checkpoint)
-        if state["recipe"] != dataclasses.asdict(recipe):
-            raise ValueError(f"{checkpoint} was written by another recipe; use a new --output-dir")
-        model.load_state_dict(state["model"], strict=False)
-        optimizer.load_state_dict(state["optimizer"])
-        restore_rng_state(state["rng"])
-        step = int(state["step"])
-        log(f"resumed at step {step}")
-    if log_path.is_file():  # keep the log consistent with the checkpoint
-        records = [json.loads(line) for line in log_path.read_text(encoding="utf-8").splitlines() if line.strip()]
-        log_path.write_text("".join(json.dumps(r) + "\n" for r in records if r["step"] <= step), encoding="utf-8")
+    step = resume(checkpoint, model, optimizer, recipe, log)
+    truncate_jsonl(log_path, step)  # keep the log consistent with the checkpoint
     last = recipe.steps if max_steps is None else min(recipe.steps, max_steps)
     folder = output_dir / "cache"
     if last < recipe.steps and not any(folder.glob("scenes_*.pt")):  # a short run: only the scenes it draws
@@ -359,34 +354,56 @@ def train(output_dir: str | os.PathLike, recipe: PSMRecipe = PSMRecipe(), max_st
         cache = SceneCache.of(cache_scenes(model, recipe, drawn), drawn, recipe.scenes)
     else:
         cache = load_or_build_cache(model, recipe, folder, log)
+
+    def loss_of(numbered: tuple[int, dict[str, Tensor]]) -> dict[str, Tensor]:
+        index, batch = numbered
+        losses = objective(fused_output(model, batch), batch["disp"], batch["occ"], batch["occ_right"])
+        if not bool(torch.isfinite(losses["aggregated"])):
+            raise FloatingPointError(f"the loss of step {index + 1} is not finite; the last checkpoint "
+                                     f"({checkpoint}) is unchanged")
+        return losses
+
+    def after_step(outcome: StepOutcome) -> None:
+        values = outcome.values
+        record = {"step": outcome.step, "loss": round(float(values["loss"]), 5),
+                  "epe_local": round(float(values["epe_pcw"]), 4), "epe_global": round(float(values["epe"]), 4),
+                  "epe_fused": round(float(values["epe_combine"]), 4), "lr": recipe.learning_rate_at(outcome.step - 1),
+                  "time_s": round(time.perf_counter() - outcome.started, 3)}
+        records.write(record)
+        if outcome.step % 50 == 0:
+            log(json.dumps(record))
+        if outcome.step % recipe.checkpoint_every == 0 or outcome.step == last:
+            save_checkpoint(checkpoint, model, optimizer, outcome.step, recipe)
+
+    loop = OptimiserLoop(optimizer, loss_of, clip_grad_norm=recipe.clip_grad_norm,
+                         learning_rate_at=recipe.learning_rate_at, step=step)
     model.branch(GLOBAL).train()
-    with log_path.open("a", encoding="utf-8") as handle:
-        while step < last:
-            started = time.time()
-            for group in optimizer.param_groups:
-                group["lr"] = recipe.learning_rate_at(step)
-            batch = training_batch(cache, recipe, step)
-            losses = objective(fused_output(model, batch), batch["disp"], batch["occ"], batch["occ_right"])
-            if not bool(torch.isfinite(losses["aggregated"])):
-                raise FloatingPointError(f"the loss of step {step + 1} is not finite; the last checkpoint "
-                                         f"({checkpoint}) is unchanged")
-            optimizer.zero_grad(set_to_none=True)
-            losses["aggregated"].backward()
-            torch.nn.utils.clip_grad_norm_(parameters, recipe.clip_grad_norm)
-            optimizer.step()
-            step += 1
-            record = {"step": step, "loss": round(float(losses["aggregated"].detach()), 5),
-                      "epe_local": round(float(losses["epe_pcw"]), 4), "epe_global": round(float(losses["epe"]), 4),
-                      "epe_fused": round(float(losses["epe_combine"]), 4), "lr": recipe.learning_rate_at(step - 1),
-                      "time_s": round(time.time() - started, 3)}
-            handle.write(json.dumps(record) + "\n")
-            handle.flush()
-            if step % 50 == 0:
-                log(json.dumps(record))
-            if step % recipe.checkpoint_every == 0 or step == last:
-                save_checkpoint(checkpoint, model, optimizer, step, recipe)
+    records = JsonlLog(log_path)
+    try:
+        loop.run(((index, training_batch(cache, recipe, index)) for index in range(step, last)), stop=last,
+                 on_step=after_step)
+    finally:
+        records.close()
     model.eval()
     return model
+
+
+def resume(checkpoint: Path, model: EvidentialFusion, optimizer: torch.optim.Optimizer, recipe: PSMRecipe,
+           log: Callable[[str], None] = print) -> int:
+    """The step a run stands at: that of ``checkpoint`` (:func:`save_checkpoint`'s layout), whose attention
+    branch, optimiser state and RNG states are then restored into ``model``, ``optimizer`` and the
+    process; 0 when there is no checkpoint yet. A checkpoint of another recipe is a ``ValueError``."""
+    if not checkpoint.is_file():
+        return 0
+    state = read_checkpoint(checkpoint)
+    if state["recipe"] != dataclasses.asdict(recipe):
+        raise ValueError(f"{checkpoint} was written by another recipe; use a new --output-dir")
+    model.load_state_dict(state["model"], strict=False)
+    optimizer.load_state_dict(state["optimizer"])
+    restore_rng_state(state["rng"])
+    step = int(state["step"])
+    log(f"resumed at step {step}")
+    return step
 
 
 #: The photo recipe's second stage, chosen on held-out-photo selection scenes (seed 3001): without it the

@@ -118,6 +118,10 @@ def test_training_resumes_exactly_and_a_short_run_caches_only_the_scenes_it_draw
                                                       read_log(tmp_path / "cut" / "log.jsonl"))]
     for (key, a), (_, b) in zip(whole.state_dict().items(), resumed.state_dict().items()):
         assert torch.equal(a, b), key
+    # the layout run folders in progress hold (a later version resumes them): keep it, or read it too
+    saved = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)
+    assert set(saved) == {"step", "model", "optimizer", "recipe", "rng"} and saved["step"] == RECIPE.steps
+    assert set(saved["model"]) == {k for k in whole.state_dict() if k.startswith("sttr.")}
 
 
 @pytest.mark.parametrize("damage", ["random bytes", "a list", "a step that is text", "no optimiser"])
