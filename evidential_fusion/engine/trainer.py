@@ -10,9 +10,10 @@
   objective's ``log_aliases`` ({name: key}) logs some of them under a second, explicit name as well.
 * Before the first step the run says (stderr, rank 0, with ``progress``) how many steps it takes and
   where it resumes from; one that stops short of ``max_steps`` because its epochs ended says so.
-* One optimiser step = ``grad_accum_steps`` micro-batches (losses divided by that count, gradients
-  summed; under DDP the gradients are averaged over processes as well, synchronised on the last
-  micro-batch only), then gradient clipping and AdamW. A step whose gradient norm is not finite is
+* One optimiser step (:class:`.optim_loop.OptimiserLoop`, the project's one optimiser loop) =
+  ``grad_accum_steps`` micro-batches (losses divided by that count, gradients summed; under DDP the
+  gradients are averaged over processes as well, synchronised on the last micro-batch only), then
+  gradient clipping and AdamW. A step whose gradient norm is not finite is
   skipped (no update, a warning, ``skipped: 1`` in the log).
 * Divergence stops the run with :class:`TrainingDivergedError` (the step, the learning rates, the last
   finite checkpoint): weights that are not finite after an update, a model output that is not finite
@@ -53,8 +54,8 @@ from evidential_fusion.compose import NonFiniteOutputError
 
 from .config import TrainConfig
 from .logging import JsonlLog, TensorBoardLog, truncate_jsonl
-from .optim import build_optimizer, build_scheduler, clip_gradients, group_learning_rates
-from .optim_loop import split_objective_output
+from .optim import build_optimizer, build_scheduler, group_learning_rates
+from .optim_loop import OptimiserLoop, StepOutcome
 from .progress import ProgressDisplay
 from .sampling import BatchPlan, Collate, SampleTransform, derive_seed, epoch_loader
 from .state import (
@@ -234,7 +235,7 @@ class Trainer:
 
     Args:
         model: any ``nn.Module``; moved to the chosen device and wrapped in DDP under ``torchrun``.
-        objective: ``(output, batch) -> loss tensor | mapping`` (see :func:`split_objective_output`).
+        objective: ``(output, batch) -> loss tensor | mapping`` (see :func:`.optim_loop.split_objective_output`).
         dataset: a map-style dataset (``len`` and ``[i]``) of :class:`StereoSample` s, dicts of tensors, …
         config: a :class:`TrainConfig`.
         transform: ``transform(sample, rng)`` applied to every loaded item with a per-(epoch, item)
@@ -274,6 +275,12 @@ class Trainer:
         self.optimizer = build_optimizer(self.model, self.config)
         self.scheduler = build_scheduler(self.optimizer, self.config)
         self.network = dist_utils.wrap_model(self.model, self.context, self.config.find_unused_parameters)
+        #: The optimiser steps (accumulation, clipping, AdamW, skipping a non-finite step, the schedule).
+        self.loop = OptimiserLoop(self.optimizer, self._micro_batch_loss, parameters=self.model.parameters(),
+                                  clip_grad_norm=self.config.clip_grad_norm, scheduler=self.scheduler,
+                                  scheduler_interval=self.config.scheduler_interval,
+                                  micro_batches=self.config.grad_accum_steps, micro_context=self._sync_context,
+                                  skip_non_finite=True)
         self.plan = BatchPlan(
             dataset_length=len(dataset),
             batch_size=self.config.batch_size,
@@ -433,26 +440,30 @@ class Trainer:
         self._say(self._opening_line(resume, resume_path))
         jsonl, board, bar = self._open_logs()
         record: dict[str, Any] = {}
+
+        def after_step(outcome: StepOutcome) -> None:
+            nonlocal record
+            logged = self._account_step(outcome)
+            if logged:
+                record = logged
+                self.history.append(record)
+                if jsonl is not None:
+                    jsonl.write(record)
+                if board is not None:
+                    board.write(record["step"], record)
+            bar.update(self.progress.step, record)
+            last = self.progress.step == self.total_steps
+            if self._checkpoint_due() and (not self._skipped_in_a_row or last):
+                self.save_checkpoint()  # a skipped step's weights gave a non-finite loss: not kept
+
+        batches = self._batches()
         try:
-            while self.progress.step < self.total_steps:
-                epoch = self.progress.epoch
-                batches = iter(self._epoch_loader())
-                while self.progress.step < self.total_steps and self.progress.epoch == epoch:
-                    logged = self._train_one_step(batches)
-                    if logged:
-                        record = logged
-                        self.history.append(record)
-                        if jsonl is not None:
-                            jsonl.write(record)
-                        if board is not None:
-                            board.write(record["step"], record)
-                    bar.update(self.progress.step, record)
-                    last = self.progress.step == self.total_steps
-                    if self._checkpoint_due() and (not self._skipped_in_a_row or last):
-                        self.save_checkpoint()  # a skipped step's weights gave a non-finite loss: not kept
+            self.loop.steps_done = self.progress.step
+            self.loop.run(batches, stop=self.total_steps, on_step=after_step)
             if not self._skipped_in_a_row:
                 self._verify_checkpoint()  # the run ended on a finite step: its last checkpoint stands
         finally:
+            batches.close()
             bar.close()
             if jsonl is not None:
                 jsonl.close()
@@ -502,6 +513,17 @@ class Trainer:
             pin_memory=self.device.type == "cuda",
         )
 
+    def _batches(self) -> Iterator[Any]:
+        """This process's micro-batches from the data position on, epoch after epoch: each epoch's loader
+        is made as the epoch begins, from the position the steps have reached (an epoch without batches ends them)."""
+        while True:
+            empty = True
+            for batch in self._epoch_loader():
+                empty = False
+                yield batch
+            if empty:
+                return
+
     def _checkpoint_due(self) -> bool:
         if self.output_dir is None:
             return False
@@ -527,52 +549,46 @@ class Trainer:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
-    def _train_one_step(self, batches: Iterator[Any]) -> dict[str, Any]:
-        """One optimiser step over ``grad_accum_steps`` micro-batches; the log record if due, else ``{}``."""
-        started = time.perf_counter()
+    def _micro_batch_loss(self, batch: Any) -> Tensor | Mapping[str, Any]:
+        """The objective's value on one micro-batch (moved to the device, under bf16 autocast if configured)."""
         self.network.train()
-        accum = self.config.grad_accum_steps
-        totals: dict[str, Tensor] = {}
-        for micro in range(accum):
-            batch = move_to_device(next(batches), self.device, non_blocking=True)
-            syncing = micro == accum - 1 or not self.context.distributed
-            sync_context = contextlib.nullcontext() if syncing else self.network.no_sync()
-            with sync_context:
-                with self._autocast():
-                    args, kwargs = self.model_inputs(batch)
-                    loss, metrics = split_objective_output(self.objective(self._forward(args, kwargs), batch))
-                (loss.float() / accum).backward()
-            for name, value in {"loss": loss.detach(), **metrics}.items():
-                value = value.detach().to(self.device, torch.float64)
-                totals[name] = totals[name] + value if name in totals else value
-        grad_norm = clip_gradients(self.model.parameters(), self.config.clip_grad_norm)
-        learning_rates = group_learning_rates(self.optimizer)
-        finite = bool(torch.isfinite(grad_norm))
-        if finite:
-            self.optimizer.step()
-            self._after_update(learning_rates)
+        batch = move_to_device(batch, self.device, non_blocking=True)
+        with self._autocast():
+            args, kwargs = self.model_inputs(batch)
+            return self.objective(self._forward(args, kwargs), batch)
+
+    def _sync_context(self, micro: int) -> contextlib.AbstractContextManager:
+        """Under DDP, ``no_sync`` on every micro-batch of a step but its last (one gradient all-reduce per step)."""
+        syncing = micro == self.config.grad_accum_steps - 1 or not self.context.distributed
+        return contextlib.nullcontext() if syncing else self.network.no_sync()
+
+    def _account_step(self, outcome: StepOutcome) -> dict[str, Any]:
+        """After one step of :attr:`loop`: divergence checks, the data position (and an epoch's schedule
+        step), then the log record if one is due (else ``{}``)."""
+        if outcome.updated:
+            self._after_update(outcome.learning_rates)
         else:
             warnings.warn(
-                f"step {self.progress.step + 1}: gradient norm is {float(grad_norm)}; the update is skipped",
+                f"step {self.progress.step + 1}: gradient norm is {float(outcome.grad_norm)}; the update is skipped",
                 stacklevel=2,
             )
-            self._after_skip(learning_rates)
-        self.optimizer.zero_grad(set_to_none=True)
+            self._after_skip(outcome.learning_rates)
         epoch = self.progress.epoch
         self._advance()
         if self.progress.step % self.config.log_every and self.progress.step != self.total_steps:
             return {}
-        names = sorted(totals)
-        values = [totals[name] / accum for name in names] + [grad_norm.detach().to(self.device, torch.float64)]
+        names = sorted(outcome.values)
+        values = [outcome.values[name].to(self.device) for name in names]
+        values.append(outcome.grad_norm.to(self.device, torch.float64))
         reduced = dist_utils.all_reduce_mean(torch.stack(values), self.context).cpu().tolist()
-        elapsed = time.perf_counter() - started
+        elapsed = time.perf_counter() - outcome.started
         record: dict[str, Any] = {"step": self.progress.step, "epoch": epoch}
         record.update({name: value for name, value in zip(names, reduced[:-1])})
         record.update({alias: record[key] for alias, key in self.log_aliases.items()
                        if key in record and alias not in record})
         record["grad_norm"] = reduced[-1]
-        record.update({f"lr/{name}": lr for name, lr in learning_rates.items()})
-        if not finite:
+        record.update({f"lr/{name}": lr for name, lr in outcome.learning_rates.items()})
+        if not outcome.updated:
             record["skipped"] = 1
         record["time_s"] = elapsed
         record["samples_per_s"] = self.plan.global_batch_size / elapsed if elapsed > 0 else math.inf
@@ -627,16 +643,13 @@ class Trainer:
         return TrainingDivergedError(step, reason, rates, finite)
 
     def _advance(self) -> None:
-        """Count the step, roll the epoch over and step the LR schedule as configured."""
+        """Count the step and roll the epoch over (the loop steps a per-step schedule, this an epoch's)."""
         self.progress.step += 1
         self.progress.step_in_epoch += 1
-        if self.config.scheduler_interval == "step":
-            self.scheduler.step()
         if self.progress.step_in_epoch == self.steps_per_epoch:
             self.progress.epoch += 1
             self.progress.step_in_epoch = 0
-            if self.config.scheduler_interval == "epoch":
-                self.scheduler.step()
+            self.loop.end_epoch()
 
     def close(self) -> None:
         """Leave the process group if this trainer joined it."""
