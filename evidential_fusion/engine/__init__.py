@@ -1,4 +1,5 @@
-"""Training engine: configuration, optimiser recipe, exact-resume state, torchrun/DDP, logging, the loop.
+"""Training engine: configuration, optimiser recipe, exact-resume state, torchrun/DDP, logging, the loop
+(:class:`OptimiserLoop`, the one optimiser loop, under the :class:`Trainer` and every recipe).
 
     from evidential_fusion.engine import TrainConfig, load_recipe, train
 
@@ -12,6 +13,7 @@ from .config import ParamGroupRule, TrainConfig, list_recipes, load_recipe
 from .distributed import DistributedContext, detect_launch, setup_distributed, teardown_distributed
 from .logging import JsonlLog, read_jsonl
 from .optim import build_optimizer, build_param_groups, build_scheduler, clip_gradients
+from .optim_loop import OptimiserLoop, StepOutcome
 from .progress import ProgressDisplay
 from .sampling import BatchPlan, EpochDataset, collate_samples, epoch_permutation
 from .state import Progress, load_training_state
@@ -33,10 +35,12 @@ __all__ = [
     "DistributedContext",
     "EpochDataset",
     "JsonlLog",
+    "OptimiserLoop",
     "ParamGroupRule",
     "Progress",
     "ProgressDisplay",
     "RunFolderInUseError",
+    "StepOutcome",
     "TrainConfig",
     "TrainResult",
     "Trainer",
