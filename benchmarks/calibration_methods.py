@@ -127,22 +127,22 @@ def nll(nig: NIG, y: torch.Tensor) -> float:
 
 
 def fit_nll(nig: NIG, y: torch.Tensor, two: bool) -> tuple[float, float]:
-    x = torch.zeros(2, dtype=torch.float32, requires_grad=True)
-    nig = nig.float()
-    optimizer = torch.optim.LBFGS([x], max_iter=200, line_search_fn="strong_wolfe")
+    """The (log s, log a) of :func:`scaled` that minimise the mean predictive NLL (scipy's L-BFGS-B on
+    torch's gradient; log a stays 0 unless ``two``)."""
+    nig, target = nig.float(), y.float()
 
-    def closure() -> torch.Tensor:
-        optimizer.zero_grad()
+    def loss_and_gradient(values: np.ndarray) -> tuple[float, np.ndarray]:
+        x = torch.tensor(values, dtype=torch.float32, requires_grad=True)
         log_a = x[1] if two else x[1].detach() * 0
         fields = NIG(nig.delta, nig.gamma, 1 + log_a.exp() * (nig.alpha - 1), x[0].exp() * nig.beta,
                      validate_values=False)
-        loss = -fields.predictive().log_prob(y.float()).mean()
+        loss = -fields.predictive().log_prob(target).mean()
         loss.backward()
-        return loss
+        return float(loss.detach()), x.grad.double().numpy()
 
-    optimizer.step(closure)
-    x = x.detach()
-    return float(x[0]), float(x[1]) if two else 0.0
+    result = optimize.minimize(loss_and_gradient, np.zeros(2), jac=True, method="L-BFGS-B",
+                               options={"maxiter": 200})
+    return float(result.x[0]), float(result.x[1]) if two else 0.0
 
 
 def fit_mace(nig: NIG, y: torch.Tensor, two: bool) -> tuple[float, float]:
