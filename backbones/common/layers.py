@@ -227,8 +227,8 @@ def cat_channels(parts: Sequence[Tensor], layout: torch.memory_format) -> Tensor
     """
     if layout == torch.contiguous_format:
         return torch.cat(parts, dim=1)
-    if torch.is_grad_enabled():
-        return torch.cat(parts, dim=1).contiguous(memory_format=layout)
+    if torch.is_grad_enabled() or torch.compiler.is_compiling():  # dynamo takes no strided ``out=``; inductor
+        return torch.cat(parts, dim=1).contiguous(memory_format=layout)  # plans the buffers itself
     first = parts[0]
     shape = (first.shape[0], sum(part.shape[1] for part in parts), *first.shape[2:])
     out = torch.empty(shape, dtype=first.dtype, device=first.device, memory_format=layout)
@@ -294,9 +294,11 @@ def upconv_bn_3d(in_channels: int, out_channels: int, fold: bool = True) -> Conv
 def sum_into(fresh: Tensor, other: Tensor) -> Tensor:
     """``fresh + other``, written into ``fresh`` without autograd when nothing changes by it (same
     shape and result dtype): ``fresh`` must be a layer's new output that nothing else reads. In
-    inference this saves a buffer and the page faults of a new one (a + b = b + a exactly)."""
+    inference this saves a buffer and the page faults of a new one (a + b = b + a exactly). For tensors of
+    one shape the result dtype is ``promote_types`` of theirs (``result_type``, which differs only for
+    0-dim against dimensioned operands, returns a dtype that ``torch.compile`` breaks its graph at)."""
     in_place = not (torch.is_grad_enabled() and (fresh.requires_grad or other.requires_grad))
-    if in_place and fresh.shape == other.shape and torch.result_type(fresh, other) == fresh.dtype:
+    if in_place and fresh.shape == other.shape and torch.promote_types(fresh.dtype, other.dtype) == fresh.dtype:
         return fresh.add_(other)
     return fresh + other
 
