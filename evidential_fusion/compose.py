@@ -17,10 +17,15 @@ from torch import Tensor, nn
 from .fusion import MoNIG
 from .nig import NIG
 from .registry import create_backbone
-from .validation import crop_spatial, pad_spatial, pair_values_checked, validate_stereo_pair
+from .validation import all_hold, crop_spatial, pad_spatial, pair_values_checked, validate_stereo_pair
 
 if TYPE_CHECKING:
     from .calibration import OutputCalibration
+
+
+#: The end of a non-finite output's message: what to check.
+CORRUPT_HINT = ("; its weights or its input are corrupt: check the checkpoint (e.g. retrain or re-download it) and "
+                "the images")
 
 
 class NonFiniteOutputError(RuntimeError):
@@ -29,18 +34,16 @@ class NonFiniteOutputError(RuntimeError):
     def __init__(self, source: str, counts: Mapping[str, int]) -> None:
         self.source = source
         fields = ", ".join(f"{name} {count}" for name, count in counts.items() if count)
-        super().__init__(
-            f"{source} produced non-finite values (NaN/Inf per field: {fields}); its weights or its input are "
-            "corrupt: check the checkpoint (e.g. retrain or re-download it) and the images"
-        )
+        super().__init__(f"{source} produced non-finite values (NaN/Inf per field: {fields}){CORRUPT_HINT}")
 
 
 def check_finite(source: str, nig: NIG) -> None:
     """Raise :class:`NonFiniteOutputError` naming ``source`` if a field of ``nig`` holds NaN/Inf (one
-    device pass per field, one host synchronisation in all)."""
+    device pass per field, one host synchronisation in all; under ``torch.compile``/``torch.export`` a
+    run-time assertion in the graph, see :func:`~evidential_fusion.validation.all_hold`)."""
     fields = nig.as_tuple()
     finite = torch.stack([torch.isfinite(field).all() for field in fields])
-    if not bool(finite.all()):
+    if not all_hold(finite, f"{source} produced non-finite values (NaN/Inf){CORRUPT_HINT}"):
         counts = {name: int((~torch.isfinite(field)).sum()) for name, field in zip(("delta", "gamma", "alpha", "beta"),
                                                                                     fields)}
         raise NonFiniteOutputError(source, counts)

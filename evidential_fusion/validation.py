@@ -18,10 +18,33 @@ class StereoInputError(ValueError):
 _values_checked: ContextVar[bool] = ContextVar("stereo_pair_values_checked", default=False)
 
 
+def all_hold(flags: Tensor, message: str) -> bool:
+    """Whether every element of the bool tensor ``flags`` is True (one host synchronisation).
+
+    While ``torch.compile`` or ``torch.export`` traces, branching on that value would break the graph
+    (compile) or stop the export (a data-dependent guard), so there the graph asserts it at run time
+    instead (``torch._assert_async``: a RuntimeError with ``message`` when it fails) and this returns
+    True: a traced model raises that RuntimeError where an eager one raises the caller's own error.
+
+    Example:
+        >>> all_hold(torch.tensor([True, True]), "unused"), all_hold(torch.tensor([True, False]), "unused")
+        (True, False)
+    """
+    if torch.compiler.is_compiling():
+        torch._assert_async(flags.all(), message)
+        return True
+    return bool(flags.all())
+
+
 @contextmanager
 def pair_values_checked() -> Iterator[None]:
     """Inside this block :func:`validate_stereo_pair` skips its pass over the pixel values (a caller,
-    e.g. a composition running its branches, has checked them once already); shapes are still checked."""
+    e.g. a composition running its branches, has checked them once already); shapes are still checked.
+    Under ``torch.compile``/``torch.export`` it does nothing (dynamo cannot trace the context variable):
+    there each check is a run-time assertion in the graph, no host synchronisation."""
+    if torch.compiler.is_compiling():
+        yield
+        return
     token = _values_checked.set(True)
     try:
         yield
@@ -75,7 +98,11 @@ def validate_stereo_pair(
             f"stereo pair of {height}x{width} is smaller than this model's minimum of "
             f"{min_size[0]}x{min_size[1]} (HxW); upsample or pad the images to at least that size"
         )
-    if _values_checked.get():
+    if not torch.compiler.is_compiling() and _values_checked.get():
+        return
+    finite = torch.stack([torch.isfinite(left).all(), torch.isfinite(right).all()])
+    if all_hold(finite, "the stereo pair holds NaN/Inf values; replace them (e.g. torch.nan_to_num) before running "
+                        "the model"):
         return
     for name, image in (("left", left), ("right", right)):
         bad = ~torch.isfinite(image)
