@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from .fusion import MoNIG
 from .nig import NIG
+from .pytree_nodes import register_node
 from .registry import create_backbone
 from .validation import all_hold, crop_spatial, pad_spatial, pair_values_checked, validate_stereo_pair
 
@@ -99,6 +100,21 @@ class FusionOutput:
 
     def __getitem__(self, branch: str) -> BranchOutput:
         return self.branches[branch]
+
+
+def _calibration_to_save(calibration: OutputCalibration | None) -> None:
+    """A saved program's tree spec holds JSON, which an output's calibration module is not."""
+    if calibration is not None:
+        raise TypeError("the outputs of this program carry the model's OutputCalibration, which a saved program "
+                        "cannot hold: export the model with model.calibration = None to save it, and recalibrate "
+                        "its outputs with the calibration (calibration(output)) after loading")
+
+
+# Pytree nodes (torch.export, tree_map): their NIGs and extras are the children; the calibration, a module,
+# is static context.
+register_node(BranchOutput, ("nig", "extras"), lambda children, _: BranchOutput(*children))
+register_node(FusionOutput, ("fused", "branches"), lambda children, calibration: FusionOutput(*children, calibration),
+              context=lambda output: output.calibration, dumpable_context=_calibration_to_save)
 
 
 class BranchOutputError(TypeError):

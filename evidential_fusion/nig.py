@@ -41,6 +41,7 @@ from torch.distributions import Chi2, Distribution, Gamma, constraints
 from torch.distributions import StudentT as _TorchStudentT
 from torch.distributions.utils import broadcast_all
 
+from .pytree_nodes import register_node
 from .shapes import broadcast_shape
 from .special import log_gamma_ratio, standard_t_cdf, standard_t_icdf
 
@@ -417,6 +418,12 @@ class NIG(Distribution):
         """Concatenate several NIGs field by field along an existing dimension."""
         return cls(*(torch.cat([n.as_tuple()[i].expand(n.shape) for n in nigs], dim) for i in range(4)),
                    validate_values=False)
+
+
+# δ, γ, α, β are its pytree children (torch.export, tree_map); rebuilt without a value check, keeping the
+# switch for samples (a NIG of fields derived from valid ones is valid).
+register_node(NIG, FIELDS, lambda fields, validate_args: NIG._trusted(fields, validate_args),
+              context=lambda nig: nig._validate_args)
 
 
 class StudentTPredictive(_TorchStudentT):
