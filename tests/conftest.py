@@ -45,3 +45,27 @@ def motorcycle_png_pair(tmp_path_factory):
     write_rgb(folder / "im0.png", sample.left)
     write_rgb(folder / "im1.png", sample.right)
     return folder / "im0.png", folder / "im1.png", sample
+
+
+#: The two ways a float32 CPU forward of an adapter runs: the fused C kernels, and the PyTorch forms that
+#: replace them where they are switched off (``EVIDENTIAL_FUSION_NATIVE=0``) or cannot be built (no C compiler).
+KERNEL_MODES = ("fused_kernels", "pytorch_forms")
+
+
+@pytest.fixture(params=KERNEL_MODES)
+def kernel_mode(request: pytest.FixtureRequest) -> Iterator[str]:
+    """Run a test once on the adapters' fused C kernels and once on their PyTorch forms (issue 25: the
+    official parity holds on both in one run). Where the kernels are not in use (switched off, no
+    compiler) the ``fused_kernels`` run would repeat the other one, and skips, saying why. (Here rather
+    than in ``tests/backbones/conftest.py``: a second ``conftest`` module clashes with this one under
+    ``--doctest-modules``.)"""
+    from evidential_fusion_backbones.common import native  # the adapters' package: imported by the tests that ask
+
+    if request.param == "pytorch_forms":
+        with native.switched_off():
+            yield request.param
+        return
+    if not native.available():
+        pytest.skip(f"the fused kernels are not in use here ({native.unavailable_reason()}); "
+                    "the pytorch_forms run covers this test")
+    yield request.param

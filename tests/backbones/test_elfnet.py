@@ -45,6 +45,7 @@ def _targets(fixture: dict) -> dict:
 
 @pytest.mark.slow  # 7 s each: official parity of the full ELFNet
 @pytest.mark.parametrize("case", ["A", "B"])
+@pytest.mark.usefixtures("kernel_mode")  # on the fused C kernels and on their PyTorch forms
 def test_official_outputs_with_and_without_ground_truth(elfnet, case):
     fixture = load_fixture(case)
     left, right = fixture["inputs"]["left"], fixture["inputs"]["right"]

@@ -1,13 +1,13 @@
-"""Official parity on the CPU kernels of another instruction set than this machine's, and with the
-project's native kernels switched off.
+"""Official parity on the CPU kernels of another instruction set than this machine's.
 
 oneDNN and PyTorch pick their kernels by CPU (AVX-512 here, AVX2 on many CI machines), and their float
 rounding differs between kernels. STTR's disparity mode is a discrete choice that an ulp can flip, so
 an arithmetic that matches the official fixtures on one instruction set need not on another (a
 recomposed in-place batch norm once passed on AVX-512 and failed on AVX2). The parity
-tests are rerun in a fresh process capped at AVX2, where both libraries read the cap at start-up. They
-are also rerun with ``EVIDENTIAL_FUSION_NATIVE=0``: the PyTorch forms that a machine without a C compiler
-runs must match the official outputs as the fused kernels do.
+tests are rerun in a fresh process capped at AVX2, where both libraries read the cap at start-up. Each
+of them runs on the project's fused C kernels and on their PyTorch forms (the ``kernel_mode`` fixture:
+the forms a machine without a C compiler, or with ``EVIDENTIAL_FUSION_NATIVE=0``, runs must match the
+official outputs as the kernels do), in the suite's own process and in this rerun alike.
 """
 
 from __future__ import annotations
@@ -35,15 +35,9 @@ def rerun_parity(environment: dict[str, str]) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.slow  # 43 s: the parity tests rerun in a second process
+@pytest.mark.slow  # 98 s on a busy 2-core box: the parity tests on the kernels and on the PyTorch forms
 def test_official_parity_holds_on_avx2_kernels():
     capped = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"} if platform.machine() in (
         "x86_64", "AMD64") else {}
     done = rerun_parity(capped)
-    assert done.returncode == 0, done.stdout[-3000:]
-
-
-@pytest.mark.slow  # about a minute: the parity tests rerun on the PyTorch forms of the fused kernels
-def test_official_parity_holds_with_the_native_kernels_off():
-    done = rerun_parity({"EVIDENTIAL_FUSION_NATIVE": "0"})
     assert done.returncode == 0, done.stdout[-3000:]

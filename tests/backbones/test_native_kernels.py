@@ -152,6 +152,13 @@ def test_switched_off_runs_the_torch_forms_inside_the_block_only() -> None:
     assert native.available()
 
 
+def test_the_kernel_mode_fixture_runs_a_test_on_the_kernels_then_on_the_pytorch_forms(kernel_mode) -> None:
+    """What the official-parity tests rely on (``tests/conftest.py``): the kernels are in use in
+    the ``fused_kernels`` run (it skips where they are not built) and not in the ``pytorch_forms`` one."""
+    assert native.available() == (kernel_mode == "fused_kernels")
+    assert native.mish_(torch.randn(100)) == (kernel_mode == "fused_kernels")
+
+
 def test_native_row_attention_declines_what_it_does_not_cover() -> None:
     _, q, k, v, tables = _inputs(2, 9, 2, 16)
     assert native.row_attention(q.double(), k.double(), v.double(), None, False) is None

@@ -69,6 +69,7 @@ def test_registered_and_configurable():
 
 # ----------------------------------------------------------------------------------- parity
 @pytest.mark.parametrize("case", ["A", "B"])
+@pytest.mark.usefixtures("kernel_mode")  # on the fused C kernels and on their PyTorch forms
 def test_matches_official_outputs_and_stage_intermediates(pcwnet, case):
     fixture = load_fixture(case)
     intermediates = load_fixture(case, intermediates=True)

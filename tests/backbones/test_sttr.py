@@ -76,6 +76,7 @@ def test_state_dict_is_the_official_sttr_layout():
 
 
 @pytest.mark.parametrize("case", ["A", "B"])
+@pytest.mark.usefixtures("kernel_mode")  # on the fused C kernels and on their PyTorch forms
 def test_official_parity_with_and_without_ground_truth(sttr, case):
     fixture, intermediates = load_fixture(case), load_fixture(case, intermediates=True)
     inputs = fixture["inputs"]
