@@ -30,11 +30,12 @@ def _compiler_works() -> bool:
     return compiler is not None and subprocess.run([compiler, "--version"], capture_output=True).returncode == 0
 
 
-#: The comparisons of a kernel with its PyTorch form need the kernels built: where no C compiler works
-#: (none installed, or CC=/bin/false) the PyTorch forms run alone and these have nothing to compare.
+#: The comparisons of a kernel with its PyTorch form need the kernels in use: where no C compiler works
+#: (none installed, or CC=/bin/false), or with EVIDENTIAL_FUSION_NATIVE=0, the PyTorch forms run alone and
+#: these have nothing to compare.
 #: CI has a compiler, and there test_the_kernels_build_wherever_a_compiler_works makes sure they run.
-needs_kernels = pytest.mark.skipif(not native.available(), reason="no working C compiler here: the kernels are "
-                                   f"not built ({build.unavailable_reason()})")
+needs_kernels = pytest.mark.skipif(not native.available(),
+                                   reason=f"the kernels are not in use here ({build.unavailable_reason()})")
 
 
 def test_the_kernels_build_wherever_a_compiler_works() -> None:

@@ -10,8 +10,8 @@ from evidential_fusion.heads import linear_resize_indices
 from evidential_fusion_backbones.common import native
 from evidential_fusion_backbones.common.native import build
 
-needs_kernels = pytest.mark.skipif(not native.available(), reason="no working C compiler here: the kernels are "
-                                   f"not built ({build.unavailable_reason()})")
+needs_kernels = pytest.mark.skipif(not native.available(),
+                                   reason=f"the kernels are not in use here ({build.unavailable_reason()})")
 
 
 def _attention_inputs(width: int = 9, heads: int = 2, dim: int = 16) -> tuple[torch.Tensor, ...]:
