@@ -30,11 +30,12 @@ def _compiler_works() -> bool:
     return compiler is not None and subprocess.run([compiler, "--version"], capture_output=True).returncode == 0
 
 
-#: The comparisons of a kernel with its PyTorch form need the kernels built: where no C compiler works
-#: (none installed, or CC=/bin/false) the PyTorch forms run alone and these have nothing to compare.
+#: The comparisons of a kernel with its PyTorch form need the kernels in use: where no C compiler works
+#: (none installed, or CC=/bin/false), or with EVIDENTIAL_FUSION_NATIVE=0, the PyTorch forms run alone and
+#: these have nothing to compare.
 #: CI has a compiler, and there test_the_kernels_build_wherever_a_compiler_works makes sure they run.
-needs_kernels = pytest.mark.skipif(not native.available(), reason="no working C compiler here: the kernels are "
-                                   f"not built ({build.unavailable_reason()})")
+needs_kernels = pytest.mark.skipif(not native.available(),
+                                   reason=f"the kernels are not in use here ({build.unavailable_reason()})")
 
 
 def test_the_kernels_build_wherever_a_compiler_works() -> None:
@@ -150,6 +151,13 @@ def test_switched_off_runs_the_torch_forms_inside_the_block_only() -> None:
     with native.switched_off():
         assert not native.available() and not native.mish_(x.clone())
     assert native.available()
+
+
+def test_the_kernel_mode_fixture_runs_a_test_on_the_kernels_then_on_the_pytorch_forms(kernel_mode) -> None:
+    """What the official-parity tests rely on (``tests/conftest.py``): the kernels are in use in
+    the ``fused_kernels`` run (it skips where they are not built) and not in the ``pytorch_forms`` one."""
+    assert native.available() == (kernel_mode == "fused_kernels")
+    assert native.mish_(torch.randn(100)) == (kernel_mode == "fused_kernels")
 
 
 def test_native_row_attention_declines_what_it_does_not_cover() -> None:
