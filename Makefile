@@ -70,7 +70,7 @@ psm-model: weights
 
 # Train ELFNet-PSM + SGBM (backbones/elfnet/train_psm_sgbm.py: the learnt branches of the shipped ELFNet-PSM,
 # then every evidence head with OpenCV SGBM's as a third branch; about 15 minutes on 2 CPU cores), a candidate
-# for the default that is not shipped (benchmarks/README.md says why); the model file lands in
+# for the default that is not shipped (benchmarks/HISTORY.md says why); the model file lands in
 # $(PSM_SGBM_RUN)/export/ (the stage is kept in the run folder and reused).
 PSM_SGBM_RUN ?= runs/psm_sgbm
 psm-sgbm-model: weights

@@ -43,6 +43,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +54,9 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
+from benchmarks.results import results_path, write_records  # noqa: E402
 from evidential_fusion.compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing  # noqa: E402
+from evidential_fusion.engine.provenance import git_commit, machine_description  # noqa: E402
 from evidential_fusion_backbones.common import native  # noqa: E402
 
 # ----------------------------------------------------------------------------- sgemm rate
@@ -273,6 +276,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--timeout", type=float, default=900, help="seconds per configuration")
+    parser.add_argument("--record", metavar="NAME", help="also write the JSON lines to benchmarks/results/NAME.jsonl")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -285,8 +289,13 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     if args.worker:
         print(json.dumps(run_configuration(args)), flush=True)
         return []
+    command_line = " ".join(["python benchmarks/elfnet_speed.py", *(sys.argv[1:] if argv is None else argv)])
+    machine = {"kind": "machine", **machine_description(), "commit": git_commit(),
+               "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "command": command_line}
+    print(json.dumps(machine), flush=True)
     sgemm = sgemm_gflops(args.threads)
-    print(json.dumps({"kind": "sgemm", "threads": args.threads, "gflops": round(sgemm, 1)}), flush=True)
+    records = [machine, {"kind": "sgemm", "threads": args.threads, "gflops": round(sgemm, 1)}]
+    print(json.dumps(records[-1]), flush=True)
     rows = []
     for command in configurations(args):
         full = [sys.executable, str(Path(__file__).resolve()), *command]
@@ -299,11 +308,34 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
             row = {"kind": "failed", "command": " ".join(command), "error": error.stderr.strip()[-500:]}
         print(json.dumps(row), flush=True)
         rows.append(row)
-    print(json.dumps({"kind": "sgemm", "threads": args.threads, "gflops": round(sgemm_gflops(args.threads), 1),
-                      "when": "after"}), flush=True)
+    records += rows
+    records.append({"kind": "sgemm", "threads": args.threads, "gflops": round(sgemm_gflops(args.threads), 1),
+                    "when": "after"})
+    print(json.dumps(records[-1]), flush=True)
     print_table(rows, sgemm)
+    if args.record:
+        print(f"\nrecorded in {write_records(results_path(args.record), records)}")
     return rows
 
+
+def markdown(records: list[dict[str, Any]]) -> str:
+    """A Markdown table of one run's measurement records (the rows of :func:`run_configuration`)."""
+    lines = ["| configuration | median s | rounds s | CPU s | peak RSS GB | GFLOP | GFLOP/s | % sgemm | × bound |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        if r.get("kind") in ("skipped", "failed"):
+            lines.append(f"| `{r['command']}` | {r['kind']}: {r['error']} | | | | | | | |")
+        if r.get("kind") != "measurement":
+            continue
+        name = f"{r['mode'].replace('_', ' ')} {r['size'].replace('x', '×')}"
+        name = f"{r['batch']} × {name}" if r["batch"] > 1 else name
+        name += f", {r['dtype']}" if r["dtype"] != "fp32" else ""
+        name += f", checkpointing {r['checkpointing']}" if r["checkpointing"] != "default" else ""
+        rounds = ", ".join(f"{t:.2f}" for t in r["times_s"])
+        lines.append(f"| {name} | {r['median_s']:.3f} | {rounds} | {r['cpu_s']:.2f} | {r['peak_rss_gb']:.3f} | "
+                     f"{r['gflop']:.1f} | {r['gflops']:.1f} | {100 * r['sgemm_fraction']:.1f} | "
+                     f"{r['bound_ratio']:.2f} |")
+    return "\n".join(lines)
 
 if __name__ == "__main__":
     main()

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
+import sys
 import time
 from collections.abc import Iterable
+from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,6 +34,12 @@ from evidential_fusion.data.photo_scenes import PhotoSceneConfig, PhotoStereoDat
 from evidential_fusion.data.resize import rescale_sample
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.engine.predict import imagenet_preprocess
+from evidential_fusion.engine.provenance import git_commit, machine_description
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script: the repository's benchmarks package
+    sys.path.insert(0, str(ROOT))
+from benchmarks.results import results_path, write_records  # noqa: E402
 
 
 @torch.no_grad()
@@ -81,6 +89,7 @@ def main() -> None:
     parser.add_argument("--max-disparity", type=float, default=48.0, help="the generators' disparity range "
                         "(default 48 px: the demo scale's model range)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--record", metavar="NAME", help="also write the JSON record to benchmarks/results/NAME.jsonl")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = create_model("psmnet.kitti2015").eval()
@@ -92,22 +101,33 @@ def main() -> None:
     reference = report["Motorcycle (Middlebury 2014)"]["epe"]
     for row in report.values():
         row["epe_over_motorcycle"] = row["epe"] / reference
-    print(json.dumps({"benchmark": "scene_realism", "model": "psmnet.kitti2015", "size": [motorcycle.height,
-                      motorcycle.width], "seed": args.seed, "scenes": args.scenes, "max_disparity": args.max_disparity,
-                      "seconds": time.perf_counter() - start, "python": platform.python_version(),
-                      "torch": torch.__version__, "results": report}))
-    print(f"\nPSMNet (KITTI 2015, frozen) at {motorcycle.height}x{motorcycle.width}\n")
-    print("| set | pairs | EPE (px) | × Motorcycle | D1 > 3 px | > 1 px | over / under | over / under by > 1 px | "
-          "signed error p5 / p50 / p95 | \\|error\\| p50 / p90 / p99 | pair EPE range |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, r in report.items():
-        print(f"| {name} | {r['pairs']} | {r['epe']:.2f} | {r['epe_over_motorcycle']:.2f} | "
-              f"{100 * r['d1_3px']:.1f} % | "
-              f"{100 * r['bad_1px']:.1f} % | {100 * r['over']:.1f} / {100 * r['under']:.1f} % | "
-              f"{100 * r['over_1px']:.1f} / {100 * r['under_1px']:.1f} % | "
-              f"{r['signed_p5']:.2f} / {r['signed_p50']:.2f} / {r['signed_p95']:.2f} | "
-              f"{r['abs_p50']:.2f} / {r['abs_p90']:.2f} / {r['abs_p99']:.2f} | "
-              f"{r['pair_epe_min']:.2f}–{r['pair_epe_max']:.2f} |")
+    record = {"benchmark": "scene_realism", "model": "psmnet.kitti2015", "size": [motorcycle.height, motorcycle.width],
+              "seed": args.seed, "scenes": args.scenes, "max_disparity": args.max_disparity,
+              "seconds": time.perf_counter() - start, "machine": machine_description(), "commit": git_commit(),
+              "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "results": report}
+    print(json.dumps(record))
+    print()
+    print(markdown(record))
+    if args.record:
+        print(f"\nrecorded in {write_records(results_path(args.record), [record])}")
+
+
+def markdown(record: dict) -> str:
+    """The report's table from its JSON record."""
+    height, width = record["size"]
+    lines = [f"PSMNet (KITTI 2015, frozen) at {height}x{width}", "",
+             "| set | pairs | EPE (px) | × Motorcycle | D1 > 3 px | > 1 px | over / under | over / under by > 1 px | "
+             "signed error p5 / p50 / p95 | \\|error\\| p50 / p90 / p99 | pair EPE range |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in record["results"].items():
+        lines.append(f"| {name} | {r['pairs']} | {r['epe']:.2f} | {r['epe_over_motorcycle']:.2f} | "
+                     f"{100 * r['d1_3px']:.1f} % | "
+                     f"{100 * r['bad_1px']:.1f} % | {100 * r['over']:.1f} / {100 * r['under']:.1f} % | "
+                     f"{100 * r['over_1px']:.1f} / {100 * r['under_1px']:.1f} % | "
+                     f"{r['signed_p5']:.2f} / {r['signed_p50']:.2f} / {r['signed_p95']:.2f} | "
+                     f"{r['abs_p50']:.2f} / {r['abs_p90']:.2f} / {r['abs_p99']:.2f} | "
+                     f"{r['pair_epe_min']:.2f}–{r['pair_epe_max']:.2f} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -328,7 +328,7 @@ CHECKPOINTING_CHOICES = ("default", "all", "none")
 def set_gradient_checkpointing(model: nn.Module, choice: str) -> None:
     """Switch activation recomputation in backward for every part of ``model`` that offers it (a
     ``gradient_checkpointing`` attribute): ``"all"`` on, ``"none"`` off, ``"default"`` leaves each part's
-    own setting. It trades memory for time (benchmarks/README.md has the measured trade).
+    own setting. It trades memory for time (benchmarks/HISTORY.md has the measured trade).
 
     Example:
         >>> layer = nn.Linear(2, 2)

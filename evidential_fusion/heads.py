@@ -173,7 +173,7 @@ class CostVolumeNIGHead(nn.Module):
       shipped default model's logged training curve was produced with;
     * otherwise (inference): per chunk, rows by a gather-lerp, columns by the 1-D linear kernel, then
       pixel-major GEMMs (R, then [k; Rᵀ] giving δ and q at once) around a softmax along contiguous
-      memory, faster at inference (benchmarks/README.md).
+      memory, faster at inference (benchmarks/HISTORY.md).
 
     Shape:
         volume (B, 4, D, h, w), output_size (H, W) (default (h, w)) → NIG with fields (B, H, W);

@@ -28,8 +28,8 @@ OLD_DOTTED = re.compile(r"(?<![\w/.\-])" + OLD + r"\.[A-Za-z_]")
 # The one file that must name the old modules: it reads the shipped files' records, made under that name.
 READS_OLD_RECORDS = {FOLDER / "recorded_commands.py"}
 SOURCE_ROOTS = ("backbones", "evidential_fusion", "examples", "benchmarks", "tests")
-DOCUMENTS = ("README.md", "benchmarks/README.md", "Makefile", "pyproject.toml", ".ci/run", "docs/*.md",
-             "backbones/**/MODEL_CARD.md", "backbones/**/*.json")
+DOCUMENTS = ("README.md", "benchmarks/README.md", "benchmarks/HISTORY.md", "Makefile", "pyproject.toml", ".ci/run",
+             "docs/*.md", "backbones/**/MODEL_CARD.md", "backbones/**/*.json")
 
 
 def imports_of(tree: ast.AST, top: str) -> list[tuple[int, str]]:
