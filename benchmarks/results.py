@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from evidential_fusion.engine.output_files import write_files_atomically
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -25,19 +26,9 @@ def results_path(name: str) -> Path:
 
 
 def write_text_atomically(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file beside it, so that ``path`` is either the old
-    file or the whole new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-    return path
+    """Write ``text`` to ``path`` so that ``path`` is either the old file or the whole new one (the
+    engine's all-or-nothing writer, which prediction outputs use too)."""
+    return write_files_atomically({Path(path): text.encode("utf-8")})[0]
 
 
 def write_records(path: str | os.PathLike, records: Sequence[dict[str, Any]]) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -82,7 +83,7 @@ def test_records_are_replaced_whole_or_not_at_all(tmp_path, monkeypatch):
         assert json.loads(Path(source).read_text()) == {"kind": "new"}  # the whole new file was written first
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(results.os, "replace", interrupted)
+    monkeypatch.setattr(os, "replace", interrupted)
     with pytest.raises(KeyboardInterrupt):
         results.write_records(path, [{"kind": "new"}])
     monkeypatch.undo()
