@@ -109,7 +109,7 @@ paper's results load the official Scene Flow checkpoint: `elfnet demo --checkpoi
 | initialisation | {init} |
 | data | {metadata['trained_on']}; textures include scikit-image's photographs (not Motorcycle) |
 | recipe | `backbones/elfnet/recipes/{metadata['recipe']}.json`, loss preset `{metadata['loss']}` |
-| command | `make default-model` (= `{metadata['command']}`) |
+| command | `make lite-model` (= `{metadata['command']}`) |
 | training time | {metadata['training_seconds'] / 60:.0f} min of optimiser steps |
 | machine | {where} |
 | exported at commit | `{metadata['commit']}` |
