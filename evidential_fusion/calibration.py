@@ -53,6 +53,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .contract import calibration_of
 from .nig import NIG, StudentTPredictive
 
 FUSED = "fused"
@@ -423,7 +424,7 @@ def set_calibration_enabled(model: nn.Module, enabled: bool) -> bool:
         >>> set_calibration_enabled(nn.Identity(), False)
         False
     """
-    calibration = getattr(model, "calibration", None)
+    calibration = calibration_of(model)
     if not isinstance(calibration, OutputCalibration):
         return False
     calibration.enabled = bool(enabled)
@@ -439,7 +440,7 @@ def uncalibrated(model: nn.Module) -> Iterator[nn.Module]:
         >>> with uncalibrated(nn.Identity()) as raw:
         ...     pass
     """
-    calibration = getattr(model, "calibration", None)
+    calibration = calibration_of(model)
     previous = getattr(calibration, "enabled", None)
     set_calibration_enabled(model, False)
     try:

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
+from .contract import contract_of, min_input_size, model_config, model_name, model_tag
 from .fusion import MoNIG
 from .nig import NIG
 from .pytree_nodes import register_node
@@ -50,19 +51,24 @@ def check_finite(source: str, nig: NIG) -> None:
         raise NonFiniteOutputError(source, counts)
 
 
-#: The extra under which a branch that predicts occlusion returns its occlusion probability.
-OCCLUSION_EXTRA = "occ_pred"
-
-
 @dataclass
 class BranchOutput:
-    """What one branch returns: its final NIG at input resolution (fields (B, H, W)) and its extras
-    (branch-specific tensors or NIGs, e.g. per-stage NIGs, attention). One extra has a meaning the
-    evaluation knows: :data:`OCCLUSION_EXTRA`, the branch's (B, H, W) probability that a pixel is
-    occluded, scored against the true occlusion mask."""
+    """What one branch returns: its final NIG at input resolution (fields (B, H, W)), its extras
+    (branch-specific tensors or NIGs, e.g. per-stage NIGs, attention) and, for a branch that predicts
+    occlusion, ``occlusion``: the (B, H, W) probability that a pixel is occluded (seen by the left
+    camera only), which the evaluation scores against the true occlusion mask.
+
+    Example:
+        >>> import torch
+        >>> ones = torch.ones(1, 2, 3)
+        >>> out = BranchOutput(NIG(ones, ones, 2 * ones, ones), occlusion=torch.zeros(1, 2, 3))
+        >>> out.occlusion.shape, out.extras
+        (torch.Size([1, 2, 3]), {})
+    """
 
     nig: NIG
     extras: dict[str, Any] = field(default_factory=dict)
+    occlusion: Tensor | None = None
 
 
 @dataclass
@@ -110,9 +116,16 @@ def _calibration_to_save(calibration: OutputCalibration | None) -> None:
                         "its outputs with the calibration (calibration(output)) after loading")
 
 
-# Pytree nodes (torch.export, tree_map): their NIGs and extras are the children; the calibration, a module,
-# is static context.
-register_node(BranchOutput, ("nig", "extras"), lambda children, _: BranchOutput(*children))
+def _branch_children(output: BranchOutput) -> tuple[str, ...]:
+    """A branch output's pytree children: its NIG and extras, and its occlusion map when it has one (a
+    ``None`` would be a leaf of its own)."""
+    return ("nig", "extras", "occlusion") if output.occlusion is not None else ("nig", "extras")
+
+
+# Pytree nodes (torch.export, tree_map): their NIGs, extras and occlusion maps are the children; whether
+# a branch output has an occlusion map, and the calibration (a module), are static context.
+register_node(BranchOutput, _branch_children, lambda children, has_occlusion: BranchOutput(*children),
+              context=lambda output: output.occlusion is not None)
 register_node(FusionOutput, ("fused", "branches"), lambda children, calibration: FusionOutput(*children, calibration),
               context=lambda output: output.calibration, dumpable_context=_calibration_to_save)
 
@@ -211,6 +224,9 @@ class EvidentialFusion(nn.Module):
                                  f"EvidentialFusion (such as {', '.join(sorted(_RESERVED | {'branch', 'forward'}))})")
             self.add_module(name, _build_branch(name, branches[name]))
         self.branch_names: tuple[str, ...] = tuple(names)
+        # read once, here: the forward (also under torch.compile) uses the plain tuple
+        sizes = [min_input_size(self.branch(name)) for name in names]
+        self._min_input_size = (max(s[0] for s in sizes), max(s[1] for s in sizes))
         self.fusion = fusion if fusion is not None else MoNIG()
         self.register_module("calibration", calibration)
         self.shared = nn.ModuleDict(dict(shared or {}))
@@ -223,9 +239,10 @@ class EvidentialFusion(nn.Module):
 
     @property
     def min_input_size(self) -> tuple[int, int]:
-        """Smallest (H, W) every branch accepts (branches declare ``min_input_size``; default 1×1)."""
-        sizes = [getattr(self.branch(n), "min_input_size", (1, 1)) for n in self.branch_names]
-        return max(s[0] for s in sizes), max(s[1] for s in sizes)
+        """Smallest (H, W) every branch accepts (each branch's input contract's, see
+        :func:`~evidential_fusion.contract.min_input_size`; default 1×1), read when the composition is
+        built."""
+        return self._min_input_size
 
     def forward(self, left: Tensor, right: Tensor, **kwargs: Any) -> FusionOutput:
         validate_stereo_pair(left, right)
@@ -268,13 +285,15 @@ def _has_size(value: Any, size: tuple[int, int]) -> bool:
 
 
 def _crop_output(output: BranchOutput, padded: tuple[int, int], size: tuple[int, int]) -> BranchOutput:
-    """The branch output with its NIG and every extra of the padded size cropped back to ``size``."""
+    """The branch output with its NIG, its occlusion map and every extra of the padded size cropped back
+    to ``size``."""
     def crop(value: Any) -> Any:
         if isinstance(value, NIG) and tuple(value.shape[-2:]) == padded:
             return value.map(lambda f: crop_spatial(f, size))
         return crop_spatial(value, size) if _has_size(value, padded) else value
 
-    return BranchOutput(crop(output.nig), {key: crop(value) for key, value in output.extras.items()})
+    return BranchOutput(crop(output.nig), {key: crop(value) for key, value in output.extras.items()},
+                        crop(output.occlusion))
 
 
 def branch_name(model: nn.Module) -> str:
@@ -287,7 +306,7 @@ def branch_name(model: nn.Module) -> str:
         >>> branch_name(model), branch_name(nn.Identity())
         ('stereo', 'net')
     """
-    name = getattr(model, "model_name", None) or "net"
+    name = model_name(model) or "net"
     if ":" in name:
         name = name.partition(":")[2].removeprefix("build_")
     return name if is_branch_name(name) else "net"
@@ -301,7 +320,8 @@ def as_composition(model: nn.Module, name: str | None = None, *,
     The wrapper records what rebuilds it: the branch's ``model_name``, ``model_tag`` and
     ``model_config`` (what :func:`~evidential_fusion.zoo.create_model` set) and ``model_branch``, the
     name the branch has in it; a model file or training checkpoint of the wrapper stores them, so that
-    loading it builds the branch and wraps it again under that name.
+    loading it builds the branch and wraps it again under that name. It carries the branch's resolved
+    input contract too (``model_contract``), so it is normalised and fed as the branch is.
 
     Example:
         >>> branch = nn.Identity()
@@ -315,10 +335,11 @@ def as_composition(model: nn.Module, name: str | None = None, *,
     name = name or branch_name(model)
     wrapper = EvidentialFusion({name: model}, calibration=calibration)
     wrapper.model_branch = name
-    if getattr(model, "model_name", None) is not None:
-        wrapper.model_name = model.model_name
-        wrapper.model_tag = getattr(model, "model_tag", None)
-        wrapper.model_config = dict(getattr(model, "model_config", {}))
+    wrapper.model_contract = contract_of(model)
+    if model_name(model) is not None:
+        wrapper.model_name = model_name(model)
+        wrapper.model_tag = model_tag(model)
+        wrapper.model_config = model_config(model)
     return wrapper
 
 

@@ -5,11 +5,13 @@ A model file is a ``torch.save`` of plain data, read back with ``weights_only=Tr
     {"format": "evidential_fusion.model", "version": 1,
      "model": name in the zoo or "package.module:function", "config": its keyword configuration,
      "as_branch": None, or the branch name when the weights are those of the model's one-branch fusion,
+     "contract": its input contract as JSON data (optional: older files have none),
      "state_dict": {key: tensor}, "metadata": {...}}
 
-A training checkpoint of :mod:`evidential_fusion.engine` records the same ``model``, ``config`` and
-``as_branch`` (its ``model_spec`` entry), so :func:`load_model_file` and :func:`resolve_model` rebuild
-the model it trained from it too, with the same trust rule.
+A training checkpoint of :mod:`evidential_fusion.engine` records the same ``model``, ``config``,
+``as_branch`` and ``contract`` (its ``model_spec`` entry), so :func:`load_model_file` and
+:func:`resolve_model` rebuild the model it trained from it too, with the same trust rule and the same
+input contract (:attr:`model.model_contract <evidential_fusion.contract.ModelDeclarations.model_contract>`).
 
 :func:`save_model` writes one atomically (floating tensors in ``dtype``, float16 by default: half the
 size, and the rounding is the file's, the same for everyone who loads it); :func:`load_model_file`
@@ -52,6 +54,7 @@ from .checkpoint import (
     save_atomic,
 )
 from .compose import as_composition
+from .contract import contract_of, model_branch, model_config, model_name
 from .weights_file import (  # noqa: F401  (public names re-exported)
     MODEL_FILE_FORMAT,
     MODEL_FILE_VERSION,
@@ -64,6 +67,7 @@ from .weights_file import (  # noqa: F401  (public names re-exported)
     load_state_into,
     load_weights_file,
     model_spec_of,
+    stored_contract,
 )
 from .zoo import ModelZooError, build_from_config, build_from_spec, is_callable_spec, is_trusted_spec
 
@@ -83,22 +87,25 @@ def save_model(model: nn.Module, path: str | os.PathLike, *, name: str | None = 
                config: Mapping[str, Any] | None = None, metadata: Mapping[str, Any] | None = None,
                dtype: torch.dtype = torch.float16) -> Path:
     """Write ``model`` as a model file. ``name``/``config`` default to what
-    :func:`~evidential_fusion.zoo.create_model` recorded on the model (``model_name``, ``model_config``)."""
-    name = name or getattr(model, "model_name", None)
+    :func:`~evidential_fusion.zoo.create_model` recorded on the model (``model_name``, ``model_config``);
+    its resolved input contract is recorded too (:func:`~evidential_fusion.contract.contract_of`)."""
+    name = name or model_name(model)
     if name is None:
         raise ValueError("save_model needs the zoo name of the model: build it with create_model or pass name=")
-    config = dict(getattr(model, "model_config", {}) if config is None else config)
+    config = model_config(model) if config is None else dict(config)
     return write_model_file(path, name, config, model.state_dict(), metadata, dtype,
-                            as_branch=getattr(model, "model_branch", None))
+                            as_branch=model_branch(model), contract=contract_of(model).to_json())
 
 
 def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, Any], state: Mapping[str, Tensor],
                      metadata: Mapping[str, Any] | None = None, dtype: torch.dtype = torch.float16, *,
-                     as_branch: str | None = None) -> Path:
+                     as_branch: str | None = None, contract: Mapping[str, Any] | None = None) -> Path:
     """Write a model file from its parts (atomically): the zoo ``name`` (or ``package.module:function``)
     and keyword ``config`` that rebuild the model, its ``state`` dict (floating weights in ``dtype``) and
     JSON ``metadata``; ``as_branch``: ``state`` is that of the model's one-branch fusion, the model
-    being the branch of that name. An existing file at ``path`` is replaced only when it is a model file.
+    being the branch of that name; ``contract``: its input contract as JSON data
+    (:meth:`~evidential_fusion.contract.InputContract.to_json`; None: none recorded, the zoo's card
+    applies on loading). An existing file at ``path`` is replaced only when it is a model file.
 
     Raises:
         CheckpointError: ``path`` is a folder, or a file that is not a model file (nothing written).
@@ -113,6 +120,8 @@ def write_model_file(path: str | os.PathLike, name: str, config: Mapping[str, An
                "metadata": _json_safe(dict(metadata or {}), "metadata")}
     if as_branch is not None:
         payload["as_branch"] = as_branch
+    if contract is not None:
+        payload["contract"] = _json_safe(stored_contract(contract, "the contract given").to_json(), "contract")
     return save_atomic(payload, path)
 
 
@@ -213,7 +222,8 @@ def model_from_payload(payload: Mapping[str, Any], path: str | os.PathLike,
     """The model of a checked model-file payload (see :func:`check_model_file_payload`), eval mode:
     its builder checked as trusted before any import, its configuration against the builder's
     signature before the builder runs."""
-    spec = {"model": payload["model"], "config": payload["config"], "as_branch": payload.get("as_branch")}
+    spec = {"model": payload["model"], "config": payload["config"], "as_branch": payload.get("as_branch"),
+            "contract": stored_contract(payload.get("contract"), f"model file {str(path)!r}")}
     return _rebuilt(spec, payload["state_dict"], path, "model file", trust_builder)
 
 
@@ -221,12 +231,15 @@ def _rebuilt(spec: Mapping[str, Any], state: Mapping[str, Tensor], path: str | o
              trust_builder: str | None) -> nn.Module:
     """The model ``spec`` (see :func:`~evidential_fusion.weights_file.model_spec_of`) records, built
     once its builder is trusted, wrapped as its one-branch fusion when ``as_branch`` says so, with
-    ``state`` loaded strictly (eval mode)."""
+    ``state`` loaded strictly (eval mode) and the input contract the file recorded (an
+    :class:`~evidential_fusion.contract.InputContract`, or None: the zoo's and the module's) attached."""
     check_builder_trusted(spec["model"], path, trust_builder, what=what)
     try:
         model = build_from_config(spec["model"], spec["config"])
     except ModelZooError as err:
         raise CheckpointError(f"{what} {str(path)!r}: {err}") from None
+    if spec.get("contract") is not None:
+        model.model_contract = spec["contract"]
     if spec.get("as_branch") is not None:
         model = as_composition(model, spec["as_branch"])
     load_state_into(model, state, f"{what} {path}")

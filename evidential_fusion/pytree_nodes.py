@@ -19,7 +19,7 @@ T = TypeVar("T")
 
 def register_node(
     cls: type[T],
-    names: Sequence[str],
+    names: Sequence[str] | Callable[[T], Sequence[str]],
     rebuild: Callable[[list[Any], Any], T],
     context: Callable[[T], Any] = lambda _: None,
     dumpable_context: Callable[[Any], Any] | None = None,
@@ -28,7 +28,9 @@ def register_node(
 
     Args:
         cls: the type.
-        names: the attributes that hold its tensors (or further nodes: NIGs, dicts of them).
+        names: the attributes that hold its tensors (or further nodes: NIGs, dicts of them), or a function
+            giving them for an instance (e.g. leaving out an optional attribute that is None, which
+            would otherwise be a leaf); ``context`` must then tell ``rebuild`` which ones there are.
         rebuild: ``rebuild(children, context)`` → an instance (children in the order of ``names``).
         context: what else an instance needs to be rebuilt (static for a traced program; default None).
         dumpable_context: the context as JSON for a saved program's tree spec (``torch.export.save``);
@@ -47,11 +49,14 @@ def register_node(
         tensor(4.)
     """
 
+    def names_of(node: T) -> Sequence[str]:
+        return names(node) if callable(names) else names
+
     def children(node: T) -> tuple[list[Any], Any]:
-        return [getattr(node, name) for name in names], context(node)
+        return [getattr(node, name) for name in names_of(node)], context(node)
 
     def children_with_keys(node: T) -> tuple[list[tuple[pytree.KeyEntry, Any]], Any]:
-        return [(pytree.GetAttrKey(name), getattr(node, name)) for name in names], context(node)
+        return [(pytree.GetAttrKey(name), getattr(node, name)) for name in names_of(node)], context(node)
 
     pytree.register_pytree_node(
         cls,

@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from .calibration import CALIBRATION_PREFIX, calibration_from_state_dict
 from .checkpoint import CheckpointError, check_state_dict, extract_state_dict, load_matching_state_dict, load_safely
+from .contract import InputContract, contract_of, model_branch, model_config, model_name
 
 MODEL_FILE_FORMAT = "evidential_fusion.model"
 MODEL_FILE_VERSION = 1
@@ -57,8 +58,8 @@ def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str,
     if not all(isinstance(key, str) for key in payload["config"]):
         raise CheckpointError(f"model file {str(path)!r} has a 'config' whose keys are not all names; the file is "
                               "corrupt or not of this format")
-    check_model_spec({"model": payload["model"], "config": payload["config"], "as_branch": payload.get("as_branch")},
-                     f"model file {str(path)!r}")
+    check_model_spec({"model": payload["model"], "config": payload["config"], "as_branch": payload.get("as_branch"),
+                      "contract": payload.get("contract")}, f"model file {str(path)!r}")
     if not isinstance(payload.get("metadata", {}), Mapping):
         raise CheckpointError(f"model file {str(path)!r} has a 'metadata' entry that is not a dict; the file is "
                               "corrupt or not of this format")
@@ -69,33 +70,38 @@ def check_model_file_payload(payload: Any, path: str | os.PathLike) -> dict[str,
 def model_spec_of(model: nn.Module) -> dict[str, Any] | None:
     """What rebuilds ``model``, as the model file and the training checkpoint record it:
     ``{"model": zoo name or "package.module:function", "config": keyword configuration,
-    "as_branch": the branch name when the weights are those of its one-branch fusion, else None}``,
-    from the attributes :func:`~evidential_fusion.zoo.create_model` and
-    :func:`~evidential_fusion.compose.as_composition` set. ``None`` for a model without a name, or
-    whose configuration is not JSON data (numbers, strings, lists, dicts): nothing could rebuild it.
+    "as_branch": the branch name when the weights are those of its one-branch fusion, else None,
+    "contract": its resolved input contract as JSON data}``, from the attributes
+    :func:`~evidential_fusion.zoo.create_model` and :func:`~evidential_fusion.compose.as_composition`
+    set. ``None`` for a model without a name, or whose configuration is not JSON data (numbers,
+    strings, lists, dicts): nothing could rebuild it.
 
     Example:
         >>> from torch import nn
         >>> model = nn.Linear(2, 1)
         >>> model.model_name, model.model_config = "torch.nn:Linear", {"in_features": 2, "out_features": 1}
-        >>> model_spec_of(model)
-        {'model': 'torch.nn:Linear', 'config': {'in_features': 2, 'out_features': 1}, 'as_branch': None}
+        >>> spec = model_spec_of(model)
+        >>> spec["model"], spec["config"], spec["as_branch"], spec["contract"]["ground_truth_inputs"]
+        ('torch.nn:Linear', {'in_features': 2, 'out_features': 1}, None, {})
         >>> model_spec_of(nn.Linear(2, 1)) is None
         True
     """
-    name = getattr(model, "model_name", None)
+    name = model_name(model)
     if not isinstance(name, str):
         return None
     try:
-        config = json.loads(json.dumps(dict(getattr(model, "model_config", None) or {})))
+        config = json.loads(json.dumps(model_config(model)))
     except (TypeError, ValueError):
         return None
-    return {"model": name, "config": config, "as_branch": getattr(model, "model_branch", None)}
+    return {"model": name, "config": config, "as_branch": model_branch(model),
+            "contract": contract_of(model).to_json()}
 
 
 def check_model_spec(spec: Any, what: str) -> dict[str, Any]:
     """``spec`` (a file's record of :func:`model_spec_of`) if it has that form, else one
-    :class:`CheckpointError` saying that ``what`` (the file, in words) is corrupt.
+    :class:`CheckpointError` saying that ``what`` (the file, in words) is corrupt. Its ``contract``
+    (optional: files written before contracts have none) comes back as an
+    :class:`~evidential_fusion.contract.InputContract` or None.
 
     Example:
         >>> check_model_spec({"model": "mynet", "config": {}, "as_branch": "mynet"}, "f.pt")["as_branch"]
@@ -111,7 +117,29 @@ def check_model_spec(spec: Any, what: str) -> dict[str, Any]:
                                                    and spec["as_branch"].isidentifier()))):
         raise CheckpointError(f"{what} has a model record that is not a name, a configuration of names and an "
                               "optional branch name; the file is corrupt or not of this format")
-    return {"model": spec["model"], "config": dict(spec["config"]), "as_branch": spec.get("as_branch")}
+    return {"model": spec["model"], "config": dict(spec["config"]), "as_branch": spec.get("as_branch"),
+            "contract": stored_contract(spec.get("contract"), what)}
+
+
+def stored_contract(data: Any, what: str) -> InputContract | None:
+    """The input contract a file recorded (JSON data), None where it recorded none, or one
+    :class:`CheckpointError` saying that ``what`` holds a corrupt one.
+
+    Example:
+        >>> stored_contract({"max_disparity": 64.0}, "f.pt").max_disparity, stored_contract(None, "f.pt")
+        (64.0, None)
+        >>> stored_contract({"max_disparity": "far"}, "f.pt")
+        Traceback (most recent call last):
+        ...
+        evidential_fusion.checkpoint.CheckpointError: f.pt has an input contract that is corrupt ... format ...
+    """
+    if data is None:
+        return None
+    try:
+        return InputContract.from_json(data)
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"{what} has an input contract that is corrupt or not of this format "
+                              f"({' '.join(str(err).split())[:160]})") from None
 
 
 def _shown(value: Any) -> str:

@@ -28,7 +28,7 @@ from evidential_fusion.data.middlebury import (
     read_nocc_mask,
     read_pfm_disparity,
 )
-from evidential_fusion.data.normalize import IMAGENET_MEAN, IMAGENET_STD, normalize_images
+from evidential_fusion.data.normalize import normalize_images
 from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.data.pfm import encode_pfm, parse_pfm, read_pfm, write_pfm
 from evidential_fusion.data.photo_scenes import (
@@ -55,13 +55,13 @@ from evidential_fusion.data.transforms import (
     OneOf,
     RandomCrop,
     RightShiftRotate,
+    crop_colour_augmentation,
+    flip_shift_colour_augmentation,
     kitti_training_augmentation,
-    sceneflow_training_augmentation,
+    training_augmentation,
 )
 
 __all__ = [
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
     "PHOTO_SOURCES",
     "BrightnessContrast",
     "ColourShift",
@@ -90,9 +90,11 @@ __all__ = [
     "SyntheticStereoDataset",
     "available_samples",
     "collate_stereo",
+    "crop_colour_augmentation",
     "encode_pfm",
     "fetch_photos",
     "fill_disocclusions",
+    "flip_shift_colour_augmentation",
     "generate_photo_scene",
     "generate_scene",
     "kitti_training_augmentation",
@@ -115,7 +117,7 @@ __all__ = [
     "read_rgb",
     "render_right_view",
     "right_out_of_view",
-    "sceneflow_training_augmentation",
+    "training_augmentation",
     "warp_right_to_left",
     "write_kitti_disparity",
     "write_pfm",

@@ -18,7 +18,7 @@ def generated_item(kind: str, seed: int, index: int, *, flat: SyntheticSceneConf
     """Item ``index`` of stream ``seed`` of the generator ``kind``, with that generator's configuration.
 
     Example:
-        >>> flat = SyntheticSceneConfig(height=32, width=48, disparity_range=(1.0, 8.0))
+        >>> flat = SyntheticSceneConfig(height=32, width=40, disparity_range=(1.0, 8.0))
         >>> generated_item("flat", 0, 1, flat=flat, photo=PhotoSceneConfig()).meta["dataset"]
         'synthetic'
     """

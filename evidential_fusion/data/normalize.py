@@ -1,8 +1,11 @@
-"""ImageNet normalisation of 0–255 RGB images, bit-exact with the official evaluation code of Lou et al. 2023.
+"""Mean/std normalisation of 0–255 RGB images, bit-exact with the official evaluation code of Lou et al. 2023.
 
 x = (v − m_c)·r_c in float32, with m_c = fl32(fl32(mean_c)·255) and r_c = fl32(1/fl32(fl32(std_c)·255)).
 For uint8 inputs this equals the official albumentations/cv2 pipeline for every value; the textbook
 ``(v/255 − mean)/std`` differs from it in the last bits of about two thirds of the values.
+
+The mean and standard deviation are a model's (its input contract,
+:meth:`evidential_fusion.contract.InputContract.preprocess`); this module assumes none.
 """
 
 from __future__ import annotations
@@ -13,28 +16,31 @@ import numpy as np
 import torch
 from torch import Tensor
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
+def normalization_constants(mean: Sequence[float], std: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(offset m, reciprocal r), float32 arrays of 3, as defined in the module docstring.
 
-def normalization_constants(
-    mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD
-) -> tuple[np.ndarray, np.ndarray]:
-    """(offset m, reciprocal r), float32 arrays of 3, as defined in the module docstring."""
+    Example:
+        >>> offset, reciprocal = normalization_constants((0.5, 0.5, 0.5), (0.25, 0.25, 0.25))
+        >>> offset.tolist(), reciprocal.dtype
+        ([127.5, 127.5, 127.5], dtype('float32'))
+    """
     offset = np.float32(mean) * np.float32(255.0)
     reciprocal = np.float32(1.0) / (np.float32(std) * np.float32(255.0))
     return offset.astype(np.float32), reciprocal.astype(np.float32)
 
 
-def normalize_images(
-    images: Tensor | np.ndarray,
-    mean: Sequence[float] = IMAGENET_MEAN,
-    std: Sequence[float] = IMAGENET_STD,
-) -> Tensor:
-    """0–255 RGB images → normalised float32 network input.
+def normalize_images(images: Tensor | np.ndarray, mean: Sequence[float], std: Sequence[float]) -> Tensor:
+    """0–255 RGB images → normalised float32 network input, ``(v/255 − mean)/std`` per channel
+    (``mean``, ``std``: three values on 0–1 RGB), computed as the module docstring says.
 
     Accepts uint8 (or float 0–255) images shaped (H, W, 3), (B, H, W, 3) (numpy or torch, channels
     last) or (B, 3, H, W) (torch); returns (B, 3, H, W) float32 on the input's device.
+
+    Example:
+        >>> out = normalize_images(np.full((2, 3, 3), 255, np.uint8), (0.0, 0.5, 1.0), (1.0, 0.5, 1.0))
+        >>> out.shape, [round(float(v), 5) for v in out[0, :, 0, 0]]
+        (torch.Size([1, 3, 2, 3]), [1.0, 1.0, 0.0])
     """
     tensor = torch.as_tensor(images)
     if tensor.dtype == torch.bool or not (tensor.dtype == torch.uint8 or torch.is_floating_point(tensor)):

@@ -261,10 +261,10 @@ def generate_photo_scene(config: PhotoSceneConfig | None = None, seed: int | np.
         >>> from evidential_fusion.data.photos import Photo
         >>> rng = np.random.default_rng(0)
         >>> photo = Photo("demo", "noise", rng.integers(0, 255, (120, 200, 3), dtype=np.uint8))
-        >>> config = PhotoSceneConfig(height=48, width=80, max_disparity=12.0)
+        >>> config = PhotoSceneConfig(height=40, width=80, max_disparity=12.0)
         >>> sample = generate_photo_scene(config, seed=1, photos=[photo])
         >>> sample.left.shape, sample.left.dtype, bool(0 < sample.disparity.max() < 12.0)
-        ((48, 80, 3), dtype('uint8'), True)
+        ((40, 80, 3), dtype('uint8'), True)
     """
     config = config or PhotoSceneConfig()
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -332,7 +332,7 @@ class PhotoStereoDataset(Dataset):
         >>> import numpy as np
         >>> from evidential_fusion.data.photos import Photo
         >>> photo = Photo("demo", "noise", np.random.default_rng(0).integers(0, 255, (90, 160, 3), dtype=np.uint8))
-        >>> data = PhotoStereoDataset(2, PhotoSceneConfig(height=32, width=48, max_disparity=8.0), photos=[photo])
+        >>> data = PhotoStereoDataset(2, PhotoSceneConfig(height=32, width=40, max_disparity=8.0), photos=[photo])
         >>> bool((data[1].left == data[1].left).all()) and data[0].meta["name"]
         'photo-0-0'
     """

@@ -10,13 +10,15 @@ Conventions (all arrays are NumPy, pixel-indexed ``[row, column]``, top-left ori
 * ``occlusion``: (H, W) bool or None. True where the left pixel is not seen by the right camera —
   hidden behind a nearer surface or falling outside the right image (``x − d < 0``). None = unknown.
 * ``disparity_right``/``valid_right``/``occlusion_right``: the same for the right view, where the
-  dataset has it (Scene Flow, Middlebury, synthetic); needed for the flip-and-swap augmentation.
+  dataset has it (rendered datasets, Middlebury, the synthetic scenes); needed for the flip-and-swap augmentation.
 * ``disparity``/``valid`` are None for splits without ground truth (benchmark test sets).
 * ``meta``: free-form dict (``dataset``, ``name``, file paths, calibration, ...).
 
 :meth:`StereoSample.to_tensors` and :func:`collate_stereo` produce the torch view used by models:
-``left``/``right`` (B, 3, H, W) float32, ``disp`` (B, H, W), ``valid``, ``occ_mask``,
-``occ_mask_right`` (B, H, W) bool — the keyword names the branches accept.
+``left``/``right`` (B, 3, H, W) float32, and the ground truth under the field names: ``disparity``
+(B, H, W) float32, ``valid``, ``occlusion``, ``occlusion_right`` (B, H, W) bool, ... A model's input
+contract maps the keywords its forward accepts onto these fields
+(:attr:`evidential_fusion.contract.InputContract.ground_truth_inputs`).
 """
 
 from __future__ import annotations
@@ -30,19 +32,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .normalize import IMAGENET_MEAN, IMAGENET_STD, normalize_images
+from ..contract import DEFAULT_MEAN, DEFAULT_STD, GROUND_TRUTH_FIELDS
+from .normalize import normalize_images
 
 _IMAGE_FIELDS = ("left", "right")
-_MAP_FIELDS = ("disparity", "valid", "occlusion", "disparity_right", "valid_right", "occlusion_right")
+_MAP_FIELDS = GROUND_TRUTH_FIELDS
 _BOOL_FIELDS = ("valid", "occlusion", "valid_right", "occlusion_right")
-_TENSOR_KEYS = {
-    "disparity": "disp",
-    "valid": "valid",
-    "occlusion": "occ_mask",
-    "disparity_right": "disp_right",
-    "valid_right": "valid_right",
-    "occlusion_right": "occ_mask_right",
-}
 
 
 @dataclass
@@ -106,23 +101,33 @@ class StereoSample:
     def to_tensors(
         self,
         normalize: bool = True,
-        mean: Sequence[float] = IMAGENET_MEAN,
-        std: Sequence[float] = IMAGENET_STD,
+        mean: Sequence[float] = DEFAULT_MEAN,
+        std: Sequence[float] = DEFAULT_STD,
     ) -> dict[str, Any]:
         """Torch view of one sample (no batch dimension).
 
+        Args:
+            normalize: normalise the images with ``mean`` and ``std`` (per channel on 0–1 RGB; the
+            defaults are the contract module's, :data:`~evidential_fusion.contract.DEFAULT_MEAN`),
+            bit-exactly (:func:`~.normalize.normalize_images`); else ``x/255``.
+
         Returns:
-            ``left``/``right``: (3, H, W) float32, :func:`~.normalize.normalize_images` (the official,
-            bit-exact ImageNet normalisation) if ``normalize`` else ``x/255``; ``disp``/``disp_right``:
-            (H, W) float32; ``valid``/``occ_mask``/``valid_right``/``occ_mask_right``: (H, W) bool;
-            ``meta``: the dict. Absent fields are left out.
+            ``left``/``right``: (3, H, W) float32; ``disparity``/``disparity_right``: (H, W) float32;
+            ``valid``/``occlusion``/``valid_right``/``occlusion_right``: (H, W) bool; ``meta``: the
+            dict. Absent fields are left out.
+
+        Example:
+            >>> sample = StereoSample(np.zeros((2, 3, 3), np.uint8), np.zeros((2, 3, 3), np.uint8),
+            ...                       np.ones((2, 3), np.float32), np.ones((2, 3), bool))
+            >>> sorted(sample.to_tensors())
+            ['disparity', 'left', 'meta', 'right', 'valid']
         """
         out: dict[str, Any] = {name: _image_to_tensor(getattr(self, name), normalize, mean, std)
                                for name in _IMAGE_FIELDS}
-        for name, key in _TENSOR_KEYS.items():
+        for name in _MAP_FIELDS:
             value = getattr(self, name)
             if value is not None:
-                out[key] = torch.from_numpy(np.ascontiguousarray(value))
+                out[name] = torch.from_numpy(np.ascontiguousarray(value))
         out["meta"] = self.meta
         return out
 
@@ -134,22 +139,31 @@ def _image_to_tensor(image: np.ndarray, normalize: bool, mean: Sequence[float], 
     return tensor.permute(2, 0, 1).float() / 255.0
 
 
-def collate_stereo(samples: Sequence[StereoSample], normalize: bool = True) -> dict[str, Any]:
-    """``collate_fn`` for a ``DataLoader`` over :class:`StereoSample`: stack into a batch dict.
+def collate_stereo(samples: Sequence[StereoSample], normalize: bool = True, mean: Sequence[float] = DEFAULT_MEAN,
+                   std: Sequence[float] = DEFAULT_STD) -> dict[str, Any]:
+    """``collate_fn`` for a ``DataLoader`` over :class:`StereoSample`: stack into a batch dict, the
+    images normalised with ``mean`` and ``std`` (as :meth:`StereoSample.to_tensors`; a model's own
+    are its input contract's).
 
     All samples must share one size (crop them first). A ground-truth key is included only when
     every sample has it. ``meta`` becomes a list of dicts.
 
     Returns:
-        ``left``/``right`` (B, 3, H, W) float32, ``disp`` (B, H, W) float32, masks (B, H, W) bool,
-        ``meta`` list.
+        ``left``/``right`` (B, 3, H, W) float32, ``disparity`` (B, H, W) float32, masks (B, H, W)
+        bool, ``meta`` list.
+
+    Example:
+        >>> pair = np.zeros((2, 3, 3), np.uint8)
+        >>> batch = collate_stereo([StereoSample(pair, pair, np.ones((2, 3), np.float32), np.ones((2, 3), bool))] * 2)
+        >>> batch["left"].shape, batch["disparity"].shape
+        (torch.Size([2, 3, 2, 3]), torch.Size([2, 2, 3]))
     """
     if not samples:
         raise ValueError("collate_stereo needs at least one sample")
     sizes = {s.left.shape[:2] for s in samples}
     if len(sizes) != 1:
         raise ValueError(f"cannot batch samples of different sizes {sorted(sizes)}; crop or resize them first")
-    views = [s.to_tensors(normalize=normalize) for s in samples]
+    views = [s.to_tensors(normalize=normalize, mean=mean, std=std) for s in samples]
     batch: dict[str, Any] = {}
     keys = [k for k in views[0] if k != "meta"]
     for key in keys:

@@ -5,9 +5,13 @@ Every transform is a callable ``transform(sample, rng) -> sample`` taking a :cla
 state, so a seed reproduces the result exactly. Inputs are not modified. Photometric transforms keep
 the image dtype (uint8 results are rounded and clipped to [0, 255]).
 
-The Scene Flow recipe of Lou et al. 2023 and Li et al. 2021 is :func:`sceneflow_training_augmentation`:
-flip with left/right swap, random crop, a small shift/rotation of the right image, an asymmetric
-colour shift, then either Gaussian noise or brightness/contrast.
+The photometric and geometric training recipe of Lou et al. 2023 and Li et al. 2021 is
+:func:`flip_shift_colour_augmentation`: flip with left/right swap, random crop, a small shift/rotation
+of the right image, an asymmetric colour shift, then either Gaussian noise or brightness/contrast.
+:func:`crop_colour_augmentation` is the recipe for data without right-view ground truth (no flip).
+
+A model's input contract names its recipe declaratively, by a name of :data:`AUGMENTATIONS` and a crop
+(:class:`~evidential_fusion.contract.TrainingAugmentation`); :func:`training_augmentation` builds it.
 """
 
 from __future__ import annotations
@@ -327,8 +331,20 @@ class ColourShift(_Photometric):
 
 
 # ----------------------------------------------------------------------------- recipes
-def sceneflow_training_augmentation(crop: tuple[int, int] | None = (360, 640)) -> Compose:
-    """The Scene Flow training recipe of Lou et al. 2023 / Li et al. 2021 (crop ``None`` keeps the full frame)."""
+def flip_shift_colour_augmentation(crop: tuple[int, int] | None = None) -> Compose:
+    """The photometric and geometric stereo training recipe of Lou et al. 2023 / Li et al. 2021: flip
+    with left/right swap (p = 0.5), a random ``crop`` (H, W) (``None`` keeps the full frame), a small
+    shift and rotation of the right image, an asymmetric colour shift, then Gaussian noise or
+    brightness/contrast. It needs the right view's ground truth for the swap (where a sample has it).
+
+    Example:
+        >>> import numpy as np
+        >>> from evidential_fusion.data.sample import StereoSample
+        >>> image = np.random.default_rng(0).integers(0, 255, (40, 60, 3), dtype=np.uint8)
+        >>> sample = StereoSample(image, image, np.full((40, 60), 2.0, np.float32), np.ones((40, 60), bool))
+        >>> flip_shift_colour_augmentation((32, 40))(sample, 0).left.shape
+        (32, 40, 3)
+    """
     steps: list[Transform] = [HorizontalFlipSwap(p=0.5)]
     if crop is not None:
         steps.append(RandomCrop(*crop))
@@ -340,11 +356,59 @@ def sceneflow_training_augmentation(crop: tuple[int, int] | None = (360, 640)) -
     return Compose(steps)
 
 
+def crop_colour_augmentation(crop: tuple[int, int] | None = None) -> Compose:
+    """A random ``crop`` (H, W) anywhere (``None``: the full frame) plus asymmetric colour and
+    brightness/contrast changes; no flip, so data without right-view ground truth (KITTI) can use it.
+
+    Example:
+        >>> import numpy as np
+        >>> from evidential_fusion.data.sample import StereoSample
+        >>> image = np.zeros((40, 60, 3), np.uint8)
+        >>> crop_colour_augmentation((16, 16))(StereoSample(image, image), 0).left.shape
+        (16, 16, 3)
+    """
+    steps: list[Transform] = [] if crop is None else [RandomCrop(*crop)]
+    return Compose([*steps, ColourShift(shift=20.0, p_asym=0.5), BrightnessContrast(p_asym=0.5)])
+
+
 def kitti_training_augmentation(crop: tuple[int, int] = (256, 512)) -> Compose:
-    """KITTI fine-tuning: random crop anywhere plus asymmetric colour and brightness/contrast changes
-    (no flip: KITTI has no right-view ground truth)."""
-    return Compose([
-        RandomCrop(*crop),
-        ColourShift(shift=20.0, p_asym=0.5),
-        BrightnessContrast(p_asym=0.5),
-    ])
+    """KITTI fine-tuning: :func:`crop_colour_augmentation` with a random crop (default 256×512)."""
+    return crop_colour_augmentation(crop)
+
+
+#: ``name → factory(crop) -> transform``: the recipes an input contract may name.
+AUGMENTATIONS: dict[str, Callable[[tuple[int, int] | None], Transform]] = {
+    "flip_shift_colour": flip_shift_colour_augmentation,
+    "crop_colour": crop_colour_augmentation,
+}
+
+
+def register_augmentation(name: str, factory: Callable[[tuple[int, int] | None], Transform]) -> None:
+    """Add a recipe ``factory(crop) -> transform`` under ``name`` (a name registered twice is an error).
+
+    Example:
+        >>> register_augmentation("doc_nothing", lambda crop: Compose([]))
+        >>> type(training_augmentation("doc_nothing")).__name__
+        'Compose'
+        >>> del AUGMENTATIONS["doc_nothing"]
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"an augmentation name is a non-empty string, got {name!r}")
+    if name in AUGMENTATIONS:
+        raise ValueError(f"an augmentation named {name!r} is already registered")
+    AUGMENTATIONS[name] = factory
+
+
+def training_augmentation(name: str, crop: tuple[int, int] | None = None) -> Transform:
+    """The recipe registered as ``name`` with its random ``crop`` (H, W) (``None``: the full frame).
+
+    Raises:
+        ValueError: no recipe has that name.
+
+    Example:
+        >>> training_augmentation("flip_shift_colour", (64, 96)).transforms[1]
+        RandomCrop(height=64, width=96, pad_if_smaller=True)
+    """
+    if name not in AUGMENTATIONS:
+        raise ValueError(f"no training augmentation named {name!r}; registered: {', '.join(sorted(AUGMENTATIONS))}")
+    return AUGMENTATIONS[name](crop)
