@@ -17,8 +17,10 @@ import math
 import cv2
 import numpy as np
 
+from .contract import SGBM_MAX_DISPARITY
 
-def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disparity: float = 192) -> np.ndarray:
+
+def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disparity: float = SGBM_MAX_DISPARITY) -> np.ndarray:
     """OpenCV semi-global block matching (3-way, 5×5 blocks) on uint8 RGB (H, W, 3) → (H, W) float32,
     searching ``max_disparity`` rounded up to a multiple of 16 (at most the image width allows).
 
@@ -28,7 +30,7 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, max_disparity: float = 1
     return fill_invalid_rows(sgbm_matches(left, right, max_disparity))
 
 
-def sgbm_matches(left: np.ndarray, right: np.ndarray, max_disparity: float = 192) -> np.ndarray:
+def sgbm_matches(left: np.ndarray, right: np.ndarray, max_disparity: float = SGBM_MAX_DISPARITY) -> np.ndarray:
     """The matches of :func:`sgbm_disparity` before the fill: (H, W) float32, NaN where SGBM's own checks
     (left-right consistency, uniqueness, speckle filter) rejected the match.
 

@@ -23,7 +23,7 @@ Underflow safety: when all γ are 0 at an element (softplus underflow in the off
 there), δ falls back to the unweighted mean of the present sources' δ; values and gradients stay finite.
 
 Precision: ⊕ computes in float32 whatever the sources' precision (float16 overflows at γ·δ > 65504,
-e.g. γ = 300, δ = 192), so float16/bfloat16 sources give a float32 result; float64 stays float64.
+e.g. γ = 400, δ = 200), so float16/bfloat16 sources give a float32 result; float64 stays float64.
 Weights must be finite and ≥ 0 and masks boolean; anything else is refused with a ``ValueError``.
 """
 

@@ -175,24 +175,30 @@ class CostVolumeNIGHead(nn.Module):
       pixel-major GEMMs (R, then [k; Rᵀ] giving δ and q at once) around a softmax along contiguous
       memory, faster at inference (benchmarks/HISTORY.md).
 
+    Args:
+        max_disp: the disparity range of the regression, K (required: it is the network's own range,
+            e.g. its cost volume's at full resolution, so the core assumes none).
+        min_evidence: the floor of the evidence (see :class:`NIGActivation`).
+        chunk_elements: at most this many values of the resized V_δ at once.
+
     Shape:
         volume (B, 4, D, h, w), output_size (H, W) (default (h, w)) → NIG with fields (B, H, W);
         δ ∈ [0, max_disp − 1].
 
     Example:
-        >>> head = CostVolumeNIGHead(max_disp=48)
-        >>> nig = head(torch.randn(1, 4, 12, 8, 10), output_size=(32, 40))
-        >>> nig.shape, bool(((nig.delta >= 0) & (nig.delta <= 47)).all())
+        >>> head = CostVolumeNIGHead(max_disp=40)
+        >>> nig = head(torch.randn(1, 4, 10, 8, 10), output_size=(32, 40))
+        >>> nig.shape, bool(((nig.delta >= 0) & (nig.delta <= 39)).all())
         (torch.Size([1, 32, 40]), True)
-        >>> volume = torch.randn(1, 4, 12, 8, 10)
-        >>> dense = dense_cost_volume_regression(volume, 48, (32, 40))  # the paper's memory-hungry form
+        >>> volume = torch.randn(1, 4, 10, 8, 10)
+        >>> dense = dense_cost_volume_regression(volume, 40, (32, 40))  # the paper's memory-hungry form
         >>> torch.allclose(head(volume, (32, 40)).delta, dense.delta, atol=1e-4)
         True
     """
 
     def __init__(
         self,
-        max_disp: int = 192,
+        max_disp: int,
         min_evidence: float = DEFAULT_MIN_EVIDENCE,
         chunk_elements: int = 1 << 21,
     ) -> None:

@@ -15,14 +15,17 @@ pixels by uncertainty, stay as they were. Fit on data the model was never traine
 the images you report.
 
 For the one-command calibration of a backbone's model file: :func:`fit_on_synthetic_scenes` (the
-held-out synthetic scenes, the fit and the JSON record of how it was made) and
+held-out scenes, the fit and the JSON record of how it was made) and
 :func:`add_synthetic_calibration_arguments` (the command-line options of such a command, with the
-backbone's own defaults).
+backbone's own defaults). The images are normalised, and pixels bounded, as the model's input
+contract says (:func:`evidential_fusion.contract.contract_of`) unless the caller says otherwise; the
+scene sets are :mod:`evidential_fusion.scenes`' (re-exported here).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import subprocess
 import time
 from collections.abc import Mapping, Sequence
@@ -44,11 +47,17 @@ from evidential_fusion.calibration import (
     fit_quantile_recalibration,
     uncalibrated,
 )
+from evidential_fusion.contract import FROM_CONTRACT, ContractDefault, contract_of
 from evidential_fusion.data.sample import StereoSample
-from evidential_fusion.data.synthetic import SyntheticSceneConfig, SyntheticStereoDataset
 from evidential_fusion.nig import NIG
+from evidential_fusion.scenes import PhotoScenes, Scenes, SyntheticScenes
 
-from .predict import ImagePreprocess, Log, imagenet_preprocess, resolve_device
+from .predict import ImagePreprocess, Log, resolve_device
+
+__all__ = ["DEFAULT_PIXELS_PER_IMAGE", "METHODS", "CalibrationPixels", "PhotoScenes", "SyntheticScenes",
+           "add_synthetic_calibration_arguments", "collect_calibration_pixels", "fit_calibration",
+           "fit_calibration_to_pixels", "fit_on_synthetic_scenes", "pit_values", "positive_count",
+           "scenes_from_arguments"]
 
 DEFAULT_PIXELS_PER_IMAGE = 4096
 METHODS = {
@@ -99,8 +108,8 @@ def collect_calibration_pixels(
     dataset: Any,
     *,
     pixels_per_image: int | None = DEFAULT_PIXELS_PER_IMAGE,
-    max_disparity: float | None = 192.0,
-    preprocess: ImagePreprocess = imagenet_preprocess,
+    max_disparity: float | ContractDefault | None = FROM_CONTRACT,
+    preprocess: ImagePreprocess | None = None,
     device: str | torch.device | None = "auto",
     seed: int = 0,
     log: Log | None = print,
@@ -114,13 +123,19 @@ def collect_calibration_pixels(
             ground truth.
         pixels_per_image: scored pixels drawn per image without replacement (None or more than there
             are: all of them).
-        max_disparity: score only ``d < max_disparity`` (None: no bound), as the evaluation does.
-        preprocess: (1, H, W, 3) uint8 → (1, 3, H, W) network input.
+        max_disparity: score only ``d < max_disparity`` (None: no bound), as the evaluation does
+            (default: the model contract's ``evaluation_max_disparity``).
+        preprocess: (1, H, W, 3) uint8 → (1, 3, H, W) network input (default: the model contract's
+            normalisation, :meth:`~evidential_fusion.contract.InputContract.preprocess`).
         device: where the model runs (``"auto"``: CUDA when available).
         seed: the pixel sampling generator's seed.
         log: one line per image (None: silent).
     """
     torch_device = resolve_device(device)
+    contract = contract_of(model)
+    preprocess = preprocess or contract.preprocess
+    if max_disparity is FROM_CONTRACT:
+        max_disparity = contract.evaluation_max_disparity
     model = model.to(torch_device).eval()
     rng = np.random.default_rng(seed)
     nigs: dict[str, list[NIG]] = {}
@@ -207,8 +222,8 @@ def fit_calibration(
     blend: float = DEFAULT_BLEND,
     outputs: Sequence[str] | None = None,
     pixels_per_image: int | None = DEFAULT_PIXELS_PER_IMAGE,
-    max_disparity: float | None = 192.0,
-    preprocess: ImagePreprocess = imagenet_preprocess,
+    max_disparity: float | ContractDefault | None = FROM_CONTRACT,
+    preprocess: ImagePreprocess | None = None,
     device: str | torch.device | None = "auto",
     seed: int = 0,
     log: Log | None = print,
@@ -231,11 +246,13 @@ def fit_calibration(
         ...     def __init__(self): super().__init__(); self.head = NIGHead(6, num_layers=0)
         ...     def forward(self, left, right, **kw): return BranchOutput(self.head(torch.cat([left, right], 1)))
         >>> model = EvidentialFusion({"a": Stacked(), "b": Stacked()})
-        >>> data = SyntheticStereoDataset(2, SyntheticSceneConfig(height=32, width=48), seed=5)
+        >>> data = SyntheticStereoDataset(2, SyntheticSceneConfig(height=32, width=40), seed=5)
         >>> calibration = fit_calibration(model, data, device="cpu", log=None)
         >>> calibration.outputs
         ('a', 'b', 'fused')
     """
+    if max_disparity is FROM_CONTRACT:
+        max_disparity = contract_of(model).evaluation_max_disparity
     pixels = collect_calibration_pixels(model, dataset, pixels_per_image=pixels_per_image,
                                         max_disparity=max_disparity, preprocess=preprocess, device=device,
                                         seed=seed, log=log)
@@ -249,69 +266,6 @@ def fit_calibration(
     return calibration
 
 
-@dataclass(frozen=True)
-class SyntheticScenes:
-    """Held-out synthetic calibration scenes: ``num_scenes`` scenes of ``seed`` (one the model was
-    never trained on), ``size`` (H, W) in px and disparities in ``disparity`` (low, high) px.
-
-    Example:
-        >>> scenes = SyntheticScenes(num_scenes=2, seed=7, size=(32, 48), disparity=(1.0, 8.0))
-        >>> len(scenes.dataset()), scenes.dataset()[0].left.shape, scenes.describe()["disparity_range"]
-        (2, (32, 48, 3), [1.0, 8.0])
-    """
-
-    num_scenes: int
-    seed: int
-    size: tuple[int, int]
-    disparity: tuple[float, float]
-
-    def dataset(self) -> SyntheticStereoDataset:
-        config = SyntheticSceneConfig(height=self.size[0], width=self.size[1],
-                                      disparity_range=(float(self.disparity[0]), float(self.disparity[1])))
-        return SyntheticStereoDataset(self.num_scenes, config, seed=self.seed)
-
-    def describe(self) -> dict[str, Any]:
-        """The JSON record of these scenes (``report["data"]`` of the fit)."""
-        return {"dataset": "SyntheticStereoDataset", "num_scenes": self.num_scenes, "seed": self.seed,
-                "size": list(self.size), "disparity_range": list(self.disparity)}
-
-
-@dataclass(frozen=True)
-class PhotoScenes:
-    """Calibration scenes made from photographs (:mod:`evidential_fusion.data.photo_scenes`):
-    ``num_scenes`` scenes of ``seed`` from the photographs of ``split``, ``size`` (H, W) in px and
-    disparities below ``max_disparity`` px. The same protocol as :class:`SyntheticScenes`.
-
-    Example:
-        >>> scenes = PhotoScenes(num_scenes=4, seed=7, size=(32, 48), max_disparity=8.0)
-        >>> scenes.describe()["dataset"], scenes.describe()["split"]
-        ('PhotoStereoDataset', 'train')
-    """
-
-    num_scenes: int
-    seed: int
-    size: tuple[int, int]
-    max_disparity: float
-    split: str = "train"
-
-    @property
-    def disparity(self) -> tuple[float, float]:
-        """(0, ``max_disparity``): the range the scenes' disparities lie in, as :class:`SyntheticScenes` has it."""
-        return 0.0, float(self.max_disparity)
-
-    def dataset(self):
-        from evidential_fusion.data.photo_scenes import PhotoSceneConfig, PhotoStereoDataset
-
-        config = PhotoSceneConfig(height=self.size[0], width=self.size[1], max_disparity=float(self.max_disparity),
-                                  split=self.split)
-        return PhotoStereoDataset(self.num_scenes, config, seed=self.seed)
-
-    def describe(self) -> dict[str, Any]:
-        """The JSON record of these scenes (``report["data"]`` of the fit)."""
-        return {"dataset": "PhotoStereoDataset", "num_scenes": self.num_scenes, "seed": self.seed,
-                "size": list(self.size), "max_disparity": float(self.max_disparity), "split": self.split}
-
-
 def _commit() -> str | None:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
@@ -322,25 +276,27 @@ def _commit() -> str | None:
 
 def fit_on_synthetic_scenes(
     model: nn.Module,
-    scenes: SyntheticScenes,
+    scenes: Scenes | None = None,
     *,
     family: str = DEFAULT_FAMILY,
     pixels_per_image: int | None = DEFAULT_PIXELS_PER_IMAGE,
-    preprocess: ImagePreprocess = imagenet_preprocess,
+    preprocess: ImagePreprocess | None = None,
     device: str | torch.device | None = "cpu",
     command: str | None = None,
     log: Log | None = print,
 ) -> tuple[OutputCalibration, dict[str, Any]]:
-    """:func:`fit_calibration` of ``model`` on ``scenes``, and the record of the fit to store with it.
+    """:func:`fit_calibration` of ``model`` on ``scenes`` (default: the scenes its input contract
+    names, ``calibration_scenes``), and the record of the fit to store with it.
 
     Returns ``(calibration, record)``: ``record`` is ``calibration.report`` (method, family, pixels,
     ``data`` = ``scenes.describe()``) with the seconds taken, the ``command`` that ran it, the git
     commit, the torch version and thread count. Arguments as in :func:`fit_calibration` (a runnable
     example is there); a backbone's command is::
 
-        scenes = SyntheticScenes(num_scenes=48, seed=2104, size=(256, 320), disparity=(1.0, 64.0))
+        scenes = SyntheticScenes(num_scenes=32, seed=2104, size=(256, 320), disparity=(1.0, 64.0))
         calibration, record = fit_on_synthetic_scenes(model, scenes, family="symmetric", command=command)
     """
+    scenes = scenes or contract_of(model).calibration_scenes
     started = time.perf_counter()
     calibration = fit_calibration(model, scenes.dataset(), family=family, pixels_per_image=pixels_per_image,
                                   preprocess=preprocess, device=device, log=log, describe=scenes.describe())
@@ -378,11 +334,13 @@ def positive_count(text: str) -> int:
     return value
 
 
-def add_synthetic_calibration_arguments(parser: argparse.ArgumentParser, defaults: SyntheticScenes,
+def add_synthetic_calibration_arguments(parser: argparse.ArgumentParser, defaults: SyntheticScenes | None,
                                         family: str = DEFAULT_FAMILY) -> argparse.ArgumentParser:
     """The options of a one-command calibration on synthetic scenes, with a backbone's ``defaults``:
     ``--family``, ``--num-scenes``, ``--seed``, ``--size HxW``, ``--disparity LOW HIGH``,
     ``--pixels-per-image``, ``--device``, ``--threads``; :func:`scenes_from_arguments` reads them back.
+    ``defaults=None``: the scene options default to None, filled later from the scenes the model's
+    contract names (``scenes_from_arguments(args, contract.calibration_scenes)``).
 
     Example:
         >>> parser = add_synthetic_calibration_arguments(argparse.ArgumentParser(), SyntheticScenes(8, 3, (64, 80),
@@ -392,17 +350,35 @@ def add_synthetic_calibration_arguments(parser: argparse.ArgumentParser, default
     """
     parser.add_argument("--family", choices=FAMILIES, default=family,
                         help=f"family of the PIT map (default {family}; see evidential_fusion.calibration)")
-    parser.add_argument("--num-scenes", type=positive_count, default=defaults.num_scenes)
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="synthetic scene seed (never one used in "
-                        "training)")
-    parser.add_argument("--size", type=_size, default=defaults.size, metavar="HxW")
-    parser.add_argument("--disparity", type=float, nargs=2, default=defaults.disparity, metavar=("LOW", "HIGH"))
+    parser.add_argument("--num-scenes", type=positive_count, default=None if defaults is None else defaults.num_scenes)
+    parser.add_argument("--seed", type=int, default=None if defaults is None else defaults.seed,
+                        help="scene seed (never one used in training)")
+    parser.add_argument("--size", type=_size, default=None if defaults is None else defaults.size, metavar="HxW")
+    parser.add_argument("--disparity", type=float, nargs=2, default=None if defaults is None else defaults.disparity,
+                        metavar=("LOW", "HIGH"))
     parser.add_argument("--pixels-per-image", type=positive_count, default=DEFAULT_PIXELS_PER_IMAGE)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=positive_count, default=2, help="torch CPU threads")
     return parser
 
 
-def scenes_from_arguments(args: argparse.Namespace) -> SyntheticScenes:
-    """The :class:`SyntheticScenes` of options added by :func:`add_synthetic_calibration_arguments`."""
-    return SyntheticScenes(args.num_scenes, args.seed, tuple(args.size), tuple(args.disparity))
+def scenes_from_arguments(args: argparse.Namespace, defaults: Scenes | None = None) -> Scenes:
+    """The scenes that the options of :func:`add_synthetic_calibration_arguments` describe, each option
+    left unset (None) taken from ``defaults`` (e.g. the model contract's ``calibration_scenes``). Photo
+    scenes stay photo scenes unless ``--disparity`` is given, which describes synthetic ones.
+
+    Example:
+        >>> parser = add_synthetic_calibration_arguments(argparse.ArgumentParser(), None)
+        >>> scenes_from_arguments(parser.parse_args(["--seed", "9"]), PhotoScenes(4, 1, (32, 40), 8.0))
+        PhotoScenes(num_scenes=4, seed=9, size=(32, 40), max_disparity=8.0, split='train')
+    """
+    given = {"num_scenes": args.num_scenes, "seed": args.seed,
+             "size": None if args.size is None else tuple(args.size)}
+    disparity = None if args.disparity is None else tuple(args.disparity)
+    if defaults is None and (None in given.values() or disparity is None):
+        raise ValueError("the calibration scenes need --num-scenes, --seed, --size and --disparity, or defaults")
+    if isinstance(defaults, PhotoScenes) and disparity is None:
+        return dataclasses.replace(defaults, **{key: value for key, value in given.items() if value is not None})
+    chosen = {key: value if value is not None else getattr(defaults, key) for key, value in given.items()}
+    return SyntheticScenes(chosen["num_scenes"], chosen["seed"], chosen["size"],
+                           disparity if disparity is not None else defaults.disparity)

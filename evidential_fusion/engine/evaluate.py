@@ -8,15 +8,18 @@ and of the fused output, per image and over the whole set, written as JSON, Mark
 
 What is scored (the conventions of :mod:`evidential_fusion.metrics`; rates are printed in %):
 
-* **Pixels.** A pixel is scored when its ground truth is valid and ``0 < d < max_disparity`` (192 by
-  default, the "disparity < 192" protocol; ``d > 0`` as in the official evaluation code of Lou et al.), optionally also
-  not occluded (``exclude_occluded``). Every metric of one image uses the same pixels.
+* **Pixels.** A pixel is scored when its ground truth is valid and ``0 < d < max_disparity`` (by default
+  the model contract's ``evaluation_max_disparity``, the evaluation protocol's bound
+  :data:`~evidential_fusion.contract.EVALUATION_MAX_DISPARITY` unless its card narrows it; ``d > 0`` as in
+  the official evaluation code of Lou et al.), optionally also not occluded (``exclude_occluded``).
+  Every metric of one image uses the same pixels.
 * **EPE** = mean |δ − d|. **D1-1px** = share of pixels with error > 1 px (the official code's
-  "px error" at threshold 1, the paper's Scene Flow column). **D1-3px** = KITTI D1: error > 3 px and
+  "px error" at threshold 1, the paper's first benchmark column). **D1-3px** = KITTI D1: error > 3 px and
   > 5 % of d. **3px Err** = share with error > 3 px (the paper's Middlebury column).
-* **Occlusion IoU** (branches whose extras hold ``occ_pred``, a probability, on samples with an
-  occlusion mask): IoU of ``occ_pred > 0.5`` with the true occluded pixels, over the pixels whose
-  status is known (valid ground truth or marked occluded).
+* **Occlusion IoU** (branches whose output has an ``occlusion`` probability,
+  :attr:`~evidential_fusion.compose.BranchOutput.occlusion`, on samples with an occlusion mask): IoU of
+  ``occlusion > 0.5`` with the true occluded pixels, over the pixels whose status is known (valid
+  ground truth or marked occluded).
 * **Uncertainty** (outputs with a NIG), for the aleatoric β/(α−1) and epistemic β/(γ(α−1)) maps
   against the error |δ − d|: AUSE, AURG (20 removal fractions, px), Pearson and Spearman correlation;
   and of the Student-t predictive: NLL and the coverage of its central 50/90/95 % intervals.
@@ -33,8 +36,9 @@ What is scored (the conventions of :mod:`evidential_fusion.metrics`; rates are p
   the per-image values. ``image_level`` correlations: across images, of each image's mean
   uncertainty against its EPE (the paper's Figure 3c/d analysis).
 
-The model sees only the two images (ground truth is not passed to it unless
-``ground_truth_to_model``: some official code lets the true occlusion mask change its prediction).
+The model sees only the two images, normalised as its input contract says (ground truth is not passed
+to it unless ``ground_truth_to_model``: some official code lets the true occlusion mask change its
+prediction; then it gets what its contract's ``ground_truth_inputs`` maps).
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from evidential_fusion.compose import OCCLUSION_EXTRA
+from evidential_fusion.contract import EVALUATION_MAX_DISPARITY, contract_of, ground_truth_inputs, partial_fusions
 from evidential_fusion.data.sample import StereoSample
 from evidential_fusion.metrics import (
     DEFAULT_COVERAGE_LEVELS,
@@ -80,7 +84,7 @@ from .evaluation_report import (  # noqa: F401  (public names re-exported)
     markdown_table,
 )
 from .memory import check_inference_memory
-from .predict import ImagePreprocess, Log, imagenet_preprocess, resolve_device, small_input_note
+from .predict import ImagePreprocess, Log, resolve_device, small_input_note
 from .progress import ProgressDisplay
 
 
@@ -96,12 +100,13 @@ class EvaluationConfig:
     """How pixels are chosen and metrics computed (see the module docstring).
 
     Attributes:
-        max_disparity: score only ``d < max_disparity`` (None: no upper bound).
+        max_disparity: score only ``d < max_disparity`` (None: no upper bound; :func:`evaluate` without
+            a config takes the model contract's ``evaluation_max_disparity``).
         exclude_occluded: also leave out pixels the sample marks occluded.
         num_bins: sparsification removal fractions.
         coverage_levels: central predictive interval levels whose coverage is reported.
         interval_levels: the levels of the calibration metrics and the reliability diagram.
-        occlusion_threshold: an occlusion probability (:data:`~evidential_fusion.compose.OCCLUSION_EXTRA`)
+        occlusion_threshold: an occlusion probability (:attr:`~evidential_fusion.compose.BranchOutput.occlusion`)
             above it counts as occluded.
         pooled_sparsification: compute the pooled AUSE/AURG (keeps every scored pixel on the CPU).
         predictive_metrics: score the Student-t predictive (NLL, coverage, calibration and coverage
@@ -110,13 +115,14 @@ class EvaluationConfig:
         rank_correlations: also the Spearman correlations of each uncertainty with the error (two
             sorts of every scored pixel per map). Off, the ``spearman`` keys are absent; the demo
             turns it off too.
-        ground_truth_to_model: pass the ground truth the model declares in ``ground_truth_inputs``
-            (``disp``, ``occ_mask``, ``occ_mask_right``; all three when it declares none) to the model,
-            as some official evaluations do (a branch's prediction may then depend on the truth).
+        ground_truth_to_model: pass the ground truth the model's input contract declares
+            (``ground_truth_inputs``, keyword → field of the sample) to the model, as some official
+            evaluations do (a branch's prediction may then depend on the truth); a model that
+            declares none is refused.
         batch_size: samples per forward pass (consecutive samples of one size only).
     """
 
-    max_disparity: float | None = 192.0
+    max_disparity: float | None = EVALUATION_MAX_DISPARITY
     exclude_occluded: bool = False
     num_bins: int = DEFAULT_NUM_BINS
     coverage_levels: tuple[float, ...] = DEFAULT_COVERAGE_LEVELS
@@ -151,8 +157,8 @@ class Prediction:
 
 
 def predictions_from_output(output: Any, fused_name: str = FUSED) -> dict[str, Prediction]:
-    """Every branch of a :class:`~evidential_fusion.compose.FusionOutput` (with its ``occ_pred`` extra
-    when present) and the fused NIG, as :class:`Prediction` s named by branch and ``fused_name``; when
+    """Every branch of a :class:`~evidential_fusion.compose.FusionOutput` (with its ``occlusion``
+    probability when it has one) and the fused NIG, as :class:`Prediction` s named by branch and ``fused_name``; when
     the output carries a calibration each gets its PIT map."""
     calibration = getattr(output, "calibration", None)
 
@@ -161,8 +167,7 @@ def predictions_from_output(output: Any, fused_name: str = FUSED) -> dict[str, P
 
     predictions: dict[str, Prediction] = {}
     for name, branch in output.branches.items():
-        occlusion = branch.extras.get(OCCLUSION_EXTRA) if isinstance(branch.extras, Mapping) else None
-        predictions[name] = Prediction(branch.nig.delta, branch.nig, occlusion, recalibration(name))
+        predictions[name] = Prediction(branch.nig.delta, branch.nig, branch.occlusion, recalibration(name))
     predictions[fused_name] = Prediction(output.fused.delta, output.fused, recalibration=recalibration("fused"))
     return predictions
 
@@ -172,7 +177,7 @@ def partial_fusion_predictions(model: Any, output: Any) -> dict[str, Prediction]
     (``{output name: (branch names, label)}``, e.g. the learnt branches without a classical one), from
     the branches' raw NIGs of ``output`` with the model's own ⊕; none when it declares none."""
     predictions = {}
-    for name, (parts, _) in dict(getattr(model, "partial_fusions", {})).items():
+    for name, (parts, _) in partial_fusions(model).items():
         nig = model.fusion([output.branches[part].nig for part in parts])
         predictions[name] = Prediction(nig.delta, nig)
     return predictions
@@ -485,6 +490,14 @@ def _unique_name(name: str, index: int, seen: set[str]) -> str:
     return unique
 
 
+def _stacked_field(samples: Sequence[StereoSample], name: str) -> Tensor | None:
+    """The field ``name`` of every sample stacked (B, H, W), or None where a sample lacks it."""
+    values = [getattr(sample, name) for sample in samples]
+    if any(value is None for value in values):
+        return None
+    return torch.from_numpy(np.stack(values))
+
+
 def _as_uint8(images: np.ndarray) -> np.ndarray:
     return images if images.dtype == np.uint8 else np.rint(np.clip(images, 0, 255)).astype(np.uint8)
 
@@ -494,7 +507,7 @@ def evaluate(
     dataset: Any,
     config: EvaluationConfig | None = None,
     *,
-    preprocess: ImagePreprocess = imagenet_preprocess,
+    preprocess: ImagePreprocess | None = None,
     device: str | torch.device | None = "auto",
     labels: Mapping[str, str] | None = None,
     dataset_name: str | None = None,
@@ -509,7 +522,10 @@ def evaluate(
         model: an :class:`~evidential_fusion.compose.EvidentialFusion` (or any module whose output has
             ``.fused`` and ``.branches`` like :class:`~evidential_fusion.compose.FusionOutput`).
         dataset: ``len`` and ``[i]`` giving :class:`StereoSample` with ground truth.
-        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input (e.g. ``normalize_images``).
+        config: how pixels are chosen (default: :class:`EvaluationConfig` with the model contract's
+            ``evaluation_max_disparity``).
+        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input (default: the model contract's
+            normalisation, :meth:`~evidential_fusion.contract.InputContract.preprocess`).
         device: ``"auto"``, ``"cpu"``, ``"cuda"``...
         labels: display names of the outputs.
         extra_outputs: reference methods without uncertainty, name → ``fn(sample) -> (H, W) disparity``
@@ -522,7 +538,13 @@ def evaluate(
     Raises:
         NoGroundTruthError: no sample has a single valid ground-truth pixel.
     """
-    config = config or EvaluationConfig()
+    contract = contract_of(model)
+    config = config or EvaluationConfig(max_disparity=contract.evaluation_max_disparity)
+    preprocess = preprocess or contract.preprocess
+    keywords = ground_truth_inputs(model)
+    if config.ground_truth_to_model and not keywords:
+        raise ValueError("ground_truth_to_model: the model declares no ground truth it takes (its input contract's "
+                         "ground_truth_inputs, keyword -> field, is empty)")
     torch_device = resolve_device(device)
     model = model.to(torch_device).eval()
     evaluator = Evaluator(config, labels)
@@ -548,14 +570,8 @@ def evaluate(
         right = preprocess(_as_uint8(np.stack([s.right for s in samples]))).to(torch_device)
         kwargs: dict[str, Tensor] = {}
         if config.ground_truth_to_model:
-            kwargs["disp"] = truth.disparity.to(torch_device)
-            if truth.occlusion is not None:
-                kwargs["occ_mask"] = truth.occlusion.to(torch_device)
-                if all(s.occlusion_right is not None for s in samples):
-                    occ_right = np.stack([s.occlusion_right for s in samples])
-                    kwargs["occ_mask_right"] = torch.from_numpy(occ_right).to(torch_device)
-            declared = getattr(model, "ground_truth_inputs", None)
-            kwargs = {k: v for k, v in kwargs.items() if declared is None or k in declared}
+            kwargs = {keyword: field.to(torch_device) for keyword, name in keywords.items()
+                      if (field := _stacked_field(samples, name)) is not None}
         if torch_device.type == "cuda":
             torch.cuda.synchronize(torch_device)
         started = time.perf_counter()

@@ -36,6 +36,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from evidential_fusion.contract import inference_bytes_per_pixel, min_input_size
+
 DEFAULT_BYTES_PER_PIXEL = 16_384  # for a model that declares nothing: above every model measured here
 IMAGE_BYTES_PER_PIXEL = 2 * (3 + 3 * 4)  # two decoded uint8 RGB images and their float32 copies
 DECODE_BYTES_PER_PIXEL = 2 * 3  # one uint8 RGB image at full size and its RGB copy; bounds a reduced decode too
@@ -51,19 +53,26 @@ class MemoryBudgetError(RuntimeError):
 
 
 def bytes_per_pixel(model: nn.Module) -> int:
-    """The model's declared inference memory per input pixel: its own ``inference_bytes_per_pixel``,
-    else the sum over its direct sub-modules that declare one, else :data:`DEFAULT_BYTES_PER_PIXEL`."""
-    own = getattr(model, "inference_bytes_per_pixel", None)
+    """The model's declared inference memory per input pixel (its input contract's
+    ``inference_bytes_per_pixel``), else the sum over its direct sub-modules that declare one, else
+    :data:`DEFAULT_BYTES_PER_PIXEL`.
+
+    Example:
+        >>> branch = torch.nn.Identity()
+        >>> branch.inference_bytes_per_pixel = 100
+        >>> bytes_per_pixel(torch.nn.Sequential(branch, torch.nn.Identity())), bytes_per_pixel(torch.nn.Identity())
+        (100, 16384)
+    """
+    own = inference_bytes_per_pixel(model)
     if own is not None:
-        return int(own)
-    declared = [int(m.inference_bytes_per_pixel) for m in model.children()
-                if getattr(m, "inference_bytes_per_pixel", None) is not None]
+        return own
+    declared = [value for m in model.children() if (value := inference_bytes_per_pixel(m)) is not None]
     return sum(declared) if declared else DEFAULT_BYTES_PER_PIXEL
 
 
 def estimate_inference_bytes(model: nn.Module, height: int, width: int, batch: int = 1) -> int:
     """Estimated peak bytes of one forward of ``model`` on a batch of (height, width) pairs."""
-    min_h, min_w = getattr(model, "min_input_size", (1, 1))
+    min_h, min_w = min_input_size(model)
     pixels = max(height, min_h) * max(width, min_w)
     parameters = sum(p.numel() * p.element_size() for p in model.parameters())
     return parameters + batch * pixels * (bytes_per_pixel(model) + IMAGE_BYTES_PER_PIXEL)

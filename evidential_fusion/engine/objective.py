@@ -1,5 +1,5 @@
 """The objective a composition trains with when it declares none of its own: the evidential loss on
-every branch and on the fused NIG, against the batch's disparity.
+every branch and on the fused NIG, against the batch's ``disparity``.
 
 A composition (any model) may instead declare ``training_objective(preset=None)`` returning a callable
 ``objective(output, batch)`` in the trainer's protocol (a scalar loss, or a mapping with ``"loss"`` and
@@ -10,7 +10,7 @@ Example:
     >>> from evidential_fusion import NIG, BranchOutput, FusionOutput
     >>> nig = NIG(torch.zeros(1, 2, 2), torch.ones(1, 2, 2), torch.full((1, 2, 2), 2.0), torch.ones(1, 2, 2))
     >>> output = FusionOutput(fused=nig, branches={"a": BranchOutput(nig)})
-    >>> batch = {"disp": torch.ones(1, 2, 2), "valid": torch.ones(1, 2, 2, dtype=torch.bool)}
+    >>> batch = {"disparity": torch.ones(1, 2, 2), "valid": torch.ones(1, 2, 2, dtype=torch.bool)}
     >>> result = GenericEvidentialObjective(tau=0.5)(output, batch)
     >>> sorted(result), float(result["epe"])
     (['epe', 'loss', 'loss/a', 'loss/fused'], 1.0)
@@ -24,13 +24,14 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ..contract import objective_presets, training_objective
 from ..losses import EvidentialLoss
 
 
 class GenericEvidentialObjective:
     """Σ over branches of ``EvidentialLoss(τ)`` + ``fused_weight`` × the fused one.
 
-    The target is ``batch["disp"]`` (B, H, W); the scored pixels are ``batch["valid"]`` where present,
+    The target is ``batch["disparity"]`` (B, H, W); the scored pixels are ``batch["valid"]`` where present,
     finite, and (with ``max_disparity``) below it. Returns ``{"loss": ..., metrics}``: each term
     (``loss/<branch>``, ``loss/fused``) and the fused end-point error ``epe``.
     """
@@ -40,7 +41,7 @@ class GenericEvidentialObjective:
         self.fused_weight, self.max_disparity = fused_weight, max_disparity
 
     def __call__(self, output: Any, batch: Mapping[str, Any]) -> dict[str, Tensor]:
-        target = batch["disp"].float()
+        target = batch["disparity"].float()
         valid = torch.isfinite(target)
         if batch.get("valid") is not None:
             valid = valid & batch["valid"].bool()
@@ -67,11 +68,11 @@ def objective_for(model: nn.Module, preset: str | None = None,
     Raises:
         ValueError: ``preset`` is not one of the model's ``objective_presets`` (or it declares none).
     """
-    declared = getattr(model, "training_objective", None)
-    presets = tuple(getattr(model, "objective_presets", ()))
+    declared = training_objective(model)
+    presets = objective_presets(model)
     if preset is not None and preset not in presets:
         offered = f"its presets are {', '.join(presets)}" if presets else "it declares no loss presets"
         raise ValueError(f"unknown loss preset {preset!r} for this model; {offered}")
-    if not callable(declared):
+    if declared is None:
         return GenericEvidentialObjective(**generic)
     return declared(preset) if preset is not None else declared()

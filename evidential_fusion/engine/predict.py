@@ -38,6 +38,8 @@ then renamed into place together, so an interruption never leaves a partial file
 
 Batches: pairs of the same size are stacked into batches of up to ``batch_size``. Images smaller than
 the model's ``min_input_size`` are padded (edge replication, right/bottom) and the outputs cropped back.
+The images are normalised as the model's input contract says
+(:meth:`evidential_fusion.contract.InputContract.preprocess`), unless a ``preprocess`` is given.
 
 This module runs the model; the input checks are :mod:`.prediction_inputs`, the outputs' names, legend
 and bytes :mod:`.prediction_outputs`, the atomic writes :mod:`.output_files` (their names are
@@ -61,9 +63,9 @@ from torch import Tensor, nn
 from evidential_fusion.calibration import FUSED as FUSED_OUTPUT
 from evidential_fusion.calibration import interval_maps
 from evidential_fusion.compose import check_finite
+from evidential_fusion.contract import contract_of, min_input_size
 from evidential_fusion.data.errors import DataFormatError
 from evidential_fusion.data.image_io import read_rgb, reduction_for
-from evidential_fusion.data.normalize import normalize_images
 from evidential_fusion.validation import pad_spatial
 
 from .memory import check_inference_memory
@@ -105,13 +107,7 @@ ImagePreprocess = Callable[[np.ndarray], Tensor]
 Log = Callable[[str], None]
 
 
-# ----------------------------------------------------------------------------- preprocessing
-def imagenet_preprocess(images: np.ndarray) -> Tensor:
-    """(B, H, W, 3) uint8 RGB → (B, 3, H, W) float32 with the official ImageNet normalisation
-    (:func:`evidential_fusion.data.normalize.normalize_images`, as ``StereoSample.to_tensors``)."""
-    return normalize_images(np.ascontiguousarray(images))
-
-
+# ----------------------------------------------------------------------------- devices
 def resolve_device(spec: str | torch.device | None) -> torch.device:
     """``"auto"``/None → CUDA when available, else CPU; otherwise the named device, checked to exist.
 
@@ -170,7 +166,7 @@ class ModelMaps:
 
 @torch.inference_mode()
 def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: torch.device,
-              preprocess: ImagePreprocess = imagenet_preprocess, scale: float = 1.0,
+              preprocess: ImagePreprocess | None = None, scale: float = 1.0,
               interval: float | None = None, output_size: tuple[int, int] | None = None) -> ModelMaps:
     """Fused δ, aleatoric and epistemic maps of a batch of pairs (and the bounds of a central interval).
 
@@ -178,6 +174,8 @@ def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: tor
         model: an evidential model whose output has ``.fused`` (a NIG with (B, H, W) fields), e.g.
             :class:`~evidential_fusion.compose.EvidentialFusion`; it should be in eval mode.
         left, right: (B, H, W, 3) uint8 RGB.
+        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input (default: the model contract's
+            normalisation).
         scale: run the model on the pair resized by this factor; the maps come back at (H, W), the
             disparity divided by ``scale`` and the variances by ``scale²``.
         interval: also the central predictive interval of this probability (e.g. 0.9) of the fused
@@ -194,7 +192,8 @@ def run_model(model: nn.Module, left: np.ndarray, right: np.ndarray, device: tor
     run_size = scaled_size(height, width, scale)
     if run_size != (height, width):
         left, right = _resize_images(left, run_size), _resize_images(right, run_size)
-    min_size = tuple(getattr(model, "min_input_size", (1, 1)))
+    preprocess = preprocess or contract_of(model).preprocess
+    min_size = min_input_size(model)
     padded = (max(run_size[0], min_size[0]), max(run_size[1], min_size[1]))
     inputs = [pad_spatial(preprocess(images), padded, "replicate").to(device) for images in (left, right)]
     _synchronize(device)
@@ -324,7 +323,7 @@ def _undecodable(pairs: Sequence[StereoPairFiles], sizes: Mapping[str, tuple[int
 def small_input_note(model: nn.Module, height: int, width: int) -> str | None:
     """The notice for a (height, width) input below the model's ``min_input_size`` (None otherwise):
     such inputs are padded (edge replication) and the outputs cropped back."""
-    min_h, min_w = getattr(model, "min_input_size", (1, 1))
+    min_h, min_w = min_input_size(model)
     if height >= min_h and width >= min_w:
         return None
     return (f"note: {height}x{width} is smaller than the model's minimum input {min_h}x{min_w}; the images are "
@@ -399,7 +398,7 @@ def predict_files(
     *,
     batch_size: int = 1,
     device: str | torch.device | None = "auto",
-    preprocess: ImagePreprocess = imagenet_preprocess,
+    preprocess: ImagePreprocess | None = None,
     max_uncertainty: float | None = None,
     uncertainty_kind: str = "variance",
     max_disparity: float | None = None,
@@ -420,7 +419,8 @@ def predict_files(
         output_dir: created if missing (only after every input has been checked).
         batch_size: pairs per forward pass (pairs of the same size only).
         device: ``"auto"``, ``"cpu"``, ``"cuda"``, ``"cuda:N"``.
-        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input.
+        preprocess: (B, H, W, 3) uint8 → (B, 3, H, W) network input (default: the model contract's
+            normalisation, :meth:`~evidential_fusion.contract.InputContract.preprocess`).
         max_uncertainty: confidence filter threshold (px²) on ``uncertainty_kind``; None = no filter.
         max_disparity: top of the disparity colour scale (default: each map's largest value).
         scale: run the model on each pair resized by this factor (outputs at the input size unless

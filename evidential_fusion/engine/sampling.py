@@ -134,14 +134,22 @@ class EpochDataset(Dataset):
         return item
 
 
-def collate_samples(items: list[Any]) -> Any:
+def collate_samples(items: list[Any], mean: Sequence[float] | None = None,
+                    std: Sequence[float] | None = None) -> Any:
     """Batch a list of items: :class:`~evidential_fusion.data.sample.StereoSample` s with
-    ``collate_stereo`` (normalised images, ``disp``, masks, ``meta``), anything else with
-    ``torch.utils.data.default_collate``."""
+    ``collate_stereo`` (images normalised with ``mean``/``std``, default the contract module's;
+    ``disparity``, masks, ``meta``), anything else with ``torch.utils.data.default_collate``.
+
+    Example:
+        >>> import torch
+        >>> collate_samples([{"x": torch.ones(2)}, {"x": torch.zeros(2)}])["x"].shape
+        torch.Size([2, 2])
+    """
+    from evidential_fusion.contract import DEFAULT_MEAN, DEFAULT_STD
     from evidential_fusion.data.sample import StereoSample, collate_stereo
 
     if items and isinstance(items[0], StereoSample):
-        return collate_stereo(items)
+        return collate_stereo(items, mean=mean or DEFAULT_MEAN, std=std or DEFAULT_STD)
     return default_collate(items)
 
 

@@ -3,8 +3,10 @@
     from evidential_fusion.engine import TrainConfig, train
     result = train(model, objective, dataset, TrainConfig(epochs=16, output_dir="runs/mine"))
 
-* ``model(left, right, **ground_truth)`` is called on each micro-batch, with the ground truth the model
-  declares in ``ground_truth_inputs`` (see :func:`model_inputs_for`).
+* ``model(left, right, **ground_truth)`` is called on each micro-batch, with the ground truth the model's
+  input contract declares (``ground_truth_inputs``: keyword → batch field, see :func:`model_inputs_for`);
+  batches of :class:`~evidential_fusion.data.StereoSample` s are keyed by the sample's field names
+  (``disparity``, ``valid``, ``occlusion``, ...) and their images normalised as the contract says.
 * ``objective(output, batch)`` returns a 0-dim loss tensor, or a mapping with the loss under
   ``"aggregated"`` (or ``"loss"``) and any other 0-dim values, which are logged as metrics; an
   objective's ``log_aliases`` ({name: key}) logs some of them under a second, explicit name as well.
@@ -51,13 +53,14 @@ from torch.utils.data import Dataset
 import evidential_fusion.engine.distributed as dist_utils
 from evidential_fusion.checkpoint import CheckpointError
 from evidential_fusion.compose import NonFiniteOutputError
+from evidential_fusion.contract import contract_of, ground_truth_inputs
 
 from .config import TrainConfig
 from .logging import JsonlLog, TensorBoardLog, truncate_jsonl
 from .optim import build_optimizer, build_scheduler, group_learning_rates
 from .optim_loop import OptimiserLoop, StepOutcome
 from .progress import ProgressDisplay
-from .sampling import BatchPlan, Collate, SampleTransform, derive_seed, epoch_loader
+from .sampling import BatchPlan, Collate, SampleTransform, collate_samples, derive_seed, epoch_loader
 from .state import (
     Progress,
     apply_training_state,
@@ -68,9 +71,9 @@ from .state import (
     save_training_state,
 )
 
-#: The ground-truth entries of a batch of :class:`~evidential_fusion.data.StereoSample` s: disparity,
-#: left-view occlusion and right-view occlusion masks.
-GROUND_TRUTH_KEYS = ("disp", "occ_mask", "occ_mask_right")
+#: The ground-truth entries of a batch of :class:`~evidential_fusion.data.StereoSample` s that
+#: :class:`BatchObjective` passes by default: disparity, left-view and right-view occlusion masks.
+GROUND_TRUTH_KEYS = ("disparity", "occlusion", "occlusion_right")
 CHECKPOINT_DIR = "checkpoints"
 LOG_FILE = "log.jsonl"
 _GLOBAL_RNG_STREAM = 3
@@ -121,10 +124,17 @@ class TrainingDivergedError(RuntimeError):
 Objective = Callable[[Any, Mapping[str, Any]], "Tensor | Mapping[str, Any]"]
 
 
-def default_model_inputs(batch: Mapping[str, Any], ground_truth: tuple[str, ...] = ()
+def default_model_inputs(batch: Mapping[str, Any], ground_truth: Mapping[str, str] | None = None
                          ) -> tuple[tuple[Any, ...], dict[str, Any]]:
-    """``(left, right)`` positionally, and the ``ground_truth`` entries present in ``batch`` as keyword
-    arguments (a model that needs the truth in its forward, e.g. to compute a training-only target)."""
+    """``(left, right)`` positionally, and for each ``keyword: field`` of ``ground_truth`` the batch's
+    ``field`` (where present) as the keyword argument ``keyword`` (a model that needs the truth in its
+    forward, e.g. to compute a training-only target).
+
+    Example:
+        >>> batch = {"left": 1, "right": 2, "disparity": 3, "occlusion": 4}
+        >>> default_model_inputs(batch, {"truth": "disparity", "hidden": "occlusion_right"})
+        ((1, 2), {'truth': 3})
+    """
     try:
         args = (batch["left"], batch["right"])
     except (KeyError, TypeError):
@@ -132,14 +142,32 @@ def default_model_inputs(batch: Mapping[str, Any], ground_truth: tuple[str, ...]
             "the default model inputs need batches with 'left' and 'right' entries; pass model_inputs= "
             "to map your batches to model arguments"
         ) from None
-    return args, {key: batch[key] for key in ground_truth if key in batch}
+    return args, {keyword: batch[name] for keyword, name in (ground_truth or {}).items() if name in batch}
 
 
 def model_inputs_for(model: nn.Module) -> ModelInputs:
-    """:func:`default_model_inputs` with the ground truth ``model`` declares in ``ground_truth_inputs``
-    (a tuple of :data:`GROUND_TRUTH_KEYS`; none when it declares nothing)."""
-    keys = tuple(getattr(model, "ground_truth_inputs", ()))
-    return functools.partial(default_model_inputs, ground_truth=keys)
+    """:func:`default_model_inputs` with the ground truth ``model``'s input contract declares
+    (``ground_truth_inputs``, ``{keyword: batch field}``; none when it declares nothing)."""
+    return functools.partial(default_model_inputs, ground_truth=ground_truth_inputs(model))
+
+
+def collate_for(model: nn.Module) -> Collate:
+    """:func:`~.sampling.collate_samples` with the images normalised as ``model``'s input contract says
+    (picklable, for data-loading workers).
+
+    Example:
+        >>> import numpy as np
+        >>> from torch import nn
+        >>> from evidential_fusion.contract import InputContract
+        >>> from evidential_fusion.data import StereoSample
+        >>> class Raw(nn.Identity):
+        ...     input_contract = InputContract(mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0))
+        >>> image = np.full((2, 2, 3), 255, np.uint8)
+        >>> round(float(collate_for(Raw())([StereoSample(image, image)])["left"].max()), 5)
+        1.0
+    """
+    contract = contract_of(model)
+    return functools.partial(collate_samples, mean=contract.mean, std=contract.std)
 
 
 def move_to_device(value: Any, device: torch.device, non_blocking: bool = False) -> Any:
@@ -240,7 +268,8 @@ class Trainer:
         config: a :class:`TrainConfig`.
         transform: ``transform(sample, rng)`` applied to every loaded item with a per-(epoch, item)
             generator, e.g. the paper's augmentations.
-        collate_fn: list of items → batch (default :func:`.sampling.collate_samples`).
+        collate_fn: list of items → batch (default :func:`collate_for` the model: :func:`.sampling.collate_samples`
+            with its contract's normalisation).
         model_inputs: batch → ``(args, kwargs)`` for the model (default :func:`model_inputs_for` the model).
         context: a :class:`.distributed.DistributedContext` (default: from the environment).
     """
@@ -270,7 +299,7 @@ class Trainer:
         self.log_aliases: dict[str, str] = dict(getattr(objective, "log_aliases", None) or {})
         self.dataset = dataset
         self.transform = transform
-        self.collate_fn = collate_fn
+        self.collate_fn = collate_fn or collate_for(model)
         self.model_inputs = model_inputs or model_inputs_for(model)
         self.optimizer = build_optimizer(self.model, self.config)
         self.scheduler = build_scheduler(self.optimizer, self.config)
@@ -682,7 +711,13 @@ class BatchObjective:
     """Adapt a loss taking ``(output, *targets)`` to the trainer's ``(output, batch)`` protocol.
 
     ``BatchObjective(my_loss, keys)`` calls ``loss(output, *(batch.get(key) for key in keys))``; entries
-    missing from the batch are ``None`` (by default the keys are :data:`GROUND_TRUTH_KEYS`).
+    missing from the batch are ``None``. ``keys`` are batch fields (by default :data:`GROUND_TRUTH_KEYS`);
+    a model passes those its input contract maps its loss's arguments to (``ground_truth_inputs``).
+
+    Example:
+        >>> objective = BatchObjective(lambda output, d, o: (output, d, o), keys=("disparity", "occlusion"))
+        >>> objective("out", {"disparity": 1.0})
+        ('out', 1.0, None)
     """
 
     def __init__(self, loss: Callable[..., Any], keys: tuple[str, ...] = GROUND_TRUTH_KEYS) -> None:

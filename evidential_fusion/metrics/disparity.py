@@ -160,8 +160,8 @@ class DisparityMetrics:
 
     Args:
         bad_thresholds: the N of bad-N (px).
-        max_disparity: if set, only pixels with ``target < max_disparity`` are scored (e.g. 192 for
-            the Scene Flow "disparity < 192" protocol).
+        max_disparity: if set, only pixels with ``target < max_disparity`` are scored (e.g. the
+            evaluation protocol's :data:`~evidential_fusion.contract.EVALUATION_MAX_DISPARITY`).
 
     ``compute()`` returns a flat dict: ``epe``, ``bad_<N>``, ``d1`` (pooled) and the same names with
     ``_per_image``, plus ``num_pixels`` and ``num_images``.

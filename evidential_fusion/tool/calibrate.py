@@ -1,5 +1,8 @@
-"""``calibrate``: fit the post-hoc calibration of a model on held-out synthetic scenes (the model
-frozen) and write the model with it as a model file (:mod:`evidential_fusion.model_file`)."""
+"""``calibrate``: fit the post-hoc calibration of a model on held-out scenes (the model frozen) and
+write the model with it as a model file (:mod:`evidential_fusion.model_file`). The scenes, the
+normalisation and the scored pixels are the model's input contract's (``calibration_scenes``: the
+scenes its card names, else :data:`~evidential_fusion.contract.DEFAULT_CALIBRATION_SCENES`); each
+scene option given replaces that part of them."""
 
 from __future__ import annotations
 
@@ -11,8 +14,8 @@ from typing import Any
 import torch
 
 from ..calibration import CALIBRATION_PREFIX
+from ..contract import contract_of, model_name
 from ..engine.calibrate import (
-    SyntheticScenes,
     add_synthetic_calibration_arguments,
     fit_on_synthetic_scenes,
     scenes_from_arguments,
@@ -33,17 +36,15 @@ CALIBRATION_HELP = {
     "device": "where the model runs: cpu, cuda, cuda:N",
 }
 
-#: The default scenes: a seed no shipped model was trained on, the demo's size and a 1-44 px range.
-SCENES = SyntheticScenes(num_scenes=64, seed=2104, size=(250, 370), disparity=(1.0, 44.0))
-
-
 def add_command(commands: Any, profile: ToolProfile) -> None:
     """The ``calibrate`` sub-command and its options."""
     command = commands.add_parser("calibrate", help="fit the post-hoc calibration of a model on held-out "
-                                  "synthetic scenes and write it with the model as a model file")
+                                  "scenes and write it with the model as a model file")
     command.add_argument("-o", "--output", required=True, help="model file to write (.pt)")
-    add_synthetic_calibration_arguments(command, SCENES)
-    describe_options(command, CALIBRATION_HELP)
+    add_synthetic_calibration_arguments(command, None)
+    card = " (default: the scenes the model's card names, calibration_scenes)"
+    describe_options(command, {key: text + (card if key in ("num_scenes", "size", "disparity") else "")
+                               for key, text in CALIBRATION_HELP.items()})
     add_model_options(command, MODEL_HELP, inference=False, device=False)
 
 
@@ -56,6 +57,21 @@ def _lossless_dtype(model: torch.nn.Module) -> torch.dtype:
     return torch.float16 if lossless else torch.float32
 
 
+def _check_scene_options(args: argparse.Namespace) -> None:
+    """Refuse, before the model loads, scene options that describe no scenes (a size or a disparity
+    range the generator cannot make)."""
+    from ..engine.calibrate import SyntheticScenes
+
+    if args.size is None and args.disparity is None:
+        return
+    size = tuple(args.size) if args.size is not None else (64, 64)
+    disparity = tuple(args.disparity) if args.disparity is not None else (1.0, 2.0)
+    try:
+        SyntheticScenes(1, 0, size, disparity).dataset()
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
 def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     """Fit on the scenes the options describe and write ``--output`` (the weights unchanged)."""
     output = Path(args.output)
@@ -64,14 +80,15 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     problem = problems[0] if problems else model_file_destination_problem(output)
     if problem is not None:
         raise UsageError(problem)
-    try:
-        scenes = scenes_from_arguments(args)
-        scenes.dataset()  # checks the size and the disparity range before the model loads
-    except ValueError as err:
-        raise UsageError(str(err)) from None
+    _check_scene_options(args)  # before the model loads
     torch.set_num_threads(args.threads)
     model = models.load_model(profile, args.model, args.checkpoint)
-    if getattr(model, "model_name", None) is None:
+    try:
+        scenes = scenes_from_arguments(args, contract_of(model).calibration_scenes)
+        scenes.dataset()  # checks the size and the disparity range before the fit
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if model_name(model) is None:
         raise UsageError("this model has no zoo name to rebuild it from, so it cannot be written as a model file; "
                          "register it (register_model) or give --model package.module:function")
     command = f"{profile.prog} calibrate " + " ".join(sys.argv[2:])

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
+from ..contract import DEFAULT_AUGMENTATION, InputContract
 from ..data.resize import centre_crop, rescale_sample
 from ..data.sample import StereoSample
 from .arguments import UsageError
@@ -72,20 +74,36 @@ def dataset_name(args: argparse.Namespace) -> str:
     return parts[0] if len(parts) == 1 else f"{parts[0]} ({', '.join(parts[1:])})"
 
 
-def training_dataset(args: argparse.Namespace) -> tuple[Any, Callable | None]:
-    """The dataset ``train`` reads and its augmentation (the recipe of each dataset family)."""
-    from ..data import kitti_training_augmentation, sceneflow_training_augmentation
-
+def training_dataset(args: argparse.Namespace) -> Any:
+    """The dataset ``train`` reads (its default split the dataset's training split)."""
     if args.dataset == "motorcycle":
         raise UsageError("--dataset motorcycle is a single evaluation pair; train on synthetic, sceneflow, kitti...")
     if args.dataset == "synthetic":
         args.split = None
     elif args.split is None:
         args.split = {"sceneflow": "train", "middlebury": "training"}.get(args.dataset, "train")
-    dataset = open_dataset(args)
+    return open_dataset(args)
+
+
+def training_augmentation_for(args: argparse.Namespace, contract: InputContract) -> Callable:
+    """The augmentation ``train`` applies: the model contract's recipe and crop (``--train-crop``
+    replaces the crop; generated synthetic scenes keep their full frame unless it is given). KITTI,
+    which has no right-view ground truth to flip with, takes the crop-and-colour recipe with its
+    usual 256×512 crop instead.
+
+    Example:
+        >>> from evidential_fusion.contract import InputContract, TrainingAugmentation
+        >>> contract = InputContract(augmentation=TrainingAugmentation("flip_shift_colour", (64, 96)))
+        >>> args = argparse.Namespace(dataset="eth3d", train_crop=None)
+        >>> training_augmentation_for(args, contract).transforms[1]
+        RandomCrop(height=64, width=96, pad_if_smaller=True)
+    """
+    from ..data.transforms import kitti_training_augmentation
+
     crop = tuple(args.train_crop) if args.train_crop else None
     if args.dataset.startswith("kitti"):
-        augmentation = kitti_training_augmentation(crop or (256, 512))
-    else:  # the synthetic scenes keep their full frame unless --train-crop is given
-        augmentation = sceneflow_training_augmentation(crop or (None if args.dataset == "synthetic" else (360, 640)))
-    return dataset, augmentation
+        return kitti_training_augmentation(crop or (256, 512))
+    declared = contract.augmentation or DEFAULT_AUGMENTATION
+    if crop is None and args.dataset != "synthetic":
+        crop = declared.crop
+    return replace(declared, crop=crop).build()

@@ -1,4 +1,5 @@
-"""``evaluate``: the metrics table (JSON, Markdown) and plots of a model on a dataset."""
+"""``evaluate``: the metrics table (JSON, Markdown) and plots of a model on a dataset, its images
+normalised and its pixels chosen as the model's input contract says."""
 
 from __future__ import annotations
 
@@ -6,8 +7,9 @@ import argparse
 from typing import Any
 
 from ..baselines import sgbm_disparity
+from ..contract import SGBM_MAX_DISPARITY, contract_of, ground_truth_inputs
 from ..engine.evaluate import EvaluationConfig, evaluate
-from ..engine.predict import imagenet_preprocess, resolve_device
+from ..engine.predict import resolve_device
 from ..engine.prediction_inputs import check_output_dir
 from . import models
 from .arguments import UsageError, add_dataset_options, add_model_options, parse_size, positive_float, positive_int
@@ -15,8 +17,6 @@ from .datasets import PreparedDataset, dataset_name, open_dataset
 from .models import ToolProfile, output_labels
 from .predict import MODEL_HELP
 
-#: Pixels with a true disparity at or above this are not scored (the Scene Flow convention).
-MAX_DISPARITY = 192
 SGBM_LABEL = "OpenCV SGBM"
 
 
@@ -30,7 +30,8 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
     command.add_argument("--crop", type=parse_size, default=None, metavar="HxW",
                          help="centre crop after scaling (default: none)")
     command.add_argument("--batch-size", type=positive_int, default=1, help="samples of one size per forward pass")
-    command.add_argument("--max-disp", type=positive_float, default=MAX_DISPARITY, help="score only d < this")
+    command.add_argument("--max-disp", type=positive_float, default=None,
+                         help="score only d < this (default: the model's card, evaluation_max_disparity)")
     command.add_argument("--exclude-occluded", action="store_true", help="do not score occluded pixels")
     command.add_argument("--ground-truth-to-model", action="store_true",
                          help="pass the ground truth to the model, as some official evaluations do")
@@ -54,14 +55,18 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     if len(dataset) == 0:
         raise UsageError(f"dataset {args.dataset} holds no sample")
     model = models.load_model(profile, args.model, args.checkpoint, raw_uncertainty=args.raw_uncertainty)
+    if args.ground_truth_to_model and not ground_truth_inputs(model):
+        raise UsageError("--ground-truth-to-model: this model declares no ground truth its forward takes (its input "
+                         "contract's ground_truth_inputs is empty)")
     scale = args.scale
-    references = {"sgbm": lambda s: sgbm_disparity(s.left, s.right, MAX_DISPARITY * scale)} if args.sgbm else None
-    config = EvaluationConfig(max_disparity=args.max_disp, exclude_occluded=args.exclude_occluded,
+    references = {"sgbm": lambda s: sgbm_disparity(s.left, s.right, SGBM_MAX_DISPARITY * scale)} if args.sgbm else None
+    max_disparity = args.max_disp or contract_of(model).evaluation_max_disparity
+    config = EvaluationConfig(max_disparity=max_disparity, exclude_occluded=args.exclude_occluded,
                               pooled_sparsification=not args.no_pooled_sparsification,
                               ground_truth_to_model=args.ground_truth_to_model, batch_size=args.batch_size)
-    result = evaluate(model, dataset, config, preprocess=imagenet_preprocess, device=device,
-                      labels=output_labels(model, sgbm=SGBM_LABEL), dataset_name=dataset_name(args),
-                      extra_outputs=references, memory_check=not args.no_memory_check)
+    result = evaluate(model, dataset, config, device=device, labels=output_labels(model, sgbm=SGBM_LABEL),
+                      dataset_name=dataset_name(args), extra_outputs=references,
+                      memory_check=not args.no_memory_check)
     files = result.write(args.output, plots=not args.no_plots, backend=args.plot_backend)
     print(result.table())
     print("wrote " + ", ".join(str(p) for p in files.values()))

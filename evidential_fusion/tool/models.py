@@ -26,6 +26,8 @@ from torch import nn
 from ..calibration import set_calibration_enabled
 from ..checkpoint import load_safely
 from ..compose import EvidentialFusion, as_composition
+from ..contract import branch_names, partial_fusions
+from ..contract import output_labels as declared_output_labels
 from ..engine.predict import Log
 from ..model_file import is_model_file_payload, is_training_state_payload, load_model_file, resolve_model
 from ..zoo import (
@@ -159,8 +161,16 @@ def _model_from_spec(spec: str, checkpoint: str | None, trust: str | None) -> nn
 
 def output_labels(model: nn.Module, **extra: str) -> dict[str, str]:
     """Display names of the model's outputs (what it declares in ``output_labels``, else the names),
-    plus ``extra`` ones (e.g. a classical baseline scored beside it)."""
-    declared = dict(getattr(model, "output_labels", {}))
-    names = [*getattr(model, "branch_names", ()), "fused"]
-    partial = {name: label for name, (_, label) in dict(getattr(model, "partial_fusions", {})).items()}
+    plus ``extra`` ones (e.g. a classical baseline scored beside it).
+
+    Example:
+        >>> from evidential_fusion import EvidentialFusion
+        >>> model = EvidentialFusion({"a": nn.Identity()})
+        >>> model.output_labels = {"a": "branch A"}
+        >>> output_labels(model, sgbm="OpenCV SGBM")
+        {'a': 'branch A', 'fused': 'fused', 'sgbm': 'OpenCV SGBM'}
+    """
+    declared = declared_output_labels(model)
+    names = [*branch_names(model), "fused"]
+    partial = {name: label for name, (_, label) in partial_fusions(model).items()}
     return {**{name: declared.get(name, name) for name in names}, **partial, **extra}

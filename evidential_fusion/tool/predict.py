@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from ..engine.predict import OUTPUT_SIZES, imagenet_preprocess, predict_files
+from ..engine.predict import OUTPUT_SIZES, predict_files
 from ..engine.prediction_outputs import UNCERTAINTY_KINDS
 from . import models
 from .arguments import add_model_options, non_empty_path, positive_float, positive_int
@@ -43,12 +43,13 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
 
 
 def run(args: argparse.Namespace, profile: ToolProfile) -> int:
-    """Predict every pair; the model is loaded only once the inputs have been checked."""
+    """Predict every pair (the images normalised as the model's input contract says); the model is
+    loaded only once the inputs have been checked."""
     def model() -> Any:
         return models.load_model(profile, args.model, args.checkpoint, raw_uncertainty=args.raw_uncertainty)
 
     predict_files(model, args.left, args.right, args.output, batch_size=args.batch_size, device=args.device,
-                  preprocess=imagenet_preprocess, max_uncertainty=args.max_uncertainty,
+                  max_uncertainty=args.max_uncertainty,
                   uncertainty_kind=args.uncertainty, max_disparity=args.max_disparity_color, scale=args.scale,
                   interval=args.interval, memory_check=not args.no_memory_check, output_size=args.output_size)
     return 0

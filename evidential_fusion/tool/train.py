@@ -1,5 +1,6 @@
 """``train``: train any composition with the engine (one process, or each process of ``torchrun``),
-with the objective, recipe and ground-truth inputs the model declares, or the generic ones."""
+with the objective, recipe, ground-truth inputs, normalisation and augmentation the model declares
+(its input contract), or the generic ones."""
 
 from __future__ import annotations
 
@@ -13,12 +14,13 @@ import torch
 from torch import nn
 
 from ..compose import CHECKPOINTING_CHOICES, set_gradient_checkpointing
+from ..contract import calibration_of, contract_of, min_input_size, training_recipe
 from ..engine.predict import resolve_device
 from ..engine.prediction_inputs import check_output_dir
 from ..engine.trainer import TrainingDivergedError, remove_run
 from . import models
 from .arguments import UsageError, add_dataset_options, add_model_options, non_negative_int, positive_int
-from .datasets import dataset_name, training_dataset
+from .datasets import dataset_name, training_augmentation_for, training_dataset
 from .models import ToolProfile
 
 #: The recipe's values that the command line may override, with their help texts.
@@ -46,7 +48,8 @@ def add_command(commands: Any, profile: ToolProfile) -> None:
         command.add_argument(f"--{option.replace('_', '-')}", type=positive_int,
                              help=f"{text} (default: the recipe's, see --recipe)")
     command.add_argument("--train-crop", type=positive_int, nargs=2, metavar=("H", "W"),
-                         help="random crop of the augmentation (default 360 640; KITTI 256 512; synthetic: none)")
+                         help="random crop of the augmentation (default: the model card's augmentation crop; KITTI "
+                         "256 512; synthetic: none)")
     command.add_argument("--bf16", action="store_true", help="bf16 autocast")
     command.add_argument("--num-workers", type=non_negative_int, default=0,
                          help="data-loading worker processes (0: load in the training process)")
@@ -71,7 +74,7 @@ def _config(args: argparse.Namespace, model: nn.Module) -> Any:
     try:
         overrides["device"] = None if args.device == "auto" else str(resolve_device(args.device))
         overrides |= {key: getattr(args, key) for key in _CONFIG_OPTIONS if getattr(args, key) is not None}
-        recipe = args.recipe or getattr(model, "training_recipe", None)
+        recipe = args.recipe or training_recipe(model)
         return load_recipe(recipe, **overrides) if recipe else TrainConfig(**overrides)
     except ValueError as err:
         raise UsageError(str(err)) from None
@@ -87,7 +90,7 @@ def _model(args: argparse.Namespace, profile: ToolProfile) -> nn.Module:
         spec = profile.train_model
     torch.manual_seed(args.seed)
     model = models.load_model(profile, spec, args.checkpoint, log=None).train()
-    if getattr(model, "calibration", None) is not None:
+    if calibration_of(model) is not None:
         model.calibration = None
     set_gradient_checkpointing(model, args.gradient_checkpointing)
     return model
@@ -135,8 +138,9 @@ def run(args: argparse.Namespace, profile: ToolProfile) -> int:
     _check_destination(args)
     if int(os.environ.get("RANK", "0")) == 0:
         print(_plan_line(args, profile), flush=True)  # before the data and the model, which take a while
-    dataset, augmentation = training_dataset(args)
+    dataset = training_dataset(args)
     model = _model(args, profile)
+    augmentation = training_augmentation_for(args, contract_of(model))
     config = _config(args, model)
     try:
         objective = objective_for(model, preset=args.loss)
@@ -180,7 +184,7 @@ def _pad_small_samples(args: argparse.Namespace, model: nn.Module, augmentation:
     truth, so the loss ignores it); says so when the configured scenes or crops are that small."""
     from ..data.transforms import Compose, PadTo
 
-    min_h, min_w = getattr(model, "min_input_size", (1, 1))
+    min_h, min_w = min_input_size(model)
     sizes = [tuple(args.train_crop)] if args.train_crop else []
     if args.dataset == "synthetic":
         sizes.append(tuple(args.synthetic_size))
