@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from evidential_fusion import create_model
+from evidential_fusion.contract import contract_of
 from evidential_fusion.data import SyntheticSceneConfig, SyntheticStereoDataset, load_sample
 from evidential_fusion.data.photo_scenes import PhotoSceneConfig, PhotoStereoDataset
 from evidential_fusion.data.resize import rescale_sample
 from evidential_fusion.data.sample import StereoSample
-from evidential_fusion.engine.predict import imagenet_preprocess
 from evidential_fusion.engine.provenance import git_commit, machine_description
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,8 +46,9 @@ from benchmarks.results import results_path, write_records  # noqa: E402
 def signed_errors(model: torch.nn.Module, samples: Iterable[StereoSample]) -> tuple[np.ndarray, list[float]]:
     """Pooled signed errors (prediction − truth, px) over the scored pixels, and each pair's EPE."""
     pooled, per_pair = [], []
+    preprocess = contract_of(model).preprocess  # the model's own normalisation
     for sample in samples:
-        left, right = imagenet_preprocess(sample.left[None]), imagenet_preprocess(sample.right[None])
+        left, right = preprocess(sample.left[None]), preprocess(sample.right[None])
         prediction = model(left, right).fused.delta[0].double().numpy()
         scored = sample.valid & (sample.disparity > 0)
         error = prediction[scored] - sample.disparity[scored]

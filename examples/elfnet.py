@@ -38,7 +38,8 @@ def main() -> int:
     import torch
 
     from evidential_fusion import create_model
-    from evidential_fusion.data import load_sample, normalize_images
+    from evidential_fusion.contract import contract_of
+    from evidential_fusion.data import load_sample
     from evidential_fusion.data.resize import rescale_sample
 
     model = assemble_elfnet_psm()
@@ -48,8 +49,9 @@ def main() -> int:
     model.eval()
 
     pair = rescale_sample(load_sample("motorcycle"), 0.5)  # 250x370, the demo's scale
+    preprocess = contract_of(trained).preprocess  # the shipped weights' normalisation (their card)
     with torch.inference_mode():
-        out = model(normalize_images(pair.left[None]), normalize_images(pair.right[None]))
+        out = model(preprocess(pair.left[None]), preprocess(pair.right[None]))
 
     truth, valid = torch.from_numpy(pair.disparity), torch.from_numpy(pair.valid)
     rows = []

@@ -21,11 +21,15 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 from evidential_fusion.compose import EvidentialFusion
-from evidential_fusion.engine.trainer import GROUND_TRUTH_KEYS, BatchObjective
+from evidential_fusion.contract import InputContract
+from evidential_fusion.engine.trainer import BatchObjective
+from evidential_fusion_backbones.common.contracts import STTR_GROUND_TRUTH, stereo_contract
 from evidential_fusion_backbones.psmnet import build_psmnet
 from evidential_fusion_backbones.psmnet.model import PSMNetFeatures
 from evidential_fusion_backbones.sgbm import SGBMBranch
 from evidential_fusion_backbones.sttr.feature_branch import FeatureSTTRBranch
+
+from .model import LOSS_TARGETS
 
 #: The shipped configuration: PSMNet as published, and the attention branch's size.
 PSM_CONFIG: dict[str, dict[str, Any]] = {
@@ -38,13 +42,18 @@ PSM_SGBM_CONFIG: dict[str, dict[str, Any]] = {**PSM_CONFIG, CLASSICAL: {"max_dis
 
 
 class ELFNetPSM(EvidentialFusion):
-    """``psmnet ⊕ sttr`` with the shared feature trunk; declares its outputs' names, the ground truth
-    its attention branch takes in training and ELFNet's objective with PSMNet as the local branch."""
+    """``psmnet ⊕ sttr`` with the shared feature trunk; declares its outputs' names, its input contract
+    (ImageNet-normalised input, PSMNet's range, the ground truth its attention branch takes in
+    training, the Scene Flow augmentation) and ELFNet's objective with PSMNet as the local branch."""
 
-    ground_truth_inputs = GROUND_TRUTH_KEYS
     output_labels: ClassVar[dict[str, str]] = {LOCAL: "local (psmnet)", GLOBAL: "global (sttr-lite)",
                                                "fused": "fused (ELFNet-PSM)"}
     default_objective = "official_pretrain"
+
+    @property
+    def input_contract(self) -> InputContract:
+        """ImageNet-normalised input, PSMNet's range, STTR's ground truth, the Scene Flow augmentation."""
+        return stereo_contract(self.branch(LOCAL).psmnet.max_disp, STTR_GROUND_TRUTH)
 
     @property
     def objective_presets(self) -> tuple[str, ...]:
@@ -57,7 +66,7 @@ class ELFNetPSM(EvidentialFusion):
         from .objective import ELFNetLoss
 
         loss = ELFNetLoss.preset(preset or self.default_objective, local_branch=LOCAL, global_branch=GLOBAL)
-        return BatchObjective(loss, keys=GROUND_TRUTH_KEYS)
+        return BatchObjective(loss, keys=LOSS_TARGETS)
 
 
 def build_elfnet_psm(

@@ -92,7 +92,7 @@ def cache_fusion_scenes(model: EvidentialFusion, scene: Callable[[int, Callable 
     for index in range(recipe.scenes):
         view = scene(index, augmentation).to_tensors()
         left, right = view["left"][None], view["right"][None]
-        local = cache_scene(model.branch(LOCAL), left, right, view["disp"], view["valid"], recipe.pixels_per_scene,
+        local = cache_scene(model.branch(LOCAL), left, right, view["disparity"], view["valid"], recipe.pixels_per_scene,
                             generator)
         attention = model.branch(GLOBAL)(left, right, features=model.shared["features"](left, right))
         nig = attention.nig

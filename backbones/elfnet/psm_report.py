@@ -18,10 +18,10 @@ from typing import Any
 import torch
 
 from evidential_fusion.compose import EvidentialFusion
-from evidential_fusion.engine.calibrate import PhotoScenes, SyntheticScenes
-from evidential_fusion.engine.predict import imagenet_preprocess
+from evidential_fusion.contract import contract_of, partial_fusions
 from evidential_fusion.metrics import pearson_correlation
 from evidential_fusion.metrics.uncertainty import sparsification
+from evidential_fusion.scenes import PhotoScenes, SyntheticScenes
 
 HELD_OUT = SyntheticScenes(num_scenes=16, seed=3002, size=(250, 370), disparity=(1.0, 44.0))
 #: Scenes for choices made while developing (a seed of its own, never the report's).
@@ -43,14 +43,15 @@ def held_out_report(model: EvidentialFusion, scenes: SyntheticScenes = HELD_OUT)
     truth in (0, max of the range); ``alpha/at_floor`` is the share of those pixels with α − 1 < 0.01
     (evidence heads that learnt nothing sit there)."""
     model = model.eval()
+    preprocess = contract_of(model).preprocess
     pooled: dict[str, dict[str, list[torch.Tensor]]] = {}
     for sample in scenes.dataset():
-        left, right = imagenet_preprocess(sample.left[None]), imagenet_preprocess(sample.right[None])
+        left, right = preprocess(sample.left[None]), preprocess(sample.right[None])
         output = model(left, right)
         target = torch.from_numpy(sample.disparity)
         scored = torch.from_numpy(sample.valid) & (target > 0) & (target < scenes.disparity[1])
         nigs = {name: output.branches[name].nig for name in output.branches} | {"fused": output.fused}
-        for name, (parts, _) in getattr(model, "partial_fusions", {}).items():  # e.g. the learnt branches alone
+        for name, (parts, _) in partial_fusions(model).items():  # e.g. the learnt branches alone
             nigs[name] = model.fusion([output.branches[part].nig for part in parts])
         for name, nig in nigs.items():
             record = pooled.setdefault(name, {"error": [], "aleatoric": [], "epistemic": [], "alpha": []})

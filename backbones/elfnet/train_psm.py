@@ -105,8 +105,7 @@ class PSMRecipe:
     def evaluation_scenes(self) -> tuple[Any, Any]:
         """(calibration scenes, held-out scenes) of the export, both of the recipe's scene kind at the demo's
         size: photo scenes fit on training photographs (seed 2104) and score on held-out ones (seed 3002)."""
-        from evidential_fusion.tool.calibrate import SCENES
-
+        from .calibrate import SCENES
         from .psm_report import HELD_OUT, PHOTO_CALIBRATION, PHOTO_HELD_OUT
 
         return (PHOTO_CALIBRATION, PHOTO_HELD_OUT) if self.scene_kind == "photo" else (SCENES, HELD_OUT)
@@ -171,7 +170,8 @@ def cache_scenes(model: EvidentialFusion, recipe: PSMRecipe, indices: Sequence[i
         for name, value in (("left", left[0].half()), ("right", right[0].half()),
                             ("feat_left", features[0][0].half()), ("feat_right", features[1][0].half()),
                             ("psm", torch.stack([nig.delta, nig.gamma, nig.alpha, nig.beta], 1)[0].float()),
-                            ("disp", view["disp"]), ("occ", view["occ_mask"]), ("occ_right", view["occ_mask_right"])):
+                            ("disp", view["disparity"]), ("occ", view["occlusion"]),
+                            ("occ_right", view["occlusion_right"])):
             rows[name].append(value)
     return {name: torch.stack(values) for name, values in rows.items()}
 

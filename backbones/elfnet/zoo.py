@@ -10,7 +10,10 @@ third branch, trained by ``backbones/elfnet/train_psm_sgbm.py``).
     model = create_model("elfnet", checkpoint_path="elfnet_pretrain.tar")  # an official checkpoint
 
 Importing this module registers them (the entry points of the group ``evidential_fusion.models`` do
-it on first use).
+it on first use). Each composition declares its input contract itself (:class:`~.model.ELFNet`,
+:class:`~.psm.ELFNetPSM`: ImageNet normalisation, the branch's range, STTR's ground truth, the Scene
+Flow augmentation); the weight sets add what is theirs: the range they were trained for and the scenes
+their calibration was fitted on.
 """
 
 from __future__ import annotations
@@ -22,8 +25,10 @@ from typing import Any
 from torch import Tensor, nn
 
 from evidential_fusion.compose import EvidentialFusion
+from evidential_fusion.contract import InputContract
 from evidential_fusion.zoo import WeightSet, register_model, register_weights, set_default_model
 
+from .calibrate import SCENES as LITE_CALIBRATION_SCENES
 from .lite import LITE_CONFIG
 from .model import build_elfnet
 from .pretrained import DEFAULT_MODEL
@@ -33,6 +38,14 @@ from .reference_weights import make_reference_state_dict
 PSM_PHOTO_MODEL = Path(__file__).with_name("psm_photo") / "elfnet_psm_photo.pt"
 
 PROJECT_LICENCE = "MIT (this project)"
+
+#: ELFNet-lite's shipped weights: trained with PCWNet's 48-px cost volume on scenes of 1-44 px
+#: (``make lite-model``), calibrated on :data:`~.calibrate.SCENES`.
+LITE_SYNTHETIC_CARD = InputContract(max_disparity=LITE_CONFIG["pcwnet"]["max_disp"],
+                                    calibration_scenes=LITE_CALIBRATION_SCENES)
+#: ELFNet-PSM's shipped weights: its attention branch trained on photo scenes with disparities below
+#: 33 px (``make default-model``: ``train_psm --max-disparity 33``), so the demo runs at half size.
+PSM_PHOTO_CARD = InputContract(max_disparity=33.0)
 
 
 def build_elfnet_model(pcwnet: Mapping[str, Any] | None = None,
@@ -139,7 +152,7 @@ register_weights("elfnet_lite", WeightSet(
     "synthetic", source=f"file shipped in the package: backbones/elfnet/default/{DEFAULT_MODEL.name}", kind="file",
     licence=f"{PROJECT_LICENCE}; its frozen PCWNet trunk is PSMNet's KITTI 2015 release (MIT)",
     trained_on="800 synthetic scenes (128x256, disparities 1-44 px, seed 0), trunk from PSMNet's KITTI 2015 "
-    "weights; see backbones/elfnet/default/MODEL_CARD.md", load=_load_default))
+    "weights; see backbones/elfnet/default/MODEL_CARD.md", load=_load_default, contract=LITE_SYNTHETIC_CARD))
 register_weights("elfnet_lite", WeightSet(
     "psmnet_trunk", source="the PCWNet trunk from PSMNet's KITTI 2015 release (the pinned, checksum-verified fetch "
     "of `python -m evidential_fusion_backbones.psmnet`); every other weight freshly initialised", kind="download",
@@ -152,7 +165,8 @@ register_weights("elfnet_psm", WeightSet(
     "photo", source=f"file shipped in the package: backbones/elfnet/psm_photo/{PSM_PHOTO_MODEL.name}", kind="file",
     licence=f"{PROJECT_LICENCE}; its frozen local branch is PSMNet's KITTI 2015 release (MIT)",
     trained_on="800 photo-based scenes of the training photographs (docs/photo_scenes.md), PSMNet frozen with "
-    "its public KITTI 2015 weights; see backbones/elfnet/psm_photo/MODEL_CARD.md", load=_load_psm_photo))
+    "its public KITTI 2015 weights; see backbones/elfnet/psm_photo/MODEL_CARD.md", load=_load_psm_photo,
+    contract=PSM_PHOTO_CARD))
 register_model("elfnet_psm_sgbm", build_elfnet_psm_sgbm_model,
                description="ELFNet-PSM + SGBM: PSMNet ⊕ STTR-lite ⊕ OpenCV SGBM, each with an evidence head")
 set_default_model("elfnet_psm.photo")

@@ -28,10 +28,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from evidential_fusion.compose import BranchOutput
+from evidential_fusion.contract import InputContract
 from evidential_fusion.fusion import moe_nig
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE
 from evidential_fusion.nig import NIG
 from evidential_fusion.validation import validate_stereo_pair
+from evidential_fusion_backbones.common.contracts import stereo_contract
 from evidential_fusion_backbones.common.layers import sum_into
 from evidential_fusion_backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
 from evidential_fusion_backbones.common.regression import FusedCostVolumeNIGHead
@@ -75,6 +77,11 @@ class PCWNetBranch(nn.Module):
     min_input_size = (1, 1)
     # fp32 inference activations per input pixel, the largest measured by benchmarks/memory_per_pixel.py
     inference_bytes_per_pixel = 6500
+
+    @property
+    def input_contract(self) -> InputContract:
+        """ImageNet-normalised input, its stage heads' range ``max_disp``, the Scene Flow augmentation."""
+        return stereo_contract(self.max_disp)
 
     def __init__(
         self,

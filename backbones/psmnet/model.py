@@ -23,8 +23,10 @@ import torch
 from torch import Tensor, nn
 
 from evidential_fusion.compose import BranchOutput
+from evidential_fusion.contract import InputContract
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, CostVolumeNIGHead
 from evidential_fusion.validation import validate_stereo_pair
+from evidential_fusion_backbones.common.contracts import stereo_contract
 from evidential_fusion_backbones.common.padding import pad_top_right as pad_pair_image
 
 from .evidence_head import EvidenceVolumeHead
@@ -51,6 +53,12 @@ class EvidentialPSMNet(nn.Module):
     """
 
     min_input_size = (1, 1)
+
+    @property
+    def input_contract(self) -> InputContract:
+        """ImageNet-normalised input (as PSMNet's public weights were trained), its range ``max_disp``,
+        the Scene Flow augmentation."""
+        return stereo_contract(self.psmnet.max_disp)
 
     def __init__(
         self,

@@ -139,7 +139,7 @@ def build_cache(branch: EvidentialPSMNet, recipe: HeadRecipe, log: Callable[[str
     start = time.time()
     for index in range(recipe.num_scenes):
         view = recipe.scene(index, augmentation).to_tensors()
-        cache.append(cache_scene(branch, view["left"][None], view["right"][None], view["disp"], view["valid"],
+        cache.append(cache_scene(branch, view["left"][None], view["right"][None], view["disparity"], view["valid"],
                                  recipe.pixels_per_scene, generator))
         log(f"cached scene {index + 1}/{recipe.num_scenes} ({time.time() - start:.0f} s)")
     return cache

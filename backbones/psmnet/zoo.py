@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from evidential_fusion.compose import EvidentialFusion, as_composition
 from evidential_fusion.zoo import WeightSet, register_weights
+from evidential_fusion_backbones.common.contracts import stereo_contract
 
 from . import load_psmnet_weights
 from .checkpoint import BUNDLED_HEAD_PATH, PSMNET_OUTPUT, load_head_calibration
@@ -36,4 +37,5 @@ register_weights("psmnet", WeightSet(
     f"backbones/psmnet/{BUNDLED_HEAD_PATH.name}",
     licence="PSMNet's public release, MIT (JiaRenChang/PSMNet); the evidence head MIT (this project)",
     trained_on="PSMNet: Scene Flow, then KITTI 2015 (the authors' release); evidence head: 28 synthetic scenes "
-    "(backbones/psmnet/train_head.py)", load=_load_kitti2015))
+    "(backbones/psmnet/train_head.py)", load=_load_kitti2015,
+    contract=stereo_contract(192)))  # the public weights: ImageNet-normalised input, PSMNet's 192-px range

@@ -14,9 +14,10 @@ from torch import Tensor, nn
 
 from evidential_fusion.baselines import fill_invalid_rows, sgbm_matches
 from evidential_fusion.compose import BranchOutput
-from evidential_fusion.data.normalize import IMAGENET_MEAN, IMAGENET_STD
+from evidential_fusion.contract import IMAGENET_MEAN, IMAGENET_STD, InputContract
 from evidential_fusion.heads import NIGActivation
 from evidential_fusion.nig import NIG
+from evidential_fusion_backbones.common.contracts import SCENE_FLOW_AUGMENTATION
 
 from .cues import CUE_NAMES, matching_cues
 
@@ -72,13 +73,14 @@ class SGBMBranch(nn.Module):
         (B, H, W) and the extra ``"cues"`` (B, 7, H, W).
 
     Example:
-        >>> from evidential_fusion.data import normalize_images
+        >>> from evidential_fusion.contract import contract_of
         >>> rng = np.random.default_rng(0)
         >>> right = rng.integers(0, 255, (48, 96, 3), dtype=np.uint8)
         >>> left = np.roll(right, 5, axis=1)
         >>> branch = SGBMBranch(max_disparity=16)
+        >>> preprocess = contract_of(branch).preprocess  # its own normalisation, which it undoes
         >>> with torch.no_grad():
-        ...     out = branch(normalize_images(left), normalize_images(right))
+        ...     out = branch(preprocess(left), preprocess(right))
         >>> out.nig.delta.shape, float(out.nig.delta[0, 10:40, 30:90].median()), round(float(out.nig.alpha.mean()), 4)
         (torch.Size([1, 48, 96]), 5.0, 2.0)
     """
@@ -92,6 +94,13 @@ class SGBMBranch(nn.Module):
         self.mean, self.std = tuple(mean), tuple(std)
         self.evidence_head = CueEvidenceHead(len(CUE_NAMES), hidden_channels)
         self.activation = NIGActivation()
+
+    @property
+    def input_contract(self) -> InputContract:
+        """The normalisation it undoes (``mean``, ``std``), its search range as its range, and the
+        Scene Flow augmentation (for its evidence head's training)."""
+        return InputContract(mean=self.mean, std=self.std, max_disparity=self.max_disparity,
+                             augmentation=SCENE_FLOW_AUGMENTATION)
 
     def match(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         """(filled disparity (B, H, W), cues (B, 7, H, W)) on the inputs' device, float32."""

@@ -24,9 +24,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from evidential_fusion.compose import BranchOutput
+from evidential_fusion.contract import InputContract
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, NIGActivation
 from evidential_fusion.nig import NIG
 from evidential_fusion.validation import StereoInputError, validate_stereo_pair
+from evidential_fusion_backbones.common.contracts import STTR_GROUND_TRUTH, stereo_contract
 from evidential_fusion_backbones.common.padding import pad_top_right
 
 from .context_adjustment import ContextAdjustmentLayer
@@ -85,6 +87,9 @@ class FeatureSTTRBranch(nn.Module):
         >>> branch(left, right, features=feats).nig.delta.shape
         torch.Size([1, 32, 48])
     """
+
+    #: As STTR's: ImageNet-normalised input, the Scene Flow augmentation and its training ground truth.
+    input_contract: InputContract = stereo_contract(ground_truth=STTR_GROUND_TRUTH)
 
     def __init__(
         self,
@@ -201,7 +206,7 @@ class FeatureSTTRBranch(nn.Module):
         regression["sampled_cols"] = positions[:token_cols][None]
         regression["attn_raw"] = raw
         regression["tokens"] = tokens_out
-        return BranchOutput(nig=nig, extras=regression)
+        return BranchOutput(nig=nig, extras=regression, occlusion=regression["occ_pred"])
 
     def evidence_at(self, tokens: Tensor, rows: Tensor, cols: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """(γ, α, β), each (P,), of the evidential heads at token positions ``rows``/``cols`` (P,) of the

@@ -16,9 +16,11 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from evidential_fusion.compose import BranchOutput
+from evidential_fusion.contract import InputContract
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, NIGActivation
 from evidential_fusion.nig import NIG
 from evidential_fusion.validation import StereoInputError, validate_stereo_pair
+from evidential_fusion_backbones.common.contracts import STTR_GROUND_TRUTH, stereo_contract
 from evidential_fusion_backbones.common.memory import LARGE_IMAGE_PIXELS, release_freed_heap
 
 from .backbone import MIN_INPUT_SIZE, SppBackbone
@@ -55,6 +57,9 @@ class STTRBranch(nn.Module):
     min_input_size = (MIN_INPUT_SIZE, MIN_INPUT_SIZE)
     # fp32 inference activations per input pixel, the largest measured by benchmarks/memory_per_pixel.py
     inference_bytes_per_pixel = 4400
+    #: ImageNet-normalised input, the Scene Flow augmentation, and its training ground truth (the
+    #: attention target is built from the disparity and both occlusion masks); attention has no range.
+    input_contract: InputContract = stereo_contract(ground_truth=STTR_GROUND_TRUTH)
 
     def __init__(
         self,
@@ -175,4 +180,4 @@ class STTRBranch(nn.Module):
         )
         nig = NIG(regression.pop("disp_pred"), gamma, alpha, beta, validate_values=False)
         regression["attn_raw"] = raw
-        return BranchOutput(nig=nig, extras=regression)
+        return BranchOutput(nig=nig, extras=regression, occlusion=regression["occ_pred"])

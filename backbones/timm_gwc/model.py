@@ -14,8 +14,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from evidential_fusion.compose import BranchOutput
+from evidential_fusion.contract import InputContract
 from evidential_fusion.heads import DEFAULT_MIN_EVIDENCE, CostVolumeNIGHead
 from evidential_fusion.validation import validate_stereo_pair
+from evidential_fusion_backbones.common.contracts import stereo_contract
 
 from .aggregation import EvidentialAggregation
 from .cost_volume import groupwise_correlation_volume
@@ -35,6 +37,12 @@ class GwcEvidentialBranch(nn.Module):
     """
 
     min_input_size = (1, 1)
+
+    @property
+    def input_contract(self) -> InputContract:
+        """ImageNet-normalised input (the encoder maps it to its own normalisation), its range
+        ``max_disp``, the Scene Flow augmentation."""
+        return stereo_contract(self.max_disp)
 
     def __init__(
         self,
