@@ -218,9 +218,9 @@ def test_an_objective_names_its_logged_values_explicitly_beside_the_old_keys(tmp
             self.log_aliases = {"epe_fused": "epe", "absent_name": "not_logged"}
 
         def __call__(self, output, *targets):
-            return self.toy(output, dict(zip(("disp", "valid"), targets)))
+            return self.toy(output, dict(zip(("disparity", "valid"), targets)))
 
-    objective = BatchObjective(Terse(), keys=("disp", "valid"))
+    objective = BatchObjective(Terse(), keys=("disparity", "valid"))
     result = train(build_model(), objective, train_dataset(2), TrainConfig(epochs=1, batch_size=1, progress=False,
                                                                          output_dir=tmp_path))
     for record in result.history:

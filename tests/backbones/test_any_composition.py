@@ -92,11 +92,11 @@ def test_any_composition_trains_resumes_evaluates_predicts_and_round_trips(outsi
     assert tool(["predict", "left.png", "right.png", "-o", "pred", "--model", str(path), "--device", "cpu",
                  *trust]) == 0
     assert (outside / "pred" / "left_disp.pfm").is_file()
+    from evidential_fusion.contract import contract_of
     from evidential_fusion.data.image_io import read_rgb
-    from evidential_fusion.data.normalize import normalize_images
     from evidential_fusion.data.pfm import read_pfm
 
-    images = [normalize_images(read_rgb(outside / n)[None]) for n in ("left.png", "right.png")]
+    images = [contract_of(trained).preprocess(read_rgb(outside / n)[None]) for n in ("left.png", "right.png")]
     with torch.inference_mode():
         expected = trained(*images).fused.delta[0].numpy()
     np.testing.assert_allclose(read_pfm(outside / "pred" / "left_disp.pfm")[0], expected, rtol=1e-6, atol=1e-5)

@@ -39,13 +39,19 @@ class TinyBranch(nn.Module):
         raw = self.conv(torch.cat([left, right], 1))
         soft = nn.functional.softplus(raw[:, 1:])
         nig = NIG(8.0 + raw[:, 0], soft[:, 0] + 1e-3, 1.0 + soft[:, 1] + 1e-3, soft[:, 2] + 1e-3)
-        return BranchOutput(nig, {"occ_pred": torch.sigmoid(raw[:, 0])} if self.occlusion else {})
+        occlusion = torch.sigmoid(raw[:, 0]) if self.occlusion else None  # as STTR: an extra and the field
+        return BranchOutput(nig, {"occ_pred": occlusion} if self.occlusion else {}, occlusion=occlusion)
 
 
 def tiny_elfnet(seed: int = 0) -> EvidentialFusion:
+    """A stand-in for the shipped default model, with its outputs' labels and its weights' card (the
+    zoo's, read without building it: its trained range, so the demo runs at the default's scale)."""
+    from evidential_fusion.zoo import model_card
+
     torch.manual_seed(seed)
     model = EvidentialFusion({"pcwnet": TinyBranch(), "sttr": TinyBranch(occlusion=True)})
     model.output_labels = ELFNet.output_labels
+    model.model_contract = model_card("elfnet_psm.photo")
     return model
 
 
@@ -237,9 +243,13 @@ def test_the_training_objective_is_the_elfnet_loss_on_batches():
 
     model = build_elfnet_lite()
     objective = objective_for(model, preset="paper")
-    assert objective.loss.weight_reg == 0.5 and objective.keys == ("disp", "occ_mask", "occ_mask_right")
+    from evidential_fusion.contract import ground_truth_inputs
+
+    assert objective.loss.weight_reg == 0.5 and objective.keys == ("disparity", "occlusion", "occlusion_right")
     assert objective_for(model).loss.weight_reg == 0.5  # official_pretrain, the default
-    assert model.ground_truth_inputs == objective.keys and model.training_recipe == "elfnet_lite"
+    assert ground_truth_inputs(model) == {"disp": "disparity", "occ_mask": "occlusion",
+                                          "occ_mask_right": "occlusion_right"}  # STTR's keywords, the batch fields
+    assert tuple(ground_truth_inputs(model).values()) == objective.keys and model.training_recipe == "elfnet_lite"
     with pytest.raises(ValueError, match="its presets are official, official_pretrain, paper"):
         objective_for(model, preset="mine")
 

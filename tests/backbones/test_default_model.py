@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from evidential_fusion import create_model
+from evidential_fusion.contract import SGBM_MAX_DISPARITY
 from evidential_fusion.model_file import check_model_file_payload
 from evidential_fusion.tool import demo
 from evidential_fusion.zoo import default_model
@@ -51,8 +52,10 @@ def payload() -> dict:
 @pytest.fixture(scope="module")
 def demo_run():
     model = create_model(default_model())
-    sample = demo.demo_sample(demo.DEMO_SCALE, None)
-    return demo.evaluate_demo(model, sample, torch.device("cpu"), demo.MAX_DISPARITY * demo.DEMO_SCALE)
+    scale = demo.scale_for(model)
+    assert scale == 0.5  # its card's trained range: the pair runs at half size, as the README's table
+    sample = demo.demo_sample(scale, None)
+    return demo.evaluate_demo(model, sample, torch.device("cpu"), SGBM_MAX_DISPARITY * scale)
 
 
 def pooled(run, name: str) -> dict[str, float]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from evidential_fusion.contract import SGBM_MAX_DISPARITY
 from evidential_fusion.tool import demo
 from evidential_fusion_backbones.elfnet import train_default
 from evidential_fusion_backbones.elfnet.lite import LITE_CONFIG
@@ -15,8 +16,10 @@ from evidential_fusion_backbones.elfnet.pretrained import DEFAULT_DIR, DEFAULT_M
 @pytest.fixture(scope="module")
 def demo_run():
     model, _ = load_model(DEFAULT_MODEL)
-    sample = demo.demo_sample(demo.DEMO_SCALE, None)
-    return demo.evaluate_demo(model, sample, torch.device("cpu"), demo.MAX_DISPARITY * demo.DEMO_SCALE)
+    scale = demo.scale_for(model)
+    assert scale == 0.5  # its card's trained range: the pair runs at half size, as the README's table
+    sample = demo.demo_sample(scale, None)
+    return demo.evaluate_demo(model, sample, torch.device("cpu"), SGBM_MAX_DISPARITY * scale)
 
 
 def pooled(run, name: str) -> dict[str, float]:

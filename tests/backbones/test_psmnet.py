@@ -332,7 +332,7 @@ def test_real_kitti2015_checkpoint_is_key_compatible_and_predicts_motorcycle(kit
     left, right = view["left"][None, :, rows, cols], view["right"][None, :, rows, cols]
     with torch.no_grad():
         nig = branch(left, right).nig
-    target, valid = view["disp"][None, rows, cols], view["valid"][None, rows, cols].clone()
+    target, valid = view["disparity"][None, rows, cols], view["valid"][None, rows, cols].clone()
     valid[..., :64] = False  # their matches lie left of the crop
     epe = end_point_error(nig.delta, target, valid)
     assert epe < 3.5  # measured 2.35 px (the full image gives 2.15 px here); a broken mapping gives tens

@@ -12,10 +12,12 @@ import torch
 
 from evidential_fusion import create_backbone, list_backbones
 from evidential_fusion.baselines import sgbm_disparity, sgbm_matches
-from evidential_fusion.data import normalize_images
+from evidential_fusion.contract import DEFAULT_CONTRACT
 from evidential_fusion_backbones import sgbm as sgbm_package
 from evidential_fusion_backbones.sgbm import CUE_NAMES, SGBMBranch, branch, cues, matching_cues
 from evidential_fusion_backbones.sgbm.cues import box_mean, gradient_magnitude
+
+normalize_images = DEFAULT_CONTRACT.preprocess  # the branch's own (ImageNet) normalisation, which it undoes
 
 
 def textured_pair(height: int = 48, width: int = 96, shift: int = 6, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

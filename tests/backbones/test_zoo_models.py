@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from evidential_fusion import create_model, list_models
+from evidential_fusion.contract import SGBM_MAX_DISPARITY
 from evidential_fusion.tool import demo
 from evidential_fusion.zoo import describe_weights
 from evidential_fusion_backbones.elfnet.model import build_elfnet
@@ -36,9 +37,10 @@ def test_the_lite_model_by_name_is_its_shipped_file_and_reproduces_its_demo_exac
     by_name = create_model("elfnet_lite.synthetic").eval()
     shipped, _ = load_model(DEFAULT_MODEL)
     _same_state(by_name, shipped)
-    sample = demo.demo_sample(demo.DEMO_SCALE, None)
-    runs = [demo.evaluate_demo(m, sample, torch.device("cpu"), demo.MAX_DISPARITY * demo.DEMO_SCALE)
-            for m in (by_name, shipped)]
+    scale = demo.scale_for(by_name)
+    assert scale == demo.scale_for(shipped) == 0.5  # the card by name, and the file's own (its configuration)
+    sample = demo.demo_sample(scale, None)
+    runs = [demo.evaluate_demo(m, sample, torch.device("cpu"), SGBM_MAX_DISPARITY * scale) for m in (by_name, shipped)]
     for name in ("pcwnet", "sttr", "fused", "sgbm"):
         assert runs[0].result.summary[name]["pooled"] == runs[1].result.summary[name]["pooled"], name
 

@@ -69,4 +69,9 @@ def test_cost_volume_head_float32_and_gradcheck():
 
 def test_cost_volume_head_rejects_bad_volume():
     with pytest.raises(ValueError, match="4-channel"):
-        CostVolumeNIGHead()(torch.zeros(1, 3, 4, 4, 4))
+        CostVolumeNIGHead(max_disp=8)(torch.zeros(1, 3, 4, 4, 4))
+
+
+def test_cost_volume_head_takes_its_range_from_the_network():
+    with pytest.raises(TypeError, match="max_disp"):
+        CostVolumeNIGHead()  # the core assumes no network's range

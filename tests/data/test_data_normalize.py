@@ -1,4 +1,5 @@
-"""The bit-exact ImageNet normalisation against the official fixture inputs and its accepted layouts."""
+"""The bit-exact mean/std normalisation (with ImageNet's, the default contract's) against the official
+fixture inputs and its accepted layouts."""
 
 from pathlib import Path
 
@@ -6,9 +7,15 @@ import numpy as np
 import pytest
 import torch
 
-from evidential_fusion.data import StereoSample, normalize_images
+from evidential_fusion.contract import IMAGENET_MEAN, IMAGENET_STD
+from evidential_fusion.data import StereoSample
+from evidential_fusion.data import normalize_images as normalize_with
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "case_B.pt"
+
+
+def normalize_images(images):
+    return normalize_with(images, IMAGENET_MEAN, IMAGENET_STD)
 
 
 def test_equals_the_official_model_input_bit_for_bit():

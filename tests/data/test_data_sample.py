@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from evidential_fusion.data import IMAGENET_MEAN, IMAGENET_STD, StereoSample, collate_stereo
+from evidential_fusion.contract import IMAGENET_MEAN, IMAGENET_STD
+from evidential_fusion.data import StereoSample, collate_stereo
 
 
 def _sample(height=4, width=6, value=10):
@@ -26,21 +27,21 @@ def test_validation_names_the_bad_field():
         StereoSample(left=image, right=np.zeros((4, 7, 3), np.uint8))
 
 
-def test_to_tensors_normalises_and_renames():
+def test_to_tensors_normalises_and_keeps_the_field_names():
     view = _sample(value=255).to_tensors()
     assert view["left"].shape == (3, 4, 6) and view["left"].dtype == torch.float32
     expected = (1.0 - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD)
     torch.testing.assert_close(view["left"][:, 0, 0], expected)
-    assert set(view) == {"left", "right", "disp", "valid", "occ_mask", "meta"}
+    assert set(view) == {"left", "right", "disparity", "valid", "occlusion", "meta"}
     raw = _sample(value=51).to_tensors(normalize=False)
     torch.testing.assert_close(raw["right"], torch.full((3, 4, 6), 0.2))
 
 
 def test_collate_stacks_and_keeps_meta():
     batch = collate_stereo([_sample(value=1), _sample(value=2)])
-    assert batch["left"].shape == (2, 3, 4, 6) and batch["disp"].shape == (2, 4, 6)
+    assert batch["left"].shape == (2, 3, 4, 6) and batch["disparity"].shape == (2, 4, 6)
     assert batch["valid"].dtype == torch.bool and [m["name"] for m in batch["meta"]] == ["s1", "s2"]
     partial = _sample(value=3).replace(occlusion=None)
-    assert "occ_mask" not in collate_stereo([_sample(value=1), partial])
+    assert "occlusion" not in collate_stereo([_sample(value=1), partial])
     with pytest.raises(ValueError, match="different sizes"):
         collate_stereo([_sample(), _sample(height=5)])

@@ -169,6 +169,6 @@ def test_dataloader_batches_synthetic_samples():
     config = SyntheticSceneConfig(height=32, width=48, num_objects=(1, 2))
     loader = DataLoader(SyntheticStereoDataset(4, config, seed=0), batch_size=2, collate_fn=collate_stereo)
     batch = next(iter(loader))
-    assert batch["left"].shape == (2, 3, 32, 48) and batch["disp"].shape == (2, 32, 48)
-    assert batch["occ_mask"].dtype == batch["occ_mask_right"].dtype == batch["valid"].dtype
+    assert batch["left"].shape == (2, 3, 32, 48) and batch["disparity"].shape == (2, 32, 48)
+    assert batch["occlusion"].dtype == batch["occlusion_right"].dtype == batch["valid"].dtype
     assert [m["index"] for m in batch["meta"]] == [0, 1]

@@ -14,9 +14,9 @@ from evidential_fusion.data import (
     RightShiftRotate,
     StereoSample,
     SyntheticSceneConfig,
+    flip_shift_colour_augmentation,
     generate_scene,
     kitti_training_augmentation,
-    sceneflow_training_augmentation,
     warp_right_to_left,
 )
 
@@ -168,7 +168,7 @@ def test_asymmetry_probability_controls_the_right_view():
 
 def test_pipelines_are_reproducible_from_a_seed():
     sample = _scene(7).sample
-    pipeline = sceneflow_training_augmentation(crop=(64, 96))
+    pipeline = flip_shift_colour_augmentation(crop=(64, 96))
     a, b = pipeline(sample, 123), pipeline(sample, 123)
     for field in ("left", "right", "disparity", "occlusion"):
         np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
@@ -185,6 +185,6 @@ def test_pipelines_are_reproducible_from_a_seed():
 def test_inputs_are_not_modified():
     sample = _scene(8).sample
     before = sample.left.copy(), sample.disparity.copy(), sample.occlusion.copy()
-    sceneflow_training_augmentation(crop=(40, 64))(sample, 0)
+    flip_shift_colour_augmentation(crop=(40, 64))(sample, 0)
     for original, now in zip(before, (sample.left, sample.disparity, sample.occlusion)):
         np.testing.assert_array_equal(original, now)

@@ -96,7 +96,7 @@ class ToyObjective:
         self.stochastic = stochastic
 
     def __call__(self, output, batch) -> dict[str, Tensor]:
-        disp = batch["disp"]
+        disp = batch["disparity"]
         valid = batch["valid"] & (disp > 0) & (disp < self.max_disp)
         weight = 1.0
         if self.stochastic:
@@ -145,7 +145,7 @@ def fused_epe(model: nn.Module, batch: dict[str, Tensor]) -> float:
     model.eval()
     with torch.no_grad():
         output = model(batch["left"], batch["right"])
-    return end_point_error(output.disparity, batch["disp"], batch["valid"])
+    return end_point_error(output.disparity, batch["disparity"], batch["valid"])
 
 
 def parameter_snapshot(model: nn.Module) -> dict[str, Tensor]:

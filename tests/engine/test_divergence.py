@@ -29,7 +29,7 @@ TINY = "divergence_tiny"
 
 
 def objective(output: BranchOutput, batch) -> torch.Tensor:
-    disp = batch["disp"]
+    disp = batch["disparity"]
     return EvidentialLoss(tau=0.5)(output.nig, disp, batch["valid"] & (disp > 0))
 
 

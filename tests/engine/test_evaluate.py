@@ -14,6 +14,7 @@ from scipy import stats
 from torch import nn
 
 from evidential_fusion import NIG, BranchOutput, EvidentialFusion
+from evidential_fusion.contract import DEFAULT_CONTRACT, InputContract
 from evidential_fusion.data import StereoSample, SyntheticSceneConfig, SyntheticStereoDataset, load_sample
 from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.engine import evaluate_plots
@@ -25,7 +26,6 @@ from evidential_fusion.engine.evaluate import (
     evaluate,
     predictions_from_output,
 )
-from evidential_fusion.engine.predict import imagenet_preprocess
 
 SCENE = SyntheticSceneConfig(height=40, width=72, num_objects=(3, 6), disparity_range=(1.0, 24.0),
                              texture_kinds=("value_noise", "stripes", "checker"))
@@ -46,8 +46,8 @@ class ImageBranch(nn.Module):
         difference = (left - right).abs().mean(1)
         nig = NIG(self.base + self.gain * brightness, 0.2 + torch.sigmoid(brightness), 1.2 + difference,
                   0.3 + difference * abs(self.gain))
-        extras = {"occ_pred": torch.sigmoid(4 * difference - 2)} if self.occlusion else {}
-        return BranchOutput(nig, extras)
+        occlusion = torch.sigmoid(4 * difference - 2) if self.occlusion else None
+        return BranchOutput(nig, occlusion=occlusion)
 
 
 def toy_model() -> EvidentialFusion:
@@ -59,7 +59,7 @@ def reference_outputs(model, samples):
     outputs = []
     with torch.no_grad():
         for sample in samples:
-            left, right = (imagenet_preprocess(image[None]) for image in (sample.left, sample.right))
+            left, right = (DEFAULT_CONTRACT.preprocess(image[None]) for image in (sample.left, sample.right))
             outputs.append(model(left, right))
     return outputs
 
@@ -157,7 +157,7 @@ def test_occlusion_iou_only_for_branches_that_predict_it(synthetic, synthetic_re
     outputs = reference_outputs(toy_model(), samples)
     intersection = union = 0
     for sample, output in zip(samples, outputs):
-        predicted = output.branches["near"].extras["occ_pred"][0].numpy() > 0.5
+        predicted = output.branches["near"].occlusion[0].numpy() > 0.5
         known = sample.valid | sample.occlusion
         intersection += int((predicted & sample.occlusion & known).sum())
         union += int(((predicted | sample.occlusion) & known).sum())
@@ -203,13 +203,17 @@ def test_exclude_occluded_and_batches_give_the_same_numbers(synthetic):
         assert batched.metric("fused", key) == pytest.approx(one.metric("fused", key), rel=1e-9)
 
 
-def test_ground_truth_reaches_the_model_only_when_asked(synthetic):
+def test_ground_truth_reaches_the_model_only_when_asked_and_as_its_contract_maps_it(synthetic):
     model = toy_model()
+    model.model_contract = InputContract(ground_truth_inputs={"truth": "disparity", "hidden": "occlusion",
+                                                              "hidden_right": "occlusion_right"})
     evaluate(model, synthetic, device="cpu", log=None)
     assert model.near.seen_kwargs and all(not seen for seen in model.near.seen_kwargs)
-    model = toy_model()
+    model.near.seen_kwargs.clear()
     evaluate(model, synthetic, EvaluationConfig(ground_truth_to_model=True), device="cpu", log=None)
-    assert model.near.seen_kwargs[-1] == {"disp", "occ_mask", "occ_mask_right"}
+    assert model.near.seen_kwargs[-1] == {"truth", "hidden", "hidden_right"}
+    with pytest.raises(ValueError, match="declares no ground truth"):  # nothing declared: nothing to pass
+        evaluate(toy_model(), synthetic, EvaluationConfig(ground_truth_to_model=True), device="cpu", log=None)
 
 
 def test_reference_outputs_without_uncertainty_and_missing_ground_truth(synthetic):

@@ -11,12 +11,12 @@ import torch
 from torch import nn
 
 from evidential_fusion import NIG, BranchOutput, EvidentialFusion
+from evidential_fusion.contract import DEFAULT_CONTRACT
 from evidential_fusion.data import read_kitti_disparity, read_pfm, read_rgb, write_rgb
 from evidential_fusion.engine.predict import (
     PredictionInputError,
     StereoPairFiles,
     find_pairs,
-    imagenet_preprocess,
     output_names,
     plan_batches,
     predict_files,
@@ -47,7 +47,7 @@ def pixel_model(min_input_size=(1, 1)) -> EvidentialFusion:
 
 def direct_maps(model, left, right):
     with torch.no_grad():
-        fused = model(imagenet_preprocess(left[None]), imagenet_preprocess(right[None])).fused
+        fused = model(DEFAULT_CONTRACT.preprocess(left[None]), DEFAULT_CONTRACT.preprocess(right[None])).fused
     return fused.delta[0].numpy(), fused.aleatoric[0].numpy(), fused.epistemic[0].numpy()
 
 

@@ -22,8 +22,8 @@ def test_reduced_elfnet_overfits_one_synthetic_scene(tmp_path):
         model.eval()
         with torch.no_grad():
             disparity = model(batch["left"], batch["right"]).disparity
-        valid = batch["valid"] & (batch["disp"] < 48)
-        return float((disparity - batch["disp"]).abs()[valid].mean())
+        valid = batch["valid"] & (batch["disparity"] < 48)
+        return float((disparity - batch["disparity"]).abs()[valid].mean())
 
     before = fused_epe()
     config = load_recipe("elfnet", output_dir=str(tmp_path), epochs=8, lr_milestones=(), progress=False, seed=0)

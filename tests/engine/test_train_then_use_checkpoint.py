@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from evidential_fusion.checkpoint import CheckpointError
+from evidential_fusion.contract import DEFAULT_CONTRACT
 from evidential_fusion.data.image_io import read_rgb, write_rgb
-from evidential_fusion.data.normalize import normalize_images
 from evidential_fusion.data.pfm import read_pfm
 from evidential_fusion.engine.state import build_training_state, check_training_state
 from evidential_fusion.model_file import load_model_file
@@ -66,7 +66,7 @@ def use_commands(trust: list[str]) -> dict[str, list[str]]:
 
 
 def predicted_disparity(model: torch.nn.Module) -> np.ndarray:
-    images = [normalize_images(read_rgb(name)[None]) for name in ("left.png", "right.png")]
+    images = [DEFAULT_CONTRACT.preprocess(read_rgb(name)[None]) for name in ("left.png", "right.png")]
     with torch.inference_mode():
         return model.eval()(*images).fused.delta[0].numpy()
 
@@ -93,14 +93,18 @@ def check_uses(folder: Path, trust: list[str], outputs: list[str], trust_builder
 def test_a_zoo_model_trained_by_name_is_used_through_its_checkpoint_alone(folder):
     assert tool(["train", "--model", "sgbm", *TRAIN]) == 0
     spec = torch.load(folder / CHECKPOINT, weights_only=True)["model_spec"]
+    contract = spec.pop("contract")  # the branch's card, carried by the composition it trained as
     assert spec == {"model": "sgbm", "config": {}, "as_branch": "sgbm"}
+    assert contract["max_disparity"] == 64.0 and contract["augmentation"] == {"name": "flip_shift_colour",
+                                                                              "crop": [360, 640]}
     check_uses(folder, [], ["sgbm", "fused"], trust_builder=None)
 
 
 def test_an_outside_builder_trained_by_path_needs_the_explicit_trust(folder, capsys):
     assert tool(["train", "--model", OUTSIDE, *TRAIN]) == 0  # typed by the user: trusted
-    assert torch.load(folder / CHECKPOINT, weights_only=True)["model_spec"] == {
-        "model": OUTSIDE, "config": {}, "as_branch": None}
+    spec = torch.load(folder / CHECKPOINT, weights_only=True)["model_spec"]
+    assert spec.pop("contract")["ground_truth_inputs"] == {}  # the defaults: it declares nothing
+    assert spec == {"model": OUTSIDE, "config": {}, "as_branch": None}
     sys.modules.pop("trained_outside")
     (folder / "IMPORTED").unlink()
     capsys.readouterr()

@@ -239,7 +239,7 @@ def test_objective_may_return_a_scalar_and_custom_inputs():
     model = build_model(seed=0, direct=False)
 
     def objective(output, batch):
-        return (output.disparity - batch["disp"]).abs().mean()
+        return (output.disparity - batch["disparity"]).abs().mean()
 
     def inputs(batch):
         return (batch["left"], batch["right"]), {}
@@ -276,8 +276,8 @@ def test_batch_objective_passes_the_ground_truth_positionally():
     disp, occ, occ_right = seen[0]
     assert disp.shape == occ.shape == occ_right.shape == (2, 40, 80) and occ.dtype == torch.bool
     assert result.history[0]["loss"] == pytest.approx(disp.mean().item())
-    only_disp = BatchObjective(lambda out, d: d.sum(), keys=("disp",))
-    assert only_disp(None, {"disp": torch.ones(2)}).item() == 2.0
+    only_disp = BatchObjective(lambda out, d: d.sum(), keys=("disparity",))
+    assert only_disp(None, {"disparity": torch.ones(2)}).item() == 2.0
 
 
 def test_deterministic_option_switches_pytorch_to_deterministic_kernels():
