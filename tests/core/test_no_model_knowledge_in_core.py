@@ -107,3 +107,16 @@ def test_the_core_holds_no_model_knowledge_outside_the_allowlist():
     bad, stale = unexplained(leaks(CORE), ALLOWED)
     assert bad == [], "model knowledge in the core; move it into the adapter's input contract:\n" + "\n".join(bad)
     assert stale == [], f"allowlist entries no line needs any more (remove them): {stale}"
+
+
+#: A duck-typed read of what a model declares (``getattr(model, "min_input_size", ...)``).
+DUCK_TYPED = re.compile(r"getattr\((model|module)[a-z_]*, \"")
+
+
+def test_the_tool_and_the_engine_read_what_a_model_declares_only_through_the_contract_module():
+    assert DUCK_TYPED.search('min_h, min_w = getattr(model, "min_input_size", (1, 1))')  # the control
+    assert not DUCK_TYPED.search("size = min_input_size(model)")
+    reads = [f"{path.relative_to(CORE)}:{number}" for folder in ("tool", "engine")
+             for path in sorted((CORE / folder).rglob("*.py"))
+             for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if DUCK_TYPED.search(line)]
+    assert reads == [], "use evidential_fusion.contract's reader (contract_of and its accessors) instead"
