@@ -32,9 +32,10 @@ from .calibrate import SCENES as LITE_CALIBRATION_SCENES
 from .lite import LITE_CONFIG
 from .model import build_elfnet
 from .pretrained import DEFAULT_MODEL
+from .psm_report import PHOTO_CALIBRATION
 from .reference_weights import make_reference_state_dict
 
-#: ELFNet-PSM trained on photo-based scenes (``make psm-photo-model``), shipped with its card and log.
+#: ELFNet-PSM trained on photo-based scenes (``make default-model``), shipped with its card and log.
 PSM_PHOTO_MODEL = Path(__file__).with_name("psm_photo") / "elfnet_psm_photo.pt"
 
 PROJECT_LICENCE = "MIT (this project)"
@@ -44,8 +45,9 @@ PROJECT_LICENCE = "MIT (this project)"
 LITE_SYNTHETIC_CARD = InputContract(max_disparity=LITE_CONFIG["pcwnet"]["max_disp"],
                                     calibration_scenes=LITE_CALIBRATION_SCENES)
 #: ELFNet-PSM's shipped weights: its attention branch trained on photo scenes with disparities below
-#: 33 px (``make default-model``: ``train_psm --max-disparity 33``), so the demo runs at half size.
-PSM_PHOTO_CARD = InputContract(max_disparity=33.0)
+#: 33 px (``make default-model``: ``train_psm --max-disparity 33``), so the demo runs at half size; its
+#: calibration was fitted at export on photo scenes of the training photographs (``PHOTO_CALIBRATION``).
+PSM_PHOTO_CARD = InputContract(max_disparity=33.0, calibration_scenes=PHOTO_CALIBRATION)
 
 
 def build_elfnet_model(pcwnet: Mapping[str, Any] | None = None,

@@ -78,3 +78,13 @@ def test_every_shipped_weight_set_resolves_its_card_over_its_model():
         assert InputContract.from_json(json.loads(json.dumps(contract.to_json()))) == contract, name
         assert (contract.mean, contract.std) == (BEFORE["mean"], BEFORE["std"]), name
     assert demo.scale_for(create_model("elfnet_psm.photo")) == demo.scale_for(create_model("elfnet_lite.synthetic"))
+
+
+def test_the_default_weights_card_names_the_scenes_its_shipped_calibration_was_fitted_on():
+    from evidential_fusion.scenes import PhotoScenes
+    from evidential_fusion_backbones.elfnet.zoo import PSM_PHOTO_MODEL
+
+    recorded = dict(torch.load(PSM_PHOTO_MODEL, weights_only=True)["metadata"]["calibration"]["data"])
+    assert recorded.pop("dataset") == "PhotoStereoDataset"
+    recorded["size"] = tuple(recorded["size"])
+    assert model_card("elfnet_psm.photo").calibration_scenes == PhotoScenes(**recorded)
