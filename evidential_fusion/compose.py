@@ -224,9 +224,11 @@ class EvidentialFusion(nn.Module):
                                  f"EvidentialFusion (such as {', '.join(sorted(_RESERVED | {'branch', 'forward'}))})")
             self.add_module(name, _build_branch(name, branches[name]))
         self.branch_names: tuple[str, ...] = tuple(names)
-        # read once, here: the forward (also under torch.compile) uses the plain tuple
+        # read once, here, into a plain attribute: the forward (also under torch.compile) and the
+        # contract module read the tuple, not code of this module
         sizes = [min_input_size(self.branch(name)) for name in names]
-        self._min_input_size = (max(s[0] for s in sizes), max(s[1] for s in sizes))
+        #: Smallest (H, W) every branch accepts (each branch's input contract's, default 1×1).
+        self.min_input_size: tuple[int, int] = (max(s[0] for s in sizes), max(s[1] for s in sizes))
         self.fusion = fusion if fusion is not None else MoNIG()
         self.register_module("calibration", calibration)
         self.shared = nn.ModuleDict(dict(shared or {}))
@@ -236,13 +238,6 @@ class EvidentialFusion(nn.Module):
         if name not in self.branch_names:
             raise KeyError(f"no branch {name!r}; branches are {list(self.branch_names)}")
         return getattr(self, name)
-
-    @property
-    def min_input_size(self) -> tuple[int, int]:
-        """Smallest (H, W) every branch accepts (each branch's input contract's, see
-        :func:`~evidential_fusion.contract.min_input_size`; default 1×1), read when the composition is
-        built."""
-        return self._min_input_size
 
     def forward(self, left: Tensor, right: Tensor, **kwargs: Any) -> FusionOutput:
         validate_stereo_pair(left, right)

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from evidential_fusion.compose import EvidentialFusion
 from evidential_fusion.contract import InputContract
+from evidential_fusion.weights_file import load_weights_file
 from evidential_fusion.zoo import WeightSet, register_model, register_weights, set_default_model
 
 from .calibrate import SCENES as LITE_CALIBRATION_SCENES
@@ -128,18 +129,15 @@ def _load_psmnet_trunk(model: EvidentialFusion) -> None:
     load_psmnet_trunk(model, fetch_kitti2015_weights())
 
 
-def _load_psm_photo(model: EvidentialFusion) -> EvidentialFusion:
-    """The shipped ELFNet-PSM trained on photo scenes, with its calibration."""
-    from evidential_fusion.model_file import load_model_file
+def _load_psm_photo(model: EvidentialFusion) -> None:
+    """The shipped ELFNet-PSM trained on photo scenes, with its calibration, into the model the zoo built
+    (the file's weights and calibration only: the model is not built a second time from the file)."""
+    load_weights_file(model, PSM_PHOTO_MODEL)
 
-    return load_model_file(PSM_PHOTO_MODEL)[0]
 
-
-def _load_default(model: EvidentialFusion) -> EvidentialFusion:
-    """The shipped file, as it is (with whatever it carries beyond the weights)."""
-    from evidential_fusion.model_file import load_model_file
-
-    return load_model_file(DEFAULT_MODEL)[0]
+def _load_default(model: EvidentialFusion) -> None:
+    """The shipped ELFNet-lite file's weights and calibration into the model the zoo built."""
+    load_weights_file(model, DEFAULT_MODEL)
 
 
 register_model("elfnet", build_elfnet_model, checkpoint_filter=elfnet_checkpoint_filter,
