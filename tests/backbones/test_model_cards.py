@@ -19,7 +19,6 @@ from evidential_fusion.contract import (
     merge_contracts,
 )
 from evidential_fusion.data import load_sample
-from evidential_fusion.data.optional import MissingOptionalDependencyError
 from evidential_fusion.scenes import SyntheticScenes
 from evidential_fusion.tool import demo
 from evidential_fusion.zoo import create_model, list_models, model_card
@@ -27,21 +26,24 @@ from evidential_fusion.zoo import create_model, list_models, model_card
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "case_B.pt"
 #: What every command fed every shipped model before cards: the bit-exact ImageNet normalisation.
 BEFORE = {"mean": (0.485, 0.456, 0.406), "std": (0.229, 0.224, 0.225)}
+#: Checked by tests/backbones/test_timm_gwc.py in the timm venv (``check_shipped_contract``), where timm is.
+NEEDS_TIMM = ("timm_gwc",)
 
 
 def shipped_models() -> list[str]:
     """Every model and backbone the package registers (the optional timm one needs timm)."""
     names = [name for name in list_models() if not name.startswith("doc_")]
     assert {"elfnet", "elfnet_lite", "elfnet_psm", "elfnet_psm_sgbm", "psmnet", "pcwnet", "sttr", "sgbm"} <= set(names)
-    return names
+    return [name for name in names if name not in NEEDS_TIMM]
 
 
 @pytest.mark.parametrize("name", shipped_models())
 def test_every_shipped_model_has_a_contract_that_round_trips_and_normalises_as_before(name):
-    try:
-        model = create_model(name)
-    except MissingOptionalDependencyError:
-        pytest.skip(f"{name} needs an optional extra (timm)")
+    check_shipped_contract(create_model(name))
+
+
+def check_shipped_contract(model: torch.nn.Module) -> None:
+    """The contract of a shipped model: complete, JSON round-trip, and what every command fed it before."""
     contract = contract_of(model)
     assert all(value is not None for key, value in vars(contract).items() if key != "inference_bytes_per_pixel")
     text = json.dumps(contract.to_json())

@@ -146,6 +146,13 @@ class TestWithTimm:
             nig = branch(left, right).nig.validate()
         assert nig.shape == (1, 40, 72)
 
+    def test_its_contract_round_trips_and_normalises_as_every_shipped_model(self):
+        from test_model_cards import check_shipped_contract
+
+        from evidential_fusion.zoo import create_model
+
+        check_shipped_contract(create_model("timm_gwc"))
+
     def test_gradients_reach_the_timm_backbone(self):
         torch.manual_seed(0)
         branch = create_backbone("timm_gwc", encoder="resnet18", max_disp=32, feature_channels=32).train()
